@@ -1,0 +1,38 @@
+"""The project's exception tree. Every error names what was wrong and what is valid."""
+
+from __future__ import annotations
+
+
+class WhirlError(Exception):
+    """Base of every error whirl raises on purpose."""
+
+
+class InvalidInputError(WhirlError, ValueError):
+    """An array, sample or argument has the wrong shape, type or a non-finite value."""
+
+
+class GloveFileError(WhirlError):
+    """A glove trajectory file is missing, unreadable or does not follow the `.npz` layout."""
+
+
+class ModelError(WhirlError):
+    """A robot model file is missing or does not describe the expected joints and frames."""
+
+
+class ConfigError(WhirlError, ValueError):
+    """A configuration value is out of its valid range or names an unknown choice."""
+
+
+class CalibrationError(WhirlError):
+    """A calibration cannot be fitted from the given postures."""
+
+
+class CalibrationFileError(CalibrationError):
+    """A calibration file is unreadable, truncated, of another version, or has an invalid field.
+
+    `field` names the offending field (dotted path) when one can be named.
+    """
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message if field is None else f"{field}: {message}")
+        self.field = field
