@@ -110,6 +110,16 @@ class TipAndJacobian:
     J: NDArray[np.float64]  # (3, 4) [m/rad] d x / d q_finger
 
 
+@dataclass(frozen=True)
+class ChainConstants:
+    """A 4-joint chain for `retarget.kernels` (joints in chain order, parent to child)."""
+
+    R_fixed: NDArray[np.float64]  # (12, 4): four stacked 3x3 placement rotations, last column unused
+    t_fixed: NDArray[np.float64]  # (4, 3) [m] placement translations
+    axes: NDArray[np.float64]  # (4, 3) unit joint axes in their own frames
+    tip_local: NDArray[np.float64]  # (3,) [m] fingertip point in the last joint's frame
+
+
 class FingerChain:
     """One finger's 4 joints as a reduced pinocchio model (the other 12 joints are locked at 0;
     fingers hang independently off the palm, so this is exact for the fingertip)."""
@@ -130,6 +140,30 @@ class FingerChain:
         self.q_max = hand.q_max[[JOINT_NAMES.index(n) for n in own]].copy()
         self._q = np.zeros(4)
         self._lwa = pin.LOCAL_WORLD_ALIGNED
+        self.constants = self._chain_constants()
+
+    def _chain_constants(self) -> ChainConstants:
+        """Fixed placements, joint axes and tip point of the chain in pinocchio's (= chain) order,
+        for the compiled kernels."""
+        m, d = self.model, self.model.createData()
+        R_fixed = np.zeros((12, 4))
+        t_fixed = np.zeros((4, 3))
+        axes = np.zeros((4, 3))
+        for k in range(1, 5):
+            if m.parents[k] != k - 1:
+                raise ModelError("finger chain joints must form a serial chain")
+            M = m.jointPlacements[k]
+            R_fixed[3 * (k - 1) : 3 * k, :3] = M.rotation
+            t_fixed[k - 1] = M.translation
+            q = np.zeros(4)
+            q[m.joints[k].idx_q] = 0.5
+            pin.forwardKinematics(m, d, q)
+            motion = M.rotation.T @ d.liMi[k].rotation
+            axes[k - 1] = pin.log3(motion) / 0.5
+        frame = m.frames[self.frame_id]
+        if frame.parentJoint != 4:
+            raise ModelError("the fingertip frame must hang off the last joint of its finger")
+        return ChainConstants(R_fixed, t_fixed, axes, frame.placement.translation.copy())
 
     def _reduced(self, q4: NDArray[np.float64]) -> NDArray[np.float64]:
         if self._identity:

@@ -1,0 +1,151 @@
+"""Fit an operator's calibration from three held postures (open, half-closed, closed).
+
+- Each capture is a glove trajectory held still; its posture is the per-channel median of the
+  middle 80 % of frames (robust to the start/end of the hold and to outliers).
+- Each LEAP joint gets the closed-form two-parameter, three-point least squares
+  gain = sum((g - g_mean)(q - q_mean)) / sum((g - g_mean)^2), offset = q_mean - gain * g_mean.
+  A joint whose glove channel spans less than `degenerate_deg` across the postures (the spreads)
+  keeps its nominal gain and fits the offset only; the report lists it.
+- The palm-to-palm similarity (R, t, s) is Umeyama's closed form on the fingertip correspondences
+  (thumb, index, middle, ring in each of the three postures) against the LEAP reference postures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.calibration import Calibration, PalmTransform
+from calibration.reference import CALIBRATION_POSTURES, REFERENCE_Q
+from retarget.convention import ERGO_INDEX_OF_JOINT, GLOVE_TIP_OF_LEAP_FINGER, JOINT_NAMES
+from retarget.errors import CalibrationError
+from retarget.glove import GloveTrajectory
+from retarget.leap_model import LeapHandModel
+
+DEG = math.pi / 180.0
+#: Nominal gains [rad/deg]: Manus spread is positive toward the thumb, the LEAP side joint toward
+#: the little finger, hence the sign.
+NOMINAL_GAIN: NDArray[np.float64] = np.array([-DEG, DEG, DEG, DEG] * 3 + [DEG] * 4)
+DEGENERATE_DEG = 5.0
+MAX_MOTION_DEG = 6.0
+
+
+@dataclass(frozen=True)
+class HeldPosture:
+    ergonomics: NDArray[np.float64]  # (20,) [deg]
+    tips: NDArray[np.float64]  # (5, 3) [m]
+    motion_deg: float  # robust spread (1.4826 * MAD) of the most-moving channel
+
+
+def held_posture(traj: GloveTrajectory) -> HeldPosture:
+    n = len(traj)
+    lo, hi = int(0.1 * n), max(int(0.1 * n) + 1, int(np.ceil(0.9 * n)))
+    ergo, tips = traj.ergonomics[lo:hi], traj.tips[lo:hi]
+    med = np.median(ergo, axis=0)
+    mad = 1.4826 * np.median(np.abs(ergo - med), axis=0)
+    return HeldPosture(med, np.median(tips, axis=0), float(mad.max()))
+
+
+def umeyama(X: NDArray[np.float64], Y: NDArray[np.float64]) -> PalmTransform:
+    """Least-squares similarity Y ~ s R X + t (Umeyama 1991). X, Y: (N, 3)."""
+    mx, my = X.mean(0), Y.mean(0)
+    Xc, Yc = X - mx, Y - my
+    var_x = float((Xc**2).sum()) / len(X)
+    if var_x < 1e-10:
+        raise CalibrationError("the captured fingertips all coincide; the postures are not distinct")
+    U, D, Vt = np.linalg.svd(Yc.T @ Xc / len(X))
+    E = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)) or 1.0)])
+    R = U @ E @ Vt
+    s = float(np.trace(np.diag(D) @ E)) / var_x
+    return PalmTransform(R, my - s * R @ mx, s)
+
+
+@dataclass(frozen=True)
+class FitReport:
+    joint_residual_rad: NDArray[np.float64]  # (16, 3): q_ref - fitted map, per posture
+    degenerate_joints: tuple[str, ...]
+    palm_residual_mm: NDArray[np.float64]  # (3, 4): per posture, per LEAP finger (index, middle, ring, thumb)
+    motion_deg: dict[str, float]
+    scale: float
+
+    @property
+    def palm_rms_mm(self) -> float:
+        return float(np.sqrt((self.palm_residual_mm**2).mean()))
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "joint_residual_max_rad": {n: float(np.abs(r).max()) for n, r in zip(JOINT_NAMES, self.joint_residual_rad)},
+            "degenerate_joints": list(self.degenerate_joints),
+            "palm_residual_mm": {
+                p: dict(zip(("index", "middle", "ring", "thumb"), map(float, r)))
+                for p, r in zip(CALIBRATION_POSTURES, self.palm_residual_mm)
+            },
+            "palm_rms_mm": self.palm_rms_mm,
+            "palm_scale": self.scale,
+            "motion_deg": self.motion_deg,
+        }
+
+    def format(self) -> str:
+        lines = ["Calibration fit report", "", f"{'joint':<12} {'max |residual| [deg]':>22}  note"]
+        for name, r in zip(JOINT_NAMES, self.joint_residual_rad):
+            note = "degenerate: nominal gain, offset fit" if name in self.degenerate_joints else ""
+            lines.append(f"{name:<12} {math.degrees(float(np.abs(r).max())):>22.2f}  {note}")
+        lines.append("")
+        lines.append(f"palm transform: scale {self.scale:.3f}, residual rms {self.palm_rms_mm:.1f} mm, "
+                     f"max {float(self.palm_residual_mm.max()):.1f} mm")
+        for p, r in zip(CALIBRATION_POSTURES, self.palm_residual_mm):
+            lines.append(f"  {p:<7} " + "  ".join(f"{f} {v:5.1f}" for f, v in zip(("index", "middle", "ring", "thumb"), r)))
+        lines.append("hold steadiness (worst channel, deg): "
+                     + ", ".join(f"{p} {m:.2f}" for p, m in self.motion_deg.items()))
+        return "\n".join(lines)
+
+
+def fit_calibration(
+    captures: dict[str, GloveTrajectory],
+    operator: str = "operator",
+    hand: LeapHandModel | None = None,
+    degenerate_deg: float = DEGENERATE_DEG,
+    max_motion_deg: float = MAX_MOTION_DEG,
+) -> tuple[Calibration, FitReport]:
+    missing = [p for p in CALIBRATION_POSTURES if p not in captures]
+    if missing:
+        raise CalibrationError(f"missing posture capture(s) {missing}; need {list(CALIBRATION_POSTURES)}")
+    held = {p: held_posture(captures[p]) for p in CALIBRATION_POSTURES}
+    moved = {p: h.motion_deg for p, h in held.items() if h.motion_deg > max_motion_deg}
+    if moved:
+        raise CalibrationError(
+            f"posture(s) not held still: {', '.join(f'{p} moved {m:.1f} deg' for p, m in moved.items())} "
+            f"(limit {max_motion_deg} deg); capture again"
+        )
+    G = np.stack([held[p].ergonomics[ERGO_INDEX_OF_JOINT] for p in CALIBRATION_POSTURES], axis=1)  # (16, 3)
+    Q = np.stack([REFERENCE_Q[p] for p in CALIBRATION_POSTURES], axis=1)  # (16, 3)
+    gm, qm = G.mean(1, keepdims=True), Q.mean(1, keepdims=True)
+    var = ((G - gm) ** 2).sum(1)
+    span = G.max(1) - G.min(1)
+    degenerate = span < degenerate_deg
+    flexing = np.array([not n.endswith("side") for n in JOINT_NAMES])
+    if degenerate[flexing].all():
+        raise CalibrationError(
+            "the open, half and closed captures are indistinguishable (no flexion channel varies by "
+            f">= {degenerate_deg} deg); hold the three postures distinctly"
+        )
+    gain = np.where(degenerate, NOMINAL_GAIN, ((G - gm) * (Q - qm)).sum(1) / np.where(degenerate, 1.0, var))
+    offset = (qm[:, 0] - gain * gm[:, 0])
+    residual = Q - (gain[:, None] * G + offset[:, None])
+
+    hand = hand or LeapHandModel()
+    X = np.concatenate([held[p].tips[GLOVE_TIP_OF_LEAP_FINGER] for p in CALIBRATION_POSTURES])
+    Y = np.concatenate([hand.fingertips(np.array(REFERENCE_Q[p])) for p in CALIBRATION_POSTURES])
+    palm = umeyama(X, Y)
+    palm_res = np.linalg.norm(palm.apply(X) - Y, axis=1).reshape(3, 4) * 1e3
+
+    report = FitReport(
+        residual, tuple(n for n, d in zip(JOINT_NAMES, degenerate) if d), palm_res,
+        {p: h.motion_deg for p, h in held.items()}, palm.scale,
+    )
+    cal = Calibration(gain, offset, palm, operator=operator, report=report.to_json())
+    return cal, report

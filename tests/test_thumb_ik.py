@@ -1,0 +1,132 @@
+"""The thumb solver: kernels against pinocchio, GN against a general least-squares solver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from retarget import kernels
+from retarget.errors import ConfigError
+from retarget.leap_model import LeapHandModel
+from retarget.thumb_ik import ThumbIK, ThumbIKConfig
+
+
+@pytest.fixture(scope="module")
+def chains(hand: LeapHandModel):
+    return hand.finger_chain("thumb"), hand.finger_chain("index")
+
+
+def _kernel_tip_J(chain, q_motor):
+    c = chain.constants
+    q_chain = np.empty(4)
+    q_chain[chain._perm] = q_motor
+    x, J = np.zeros(3), np.zeros((3, 4))
+    kernels.chain_tip_jacobian(c.R_fixed, c.t_fixed, c.axes, c.tip_local, q_chain, kernels.workspace(), x, J, True)
+    return x, J[:, chain._perm]
+
+
+def test_kernel_matches_pinocchio_and_finite_differences(chains) -> None:
+    rng = np.random.default_rng(0)
+    for chain in chains:
+        for _ in range(50):
+            q = rng.uniform(chain.q_min, chain.q_max)
+            x, J = _kernel_tip_J(chain, q)
+            ref = chain.tip_and_jacobian(q)
+            np.testing.assert_allclose(x, ref.x, atol=1e-12)
+            np.testing.assert_allclose(J, ref.J, atol=1e-12)
+            h = 1e-6
+            J_fd = np.stack([(_kernel_tip_J(chain, q + h * e)[0] - _kernel_tip_J(chain, q - h * e)[0]) / (2 * h)
+                             for e in np.eye(4)], axis=1)
+            np.testing.assert_allclose(J, J_fd, atol=1e-8)
+
+
+def _objective(chain, q, target, m, x_idx, q_anchor, cfg: ThumbIKConfig, smooth: bool) -> float:
+    u = cfg.length_unit_m
+    x = chain.tip(q)
+    v = x_idx - x
+    n = v / np.linalg.norm(v)
+    lam_s = cfg.lambda_smooth if smooth else 0.0
+    return float(((x - target) / u) @ ((x - target) / u) + cfg.lambda_o * (n - m) @ (n - m)
+                 + lam_s * (q - q_anchor) @ (q - q_anchor))
+
+
+def _opposition_gradient_check(chain, q, x_idx) -> None:
+    """d n / d q = -(1/|v|) P J (the paper's expression) against finite differences."""
+    tj = chain.tip_and_jacobian(q)
+    v = x_idx - tj.x
+    n = v / np.linalg.norm(v)
+    P = np.eye(3) - np.outer(n, n)
+    analytic = -(P @ tj.J) / np.linalg.norm(v)
+    h = 1e-6
+    def nvec(qq):
+        vv = x_idx - chain.tip(qq)
+        return vv / np.linalg.norm(vv)
+    fd = np.stack([(nvec(q + h * e) - nvec(q - h * e)) / (2 * h) for e in np.eye(4)], axis=1)
+    np.testing.assert_allclose(analytic, fd, atol=1e-7)
+
+
+@pytest.mark.parametrize("smooth", [True, False])
+def test_gn_reaches_the_least_squares_optimum(chains, smooth: bool) -> None:
+    thumb, index = chains
+    cfg = ThumbIKConfig(max_iters=3000, tol_m=0.0, step_tol_rad=1e-13)
+    ik = ThumbIK(thumb, cfg)
+    rng = np.random.default_rng(1)
+    x_idx = index.tip(np.array([0.0, 0.7, 0.8, 0.5]))
+    for _ in range(5):
+        q_true = rng.uniform([0.3, 0.0, 0.2, 0.1], [1.3, 0.8, 1.0, 0.9])
+        # A slightly inconsistent target (tip moved ~3 mm, direction from another pose) so that all
+        # three terms compete. (With strongly conflicting targets the fixed-step GN, which has no line
+        # search, can cycle until its iteration cap; that case is bounded by max_iters, not tested here.)
+        target = thumb.tip(q_true) + rng.normal(0, 0.002, 3)
+        m = x_idx - thumb.tip(q_true + 0.05)
+        m /= np.linalg.norm(m)
+        q0 = np.clip(q_true + rng.normal(0, 0.1, 4), thumb.q_min, thumb.q_max)
+        _opposition_gradient_check(thumb, q0, x_idx)
+        sol = ik.solve(target, m, x_idx, q0, smooth=smooth)
+        ref = minimize(lambda q: _objective(thumb, q, target, m, x_idx, q0, cfg, smooth), sol.q,
+                       method="L-BFGS-B", bounds=list(zip(thumb.q_min, thumb.q_max)), options={"ftol": 1e-15, "gtol": 1e-12})
+        f_gn = _objective(thumb, sol.q, target, m, x_idx, q0, cfg, smooth)
+        assert f_gn <= ref.fun + 1e-9, (f_gn, ref.fun)
+        np.testing.assert_allclose(sol.q, ref.x, atol=2e-4)
+
+
+def test_early_stop_and_reachable_target(chains) -> None:
+    thumb, index = chains
+    ik = ThumbIK(thumb)
+    x_idx = index.tip(np.array([0.0, 0.7, 0.8, 0.5]))
+    q_true = np.array([0.8, 0.3, 0.6, 0.5])
+    target = thumb.tip(q_true)
+    m = (x_idx - target) / np.linalg.norm(x_idx - target)
+    sol = ik.solve(target, m, x_idx, q_true + 0.05)
+    assert sol.err_m < 1e-3 and 0 < sol.iters < 40
+    assert ik.solve(target, m, x_idx, q_true).iters == 0  # already there: no iteration
+    capped = ThumbIK(thumb, ThumbIKConfig(max_iters=2)).solve(target, m, x_idx, q_true + 0.3)
+    assert capped.iters == 2
+
+
+def test_joint_limits_hold(chains) -> None:
+    thumb, index = chains
+    ik = ThumbIK(thumb)
+    far = np.array([0.5, 0.5, 0.5])  # out of reach
+    sol = ik.solve(far, np.array([1.0, 0.0, 0.0]), index.tip(np.zeros(4)), np.array([0.5, 0.2, 0.6, 0.3]))
+    assert (sol.q >= thumb.q_min).all() and (sol.q <= thumb.q_max).all()
+
+
+def test_cholesky_against_numpy() -> None:
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        A = rng.normal(size=(4, 4))
+        H = A @ A.T + 0.1 * np.eye(4)
+        g = rng.normal(size=4)
+        out = np.zeros(4)
+        assert kernels._cholesky_solve4(H.copy(), g, out)
+        np.testing.assert_allclose(out, np.linalg.solve(H, g), rtol=1e-10, atol=1e-12)
+    assert not kernels._cholesky_solve4(-np.eye(4), np.ones(4), np.zeros(4))
+
+
+@pytest.mark.parametrize("kw", [{"step": 0.0}, {"step": 1.5}, {"max_iters": 0}, {"lambda_o": -1.0},
+                                {"mu": float("nan")}, {"length_unit_m": 0.0}])
+def test_config_errors(kw) -> None:
+    with pytest.raises(ConfigError, match="ThumbIKConfig"):
+        ThumbIKConfig(**kw)

@@ -1,0 +1,129 @@
+"""The `whirl` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from retarget import METHODS
+from retarget.errors import WhirlError
+
+
+def _cmd_retarget(a: argparse.Namespace) -> int:
+    from calibration.calibration import Calibration
+    from retarget import make_retargeter
+    from retarget.glove import GloveTrajectory
+
+    traj = GloveTrajectory.load(a.input)
+    cal = Calibration.load(a.calibration) if a.calibration else Calibration.nominal()
+    r = make_retargeter(a.method, cal)
+    n = len(traj)
+    q = np.zeros((n, 16))
+    ok = np.zeros(n, dtype=bool)
+    t0 = time.perf_counter()
+    for i, s in enumerate(traj.samples()):
+        res = r.retarget(s)
+        q[i], ok[i] = res.q, res.ok
+    dt = time.perf_counter() - t0
+    out = Path(a.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, q=q, ok=ok, t=traj.t)
+    print(f"{a.method}: {n} frames in {dt:.2f} s ({n / dt:,.0f} frames/s), {int((~ok).sum())} refused -> {out}")
+    return 0
+
+
+def _cmd_calibrate_fit(a: argparse.Namespace) -> int:
+    from calibration.fit import fit_calibration
+    from retarget.glove import GloveTrajectory
+
+    captures = {p: GloveTrajectory.load(getattr(a, p)) for p in ("open", "half", "closed")}
+    cal, report = fit_calibration(captures, operator=a.operator)
+    print(report.format())
+    print(f"wrote {cal.save(a.output)}")
+    return 0
+
+
+def _cmd_bench_retarget(a: argparse.Namespace) -> int:
+    from tools import bench_retarget as B
+
+    result = B.run(a.input, tuple(a.methods))
+    print(B.format_table(result))
+    if a.json:
+        print(f"wrote {B.save_json(result, a.json)}")
+    if a.compare is not None:
+        path = Path(a.compare or B.DEFAULT_BASELINE)
+        if not path.is_file():
+            raise WhirlError(f"no baseline to compare with at {path}; run with --save first")
+        print(B.compare(result, json.loads(path.read_text())))
+    if a.save is not None:
+        print(f"saved baseline {B.save_json(result, a.save or B.DEFAULT_BASELINE)}")
+    return 0
+
+
+def _cmd_glove_synth(a: argparse.Namespace) -> int:
+    from retarget.synthetic_glove import HumanHand, SyntheticGlove
+
+    glove = SyntheticGlove(HumanHand().scaled(a.hand_scale), seed=a.seed)
+    traj = glove.demo(a.seconds) if a.motion == "demo" else glove.hold(a.motion, a.seconds)
+    print(f"{a.motion}: {len(traj)} frames -> {traj.save(a.output)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="whirl", description="Dexterous teleoperation and HIL RL toolkit.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("retarget", help="offline batch retargeting of a glove trajectory (.npz)")
+    r.add_argument("--input", required=True, help="glove trajectory .npz (t, ergonomics, tips)")
+    r.add_argument("--calibration", help="calibration JSON (default: the nominal one shipped with whirl)")
+    r.add_argument("--method", choices=METHODS, default="hybrid")
+    r.add_argument("--output", required=True, help="output .npz with q (T, 16) [rad] and ok (T,)")
+    r.set_defaults(func=_cmd_retarget)
+
+    c = sub.add_parser("calibrate", help="glove-to-LEAP calibration")
+    csub = c.add_subparsers(dest="calibrate_command", required=True)
+    f = csub.add_parser("fit", help="fit from three held postures, headless")
+    for posture in ("open", "half", "closed"):
+        f.add_argument(f"--{posture}", required=True, help=f"glove trajectory .npz holding the {posture} posture")
+    f.add_argument("--output", required=True, help="calibration JSON to write")
+    f.add_argument("--operator", default="operator")
+    f.set_defaults(func=_cmd_calibrate_fit)
+
+    b = sub.add_parser("bench", help="benchmarks (JSON output)")
+    bsub = b.add_subparsers(dest="bench_command", required=True)
+    br = bsub.add_parser("retarget", help="per-method latency and accuracy")
+    br.add_argument("--input", help="glove trajectory .npz (default: the built-in reachable synthetic one)")
+    br.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    br.add_argument("--json", help="write the result JSON here")
+    br.add_argument("--save", nargs="?", const="", default=None, help="store as baseline (default .whirl-bench/retarget.json)")
+    br.add_argument("--compare", nargs="?", const="", default=None, help="compare with a stored baseline")
+    br.set_defaults(func=_cmd_bench_retarget)
+
+    g = sub.add_parser("glove", help="glove utilities")
+    gsub = g.add_subparsers(dest="glove_command", required=True)
+    gs = gsub.add_parser("synth", help="write a synthetic glove trajectory")
+    gs.add_argument("--motion", default="demo", choices=["demo", "open", "half", "closed", "power", "pinch"])
+    gs.add_argument("--seconds", type=float, default=20.0)
+    gs.add_argument("--seed", type=int, default=0)
+    gs.add_argument("--hand-scale", type=float, default=1.0)
+    gs.add_argument("--output", required=True)
+    gs.set_defaults(func=_cmd_glove_synth)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except WhirlError as exc:
+        print(f"whirl: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
