@@ -78,11 +78,13 @@ class FitReport:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "joint_residual_max_rad": {n: float(np.abs(r).max()) for n, r in zip(JOINT_NAMES, self.joint_residual_rad)},
+            "joint_residual_max_rad": {
+                n: float(np.abs(r).max()) for n, r in zip(JOINT_NAMES, self.joint_residual_rad, strict=False)
+            },
             "degenerate_joints": list(self.degenerate_joints),
             "palm_residual_mm": {
-                p: dict(zip(("index", "middle", "ring", "thumb"), map(float, r)))
-                for p, r in zip(CALIBRATION_POSTURES, self.palm_residual_mm)
+                p: dict(zip(("index", "middle", "ring", "thumb"), map(float, r), strict=False))
+                for p, r in zip(CALIBRATION_POSTURES, self.palm_residual_mm, strict=False)
             },
             "palm_rms_mm": self.palm_rms_mm,
             "palm_scale": self.scale,
@@ -91,16 +93,22 @@ class FitReport:
 
     def format(self) -> str:
         lines = ["Calibration fit report", "", f"{'joint':<12} {'max |residual| [deg]':>22}  note"]
-        for name, r in zip(JOINT_NAMES, self.joint_residual_rad):
+        for name, r in zip(JOINT_NAMES, self.joint_residual_rad, strict=False):
             note = "degenerate: nominal gain, offset fit" if name in self.degenerate_joints else ""
             lines.append(f"{name:<12} {math.degrees(float(np.abs(r).max())):>22.2f}  {note}")
         lines.append("")
-        lines.append(f"palm transform: scale {self.scale:.3f}, residual rms {self.palm_rms_mm:.1f} mm, "
-                     f"max {float(self.palm_residual_mm.max()):.1f} mm")
-        for p, r in zip(CALIBRATION_POSTURES, self.palm_residual_mm):
-            lines.append(f"  {p:<7} " + "  ".join(f"{f} {v:5.1f}" for f, v in zip(("index", "middle", "ring", "thumb"), r)))
-        lines.append("hold steadiness (worst channel, deg): "
-                     + ", ".join(f"{p} {m:.2f}" for p, m in self.motion_deg.items()))
+        lines.append(
+            f"palm transform: scale {self.scale:.3f}, residual rms {self.palm_rms_mm:.1f} mm, "
+            f"max {float(self.palm_residual_mm.max()):.1f} mm"
+        )
+        for p, r in zip(CALIBRATION_POSTURES, self.palm_residual_mm, strict=False):
+            lines.append(
+                f"  {p:<7} "
+                + "  ".join(f"{f} {v:5.1f}" for f, v in zip(("index", "middle", "ring", "thumb"), r, strict=False))
+            )
+        lines.append(
+            "hold steadiness (worst channel, deg): " + ", ".join(f"{p} {m:.2f}" for p, m in self.motion_deg.items())
+        )
         return "\n".join(lines)
 
 
@@ -134,7 +142,7 @@ def fit_calibration(
             f">= {degenerate_deg} deg); hold the three postures distinctly"
         )
     gain = np.where(degenerate, NOMINAL_GAIN, ((G - gm) * (Q - qm)).sum(1) / np.where(degenerate, 1.0, var))
-    offset = (qm[:, 0] - gain * gm[:, 0])
+    offset = qm[:, 0] - gain * gm[:, 0]
     residual = Q - (gain[:, None] * G + offset[:, None])
 
     hand = hand or LeapHandModel()
@@ -144,8 +152,11 @@ def fit_calibration(
     palm_res = np.linalg.norm(palm.apply(X) - Y, axis=1).reshape(3, 4) * 1e3
 
     report = FitReport(
-        residual, tuple(n for n, d in zip(JOINT_NAMES, degenerate) if d), palm_res,
-        {p: h.motion_deg for p, h in held.items()}, palm.scale,
+        residual,
+        tuple(n for n, d in zip(JOINT_NAMES, degenerate, strict=False) if d),
+        palm_res,
+        {p: h.motion_deg for p, h in held.items()},
+        palm.scale,
     )
     cal = Calibration(gain, offset, palm, operator=operator, report=report.to_json())
     return cal, report

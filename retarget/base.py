@@ -25,8 +25,9 @@ class Retargeter(ABC):
 
     name: str = "base"
 
-    def __init__(self, calibration: Calibration | None = None, hand: LeapHandModel | None = None,
-                 stale_after_s: float = 0.05) -> None:
+    def __init__(
+        self, calibration: Calibration | None = None, hand: LeapHandModel | None = None, stale_after_s: float = 0.05
+    ) -> None:
         if not stale_after_s > 0:
             raise ConfigError(f"stale_after_s must be > 0, got {stale_after_s}")
         self.calibration = calibration or Calibration.nominal()

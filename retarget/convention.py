@@ -58,9 +58,7 @@ GLOVE_TIP_OF_LEAP_FINGER: NDArray[np.int64] = np.array([1, 2, 3, 0], dtype=np.in
 Q_MIN: NDArray[np.float64] = np.array(
     [-1.047, -0.314, -0.506, -0.366] * 3 + [-0.349, -0.47, -1.20, -1.34], dtype=np.float64
 )
-Q_MAX: NDArray[np.float64] = np.array(
-    [1.047, 2.23, 1.885, 2.042] * 3 + [2.094, 2.443, 1.90, 1.88], dtype=np.float64
-)
+Q_MAX: NDArray[np.float64] = np.array([1.047, 2.23, 1.885, 2.042] * 3 + [2.094, 2.443, 1.90, 1.88], dtype=np.float64)
 
 REAL_OFFSET = math.pi
 

@@ -22,14 +22,20 @@ from retarget.result import RetargetResult
 class FullIKRetargeter(Retargeter):
     name = "fullik"
 
-    def __init__(self, calibration: Calibration | None = None, hand: LeapHandModel | None = None,
-                 huber_delta_m: float = 0.02, norm_delta: float = 4e-3, max_iters: int = 100,
-                 stale_after_s: float = 0.05) -> None:
+    def __init__(
+        self,
+        calibration: Calibration | None = None,
+        hand: LeapHandModel | None = None,
+        huber_delta_m: float = 0.02,
+        norm_delta: float = 4e-3,
+        max_iters: int = 100,
+        stale_after_s: float = 0.05,
+    ) -> None:
         super().__init__(calibration, hand, stale_after_s)
         self.huber_delta_m = huber_delta_m
         self.norm_delta = norm_delta
         self.max_iters = max_iters
-        self._bounds = list(zip(Q_MIN, Q_MAX))
+        self._bounds = list(zip(Q_MIN, Q_MAX, strict=False))
         self._q_prev = np.clip(np.zeros(16), Q_MIN, Q_MAX)
         self._last_iters = 0
 
@@ -53,8 +59,15 @@ class FullIKRetargeter(Retargeter):
 
     def _compute(self, sample: GloveSample) -> RetargetResult:
         targets = self.calibration.palm.apply(sample.tips[GLOVE_TIP_OF_LEAP_FINGER])
-        sol = minimize(self._objective, self._q_prev, args=(targets,), jac=True, method="L-BFGS-B",
-                       bounds=self._bounds, options={"maxiter": self.max_iters, "ftol": 1e-12, "gtol": 1e-9})
+        sol = minimize(
+            self._objective,
+            self._q_prev,
+            args=(targets,),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=self._bounds,
+            options={"maxiter": self.max_iters, "ftol": 1e-12, "gtol": 1e-9},
+        )
         q = np.clip(sol.x, Q_MIN, Q_MAX)
         self._q_prev = q.copy()
         err = float(np.linalg.norm(self.hand.fingertips(q)[3] - targets[3]))

@@ -142,7 +142,8 @@ class GloveTrajectory:
                 missing = [k for k in ("t", "ergonomics", "tips") if k not in z.files]
                 if missing:
                     raise GloveFileError(
-                        f"{path}: missing array(s) {missing}; a glove file holds t (T,), ergonomics (T, 20), tips (T, 5, 3)"
+                        f"{path}: missing array(s) {missing}; "
+                        "a glove file holds t (T,), ergonomics (T, 20), tips (T, 5, 3)"
                     )
                 arrays = {k: z[k] for k in ("t", "ergonomics", "tips")}
         except GloveFileError:

@@ -23,8 +23,13 @@ THUMB_COLD_START = np.array([0.5, 0.2, 0.6, 0.3])
 class HybridRetargeter(Retargeter):
     name = "hybrid"
 
-    def __init__(self, calibration: Calibration | None = None, hand: LeapHandModel | None = None,
-                 thumb: ThumbIKConfig | None = None, stale_after_s: float = 0.05) -> None:
+    def __init__(
+        self,
+        calibration: Calibration | None = None,
+        hand: LeapHandModel | None = None,
+        thumb: ThumbIKConfig | None = None,
+        stale_after_s: float = 0.05,
+    ) -> None:
         super().__init__(calibration, hand, stale_after_s)
         self.ik = ThumbIK(self.hand.finger_chain("thumb"), thumb)
         index = self.hand.finger_chain("index")
@@ -47,8 +52,9 @@ class HybridRetargeter(Retargeter):
 
     def _index_tip(self, q16: NDArray[np.float64]) -> NDArray[np.float64]:
         np.take(q16[0:4], self._index_chain_order, out=self._q_index_chain)
-        kernels.chain_tip_jacobian(*self._index_consts, self._q_index_chain, self._ws, self._x_idx,
-                                   self._J_unused, False)
+        kernels.chain_tip_jacobian(
+            *self._index_consts, self._q_index_chain, self._ws, self._x_idx, self._J_unused, False
+        )
         return self._x_idx
 
     def _thumb_targets(self, tips_glove: NDArray[np.float64]) -> None:

@@ -94,7 +94,10 @@ class LeapHandModel:
         if finger not in LEAP_FINGERS:
             raise InvalidInputError(f"unknown finger {finger!r}; valid: {list(LEAP_FINGERS)}")
         J = pin.computeFrameJacobian(
-            self.model, self.data, self.to_pinocchio(q_leap), self._frame_ids[f"{finger}_tip"],
+            self.model,
+            self.data,
+            self.to_pinocchio(q_leap),
+            self._frame_ids[f"{finger}_tip"],
             pin.LOCAL_WORLD_ALIGNED,
         )
         return np.ascontiguousarray(J[:3, self.pin_index])

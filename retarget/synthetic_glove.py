@@ -21,15 +21,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from retarget.glove import GloveTrajectory
 from retarget.errors import InvalidInputError
+from retarget.glove import GloveTrajectory
 
 GLOVE_RATE_HZ = 120.0
 
 
 def _rot_x(a: NDArray[np.float64]) -> NDArray[np.float64]:
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 0, 0] = 1.0
     R[..., 1, 1], R[..., 1, 2], R[..., 2, 1], R[..., 2, 2] = c, -s, s, c
     return R
@@ -37,7 +37,7 @@ def _rot_x(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _rot_y(a: NDArray[np.float64]) -> NDArray[np.float64]:
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 1, 1] = 1.0
     R[..., 0, 0], R[..., 0, 2], R[..., 2, 0], R[..., 2, 2] = c, s, -s, c
     return R
@@ -45,7 +45,7 @@ def _rot_y(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _rot_z(a: NDArray[np.float64]) -> NDArray[np.float64]:
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 2, 2] = 1.0
     R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
     return R
@@ -91,7 +91,7 @@ class HumanHand:
         g = np.deg2rad(np.asarray(ergonomics, dtype=np.float64))
         if g.shape[-1] != 20:
             raise InvalidInputError(f"ergonomics must have 20 values in the last axis, got {g.shape}")
-        tips = np.zeros(g.shape[:-1] + (5, 3))
+        tips = np.zeros((*g.shape[:-1], 5, 3))
         x = np.array([1.0, 0.0, 0.0])
         # Thumb.
         L0, L1, L2 = self.thumb_lengths
@@ -112,8 +112,11 @@ class HumanHand:
         return tips
 
 
-def _posture(thumb: tuple[float, float, float, float], finger: tuple[float, float, float, float],
-             spread: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> NDArray[np.float64]:
+def _posture(
+    thumb: tuple[float, float, float, float],
+    finger: tuple[float, float, float, float],
+    spread: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+) -> NDArray[np.float64]:
     """Ergonomics (20,) [deg]: the thumb's four angles, then one flexion triple for all fingers."""
     g = np.zeros(20)
     g[0:4] = thumb
@@ -169,8 +172,15 @@ def _min_jerk(s: NDArray[np.float64]) -> NDArray[np.float64]:
 class SyntheticGlove:
     """Scripted glove motions for one operator. Reproducible for a given seed."""
 
-    def __init__(self, hand: HumanHand | None = None, seed: int = 0, rate_hz: float = GLOVE_RATE_HZ,
-                 tremor_deg: float = 0.3, noise_deg: float = 0.15, tip_noise_m: float = 0.0002) -> None:
+    def __init__(
+        self,
+        hand: HumanHand | None = None,
+        seed: int = 0,
+        rate_hz: float = GLOVE_RATE_HZ,
+        tremor_deg: float = 0.3,
+        noise_deg: float = 0.15,
+        tip_noise_m: float = 0.0002,
+    ) -> None:
         if rate_hz <= 0:
             raise InvalidInputError(f"rate_hz must be > 0, got {rate_hz}")
         self.hand = hand or HumanHand()
@@ -187,7 +197,9 @@ class SyntheticGlove:
         # fingertips stay consistent with the ergonomics; a little independent noise on the tips.
         f = rng.uniform(8.0, 12.0, size=20)
         ph = rng.uniform(0, 2 * np.pi, size=20)
-        ergo = ergo + self.tremor_deg * np.sin(2 * np.pi * f * t[:, None] + ph) + rng.normal(0, self.noise_deg, ergo.shape)
+        ergo = (
+            ergo + self.tremor_deg * np.sin(2 * np.pi * f * t[:, None] + ph) + rng.normal(0, self.noise_deg, ergo.shape)
+        )
         tips = self.hand.fingertips(ergo) + rng.normal(0, self.tip_noise_m, (n, 5, 3))
         return GloveTrajectory(t, ergo, tips)
 
@@ -231,8 +243,16 @@ class SyntheticGlove:
     def demo(self, seconds: float = 20.0) -> GloveTrajectory:
         """The built-in trajectory: open/close, pinch, power grasp and finger waves, repeated
         until `seconds` are filled (20 s = 2400 frames at 120 Hz)."""
-        cycle = [("half", 0.6, 0.2), ("closed", 0.6, 0.3), ("open", 0.8, 0.2), ("pinch", 0.9, 0.4),
-                 ("open", 0.7, 0.2), ("power", 0.8, 0.4), ("open", 0.7, 0.1), ("wave", 0.0, 0.0)]
+        cycle = [
+            ("half", 0.6, 0.2),
+            ("closed", 0.6, 0.3),
+            ("open", 0.8, 0.2),
+            ("pinch", 0.9, 0.4),
+            ("open", 0.7, 0.2),
+            ("power", 0.8, 0.4),
+            ("open", 0.7, 0.1),
+            ("wave", 0.0, 0.0),
+        ]
         per_cycle = sum(m + h for _, m, h in cycle) + 5.0
         n_cycles = int(np.ceil(seconds / per_cycle))
         traj = self.script(cycle * n_cycles)

@@ -67,8 +67,16 @@ class ThumbIK:
         self.config = c = config or ThumbIKConfig()
         k = chain.constants
         self._consts = (k.R_fixed, k.t_fixed, k.axes, k.tip_local, chain.q_min, chain.q_max)
-        base = [c.lambda_o, c.lambda_smooth, c.lambda_smooth + c.mu**2, c.step, c.tol_m, c.step_tol_rad,
-                float(c.max_iters), 1.0 / c.length_unit_m]
+        base = [
+            c.lambda_o,
+            c.lambda_smooth,
+            c.lambda_smooth + c.mu**2,
+            c.step,
+            c.tol_m,
+            c.step_tol_rad,
+            float(c.max_iters),
+            1.0 / c.length_unit_m,
+        ]
         self._params_smooth = np.array(base)
         # The memoryless solve (rebase anchor): no smoothing term, only the LM damping.
         base[kernels.P_LAMBDA_S], base[kernels.P_DAMP] = 0.0, c.mu**2
@@ -89,12 +97,25 @@ class ThumbIK:
     ) -> NDArray[np.float64]:
         """Solve into `self.q` / `self.stats` (no allocation); returns `self.q`."""
         kernels.thumb_gn(
-            *self._consts, self._params_smooth if smooth else self._params_cold,
-            target_m, m_dir, x_idx_m, q_start, *self._scratch, self.q, self.stats,
+            *self._consts,
+            self._params_smooth if smooth else self._params_cold,
+            target_m,
+            m_dir,
+            x_idx_m,
+            q_start,
+            *self._scratch,
+            self.q,
+            self.stats,
         )
         return self.q
 
-    def solve(self, target_m: NDArray[np.float64], m_dir: NDArray[np.float64], x_idx_m: NDArray[np.float64],
-              q_start: NDArray[np.float64], smooth: bool = True) -> ThumbSolution:
+    def solve(
+        self,
+        target_m: NDArray[np.float64],
+        m_dir: NDArray[np.float64],
+        x_idx_m: NDArray[np.float64],
+        q_start: NDArray[np.float64],
+        smooth: bool = True,
+    ) -> ThumbSolution:
         self.solve_into(target_m, m_dir, x_idx_m, q_start, smooth)
         return ThumbSolution(self.q.copy(), int(self.stats[0]), float(self.stats[1]), float(self.stats[2]))

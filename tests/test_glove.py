@@ -44,7 +44,9 @@ def test_trajectory_file_errors(tmp_path) -> None:
     np.savez(tmp_path / "shape.npz", t=np.arange(3.0), ergonomics=np.zeros((3, 21)), tips=np.zeros((3, 5, 3)))
     with pytest.raises(GloveFileError, match=r"ergonomics must have shape \(3, 20\)"):
         GloveTrajectory.load(tmp_path / "shape.npz")
-    np.savez(tmp_path / "order.npz", t=np.array([0.0, 1.0, 1.0]), ergonomics=np.zeros((3, 20)), tips=np.zeros((3, 5, 3)))
+    np.savez(
+        tmp_path / "order.npz", t=np.array([0.0, 1.0, 1.0]), ergonomics=np.zeros((3, 20)), tips=np.zeros((3, 5, 3))
+    )
     with pytest.raises(GloveFileError, match="strictly increasing; frame 2"):
         GloveTrajectory.load(tmp_path / "order.npz")
     tips = np.zeros((3, 5, 3))

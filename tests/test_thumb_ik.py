@@ -36,8 +36,13 @@ def test_kernel_matches_pinocchio_and_finite_differences(chains) -> None:
             np.testing.assert_allclose(x, ref.x, atol=1e-12)
             np.testing.assert_allclose(J, ref.J, atol=1e-12)
             h = 1e-6
-            J_fd = np.stack([(_kernel_tip_J(chain, q + h * e)[0] - _kernel_tip_J(chain, q - h * e)[0]) / (2 * h)
-                             for e in np.eye(4)], axis=1)
+            J_fd = np.stack(
+                [
+                    (_kernel_tip_J(chain, q + h * e)[0] - _kernel_tip_J(chain, q - h * e)[0]) / (2 * h)
+                    for e in np.eye(4)
+                ],
+                axis=1,
+            )
             np.testing.assert_allclose(J, J_fd, atol=1e-8)
 
 
@@ -47,8 +52,11 @@ def _objective(chain, q, target, m, x_idx, q_anchor, cfg: ThumbIKConfig, smooth:
     v = x_idx - x
     n = v / np.linalg.norm(v)
     lam_s = cfg.lambda_smooth if smooth else 0.0
-    return float(((x - target) / u) @ ((x - target) / u) + cfg.lambda_o * (n - m) @ (n - m)
-                 + lam_s * (q - q_anchor) @ (q - q_anchor))
+    return float(
+        ((x - target) / u) @ ((x - target) / u)
+        + cfg.lambda_o * (n - m) @ (n - m)
+        + lam_s * (q - q_anchor) @ (q - q_anchor)
+    )
 
 
 def _opposition_gradient_check(chain, q, x_idx) -> None:
@@ -59,9 +67,11 @@ def _opposition_gradient_check(chain, q, x_idx) -> None:
     P = np.eye(3) - np.outer(n, n)
     analytic = -(P @ tj.J) / np.linalg.norm(v)
     h = 1e-6
+
     def nvec(qq):
         vv = x_idx - chain.tip(qq)
         return vv / np.linalg.norm(vv)
+
     fd = np.stack([(nvec(q + h * e) - nvec(q - h * e)) / (2 * h) for e in np.eye(4)], axis=1)
     np.testing.assert_allclose(analytic, fd, atol=1e-7)
 
@@ -84,8 +94,13 @@ def test_gn_reaches_the_least_squares_optimum(chains, smooth: bool) -> None:
         q0 = np.clip(q_true + rng.normal(0, 0.1, 4), thumb.q_min, thumb.q_max)
         _opposition_gradient_check(thumb, q0, x_idx)
         sol = ik.solve(target, m, x_idx, q0, smooth=smooth)
-        ref = minimize(lambda q: _objective(thumb, q, target, m, x_idx, q0, cfg, smooth), sol.q,
-                       method="L-BFGS-B", bounds=list(zip(thumb.q_min, thumb.q_max)), options={"ftol": 1e-15, "gtol": 1e-12})
+        ref = minimize(
+            lambda q: _objective(thumb, q, target, m, x_idx, q0, cfg, smooth),
+            sol.q,
+            method="L-BFGS-B",
+            bounds=list(zip(thumb.q_min, thumb.q_max, strict=False)),
+            options={"ftol": 1e-15, "gtol": 1e-12},
+        )
         f_gn = _objective(thumb, sol.q, target, m, x_idx, q0, cfg, smooth)
         assert f_gn <= ref.fun + 1e-9, (f_gn, ref.fun)
         np.testing.assert_allclose(sol.q, ref.x, atol=2e-4)
@@ -125,8 +140,10 @@ def test_cholesky_against_numpy() -> None:
     assert not kernels._cholesky_solve4(-np.eye(4), np.ones(4), np.zeros(4))
 
 
-@pytest.mark.parametrize("kw", [{"step": 0.0}, {"step": 1.5}, {"max_iters": 0}, {"lambda_o": -1.0},
-                                {"mu": float("nan")}, {"length_unit_m": 0.0}])
+@pytest.mark.parametrize(
+    "kw",
+    [{"step": 0.0}, {"step": 1.5}, {"max_iters": 0}, {"lambda_o": -1.0}, {"mu": float("nan")}, {"length_unit_m": 0.0}],
+)
 def test_config_errors(kw) -> None:
     with pytest.raises(ConfigError, match="ThumbIKConfig"):
         ThumbIKConfig(**kw)

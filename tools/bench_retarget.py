@@ -39,8 +39,9 @@ class BenchTrajectory:
     projection_mm: NDArray[np.float64]  # (T,) how far the thumb target moved to become reachable
 
 
-def reachable_trajectory(calibration: Calibration, hand: LeapHandModel, seed: int = 0,
-                         seconds: float = 20.0, regularization: float = 0.3) -> BenchTrajectory:
+def reachable_trajectory(
+    calibration: Calibration, hand: LeapHandModel, seed: int = 0, seconds: float = 20.0, regularization: float = 0.3
+) -> BenchTrajectory:
     """Each frame's LEAP thumb pose q* = argmin |x_th(q) - T_GL x_th^G|^2 [cm^2] + reg |q - q_aff|^2,
     q_aff the calibration's affine thumb map of this frame's ergonomics: a smooth function of the
     glove stream (no branch switching between frames). The thumb target becomes x_th(q*)."""
@@ -55,8 +56,9 @@ def reachable_trajectory(calibration: Calibration, hand: LeapHandModel, seed: in
     unused = np.array([1.0, 0.0, 0.0])  # opposition weight is 0
     tips = human.tips.copy()
     moved = np.zeros(len(human))
-    q_aff_all = np.clip(human.ergonomics[:, ERGO_INDEX_OF_JOINT] * calibration.gain_rad_per_deg
-                        + calibration.offset_rad, Q_MIN, Q_MAX)
+    q_aff_all = np.clip(
+        human.ergonomics[:, ERGO_INDEX_OF_JOINT] * calibration.gain_rad_per_deg + calibration.offset_rad, Q_MIN, Q_MAX
+    )
     for i in range(len(human)):
         target = palm.apply(human.tips[i, 0])
         kernels.thumb_gn(*consts, params, target, unused, unused, q_aff_all[i, 12:].copy(), *scratch, q_out, stats)
@@ -90,7 +92,7 @@ def evaluate(retargeter: Retargeter, traj: GloveTrajectory, hand: LeapHandModel)
         m = palm.rotation @ (traj.tips[i, 1] - traj.tips[i, 0])
         v = tips_L[0] - tips_L[3]
         c = float(m @ v) / (np.linalg.norm(m) * np.linalg.norm(v))
-        opp_err[i] = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+        opp_err[i] = math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
     lat_us = lat_ns[10:] / 1e3  # the first frames include one-off warm-up
     return {
         "p50_us": float(np.percentile(lat_us, 50)),
@@ -137,8 +139,10 @@ def run(input_path: str | None = None, methods: tuple[str, ...] = METHODS, seed:
 
 def format_table(result: dict[str, Any]) -> str:
     keys = ["p50_us", "p99_us", "thumb_err_mm_median", "thumb_err_mm_p95", "opposition_err_deg_median", "max_step_rad"]
-    lines = [f"frames: {result['frames']}  ({result['trajectory']['source']})",
-             f"{'method':<10}" + "".join(f"{k:>27}" for k in keys)]
+    lines = [
+        f"frames: {result['frames']}  ({result['trajectory']['source']})",
+        f"{'method':<10}" + "".join(f"{k:>27}" for k in keys),
+    ]
     for name, m in result["methods"].items():
         lines.append(f"{name:<10}" + "".join(f"{m[k]:>27.3f}" for k in keys))
     return "\n".join(lines)

@@ -100,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--input", help="glove trajectory .npz (default: the built-in reachable synthetic one)")
     br.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     br.add_argument("--json", help="write the result JSON here")
-    br.add_argument("--save", nargs="?", const="", default=None, help="store as baseline (default .whirl-bench/retarget.json)")
+    br.add_argument(
+        "--save", nargs="?", const="", default=None, help="store as baseline (default .whirl-bench/retarget.json)"
+    )
     br.add_argument("--compare", nargs="?", const="", default=None, help="compare with a stored baseline")
     br.set_defaults(func=_cmd_bench_retarget)
 

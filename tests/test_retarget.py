@@ -1,0 +1,209 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calibration.calibration import Calibration
+from retarget import make_retargeter
+from retarget.convention import Q_MAX, Q_MIN
+from retarget.errors import ConfigError, InvalidInputError
+from retarget.glove import GloveSample, GloveTrajectory
+from retarget.hybrid import HybridRetargeter
+from retarget.rebase import DeltaRebase, RebaseNotEngagedError
+from retarget.result import NON_FINITE, OUT_OF_ORDER, STALE
+from retarget.synthetic_glove import SyntheticGlove
+from tools.bench_retarget import reachable_trajectory
+
+
+@pytest.fixture(scope="module")
+def cal() -> Calibration:
+    return Calibration.nominal()
+
+
+@pytest.fixture(scope="module")
+def reachable(cal, hand) -> GloveTrajectory:
+    return reachable_trajectory(cal, hand, seed=2, seconds=6.0).glove
+
+
+def test_round_trip_fk_retarget_fk(cal, hand, reachable) -> None:
+    """LEAP FK -> glove targets -> retarget -> LEAP FK gives the same fingertips back."""
+    r = HybridRetargeter(cal, hand)
+    errs = []
+    for s in reachable.samples():
+        res = r.retarget(s)
+        assert res.ok
+        tips = hand.fingertips(res.q)
+        target_thumb = cal.palm.apply(s.tips[0])
+        target_index = cal.palm.apply(s.tips[1])
+        errs.append(np.linalg.norm(tips[3] - target_thumb))
+        np.testing.assert_allclose(tips[0], target_index, atol=1e-9)  # affine fingers are exact by construction
+        assert (res.q >= Q_MIN).all() and (res.q <= Q_MAX).all()
+    errs = np.array(errs[5:])
+    assert np.median(errs) < 1.5e-3 and np.percentile(errs, 95) < 5e-3
+
+
+def test_bad_input_returns_last_good(cal, hand) -> None:
+    r = HybridRetargeter(cal, hand)
+    traj = SyntheticGlove().demo(0.5)
+    good = r.retarget(traj.sample(0))
+    bad_ergo = traj.ergonomics[1].copy()
+    bad_ergo[3] = np.nan
+    res = r.retarget(GloveSample.trusted(float(traj.t[1]), bad_ergo, traj.tips[1]))
+    assert not res.ok and res.reason == NON_FINITE
+    np.testing.assert_array_equal(res.q, good.q)
+    res = r.retarget(GloveSample.trusted(-1.0, traj.ergonomics[1], traj.tips[1]))
+    assert res.reason == OUT_OF_ORDER
+    res = r.retarget(traj.sample(2), now=float(traj.t[2]) + 0.2)
+    assert res.reason == STALE
+    res = r.retarget(GloveSample.trusted(float(traj.t[3]), np.zeros(7), traj.tips[3]))
+    assert not res.ok and res.reason.startswith("internal_error")
+    assert r.dropped == 4
+    assert r.retarget(traj.sample(4)).ok  # the stream continues
+
+
+def test_rebase(cal, hand) -> None:
+    r = HybridRetargeter(cal, hand)
+    rebase = DeltaRebase(r)
+    traj = SyntheticGlove(seed=3).demo(2.0)
+    with pytest.raises(RebaseNotEngagedError):
+        rebase.command(traj.sample(0))
+    q_robot = np.clip(np.random.default_rng(0).uniform(Q_MIN, Q_MAX), Q_MIN, Q_MAX)
+    first = rebase.takeover(q_robot, traj.sample(10))
+    np.testing.assert_array_equal(first.q, q_robot)
+    anchor = r.memoryless(traj.sample(10))
+    np.testing.assert_array_equal(anchor, r.memoryless(traj.sample(10)))  # deterministic in g_t0
+    fresh = HybridRetargeter(cal, hand)
+    fresh.seed(anchor)
+    fresh.retarget(traj.sample(10))
+    for i in range(11, 60):
+        cmd = rebase.command(traj.sample(i))
+        ref = fresh.retarget(traj.sample(i))
+        assert cmd.ok
+        np.testing.assert_allclose(cmd.q, np.clip(q_robot + ref.q - anchor, Q_MIN, Q_MAX), atol=1e-12)
+        assert (cmd.q >= Q_MIN).all() and (cmd.q <= Q_MAX).all()
+    # A pose at a limit stays inside while the glove keeps moving.
+    edge = Q_MAX.copy()
+    rebase.takeover(edge, traj.sample(60))
+    for i in range(61, 200):
+        q = rebase.command(traj.sample(i)).q
+        assert (q <= Q_MAX).all() and (q >= Q_MIN).all()
+    with pytest.raises(InvalidInputError):
+        rebase.takeover(np.zeros(15), traj.sample(200))
+
+
+@pytest.mark.parametrize("method", ["hybrid", "direct", "fullik"])
+def test_methods_share_the_interface(method, cal, hand) -> None:
+    r = make_retargeter(method, cal, hand)
+    traj = SyntheticGlove(seed=4).demo(0.3)
+    for s in traj.samples():
+        res = r.retarget(s)
+        assert res.ok and res.q.shape == (16,)
+    with pytest.raises(ConfigError, match="valid"):
+        make_retargeter("magic")
+
+
+def test_cli_end_to_end(tmp_path, capsys) -> None:
+    from tools.cli import main
+
+    for p in ("open", "half", "closed"):
+        assert main(["glove", "synth", "--motion", p, "--seconds", "1.0", "--output", str(tmp_path / f"{p}.npz")]) == 0
+    cal = tmp_path / "cal.json"
+    assert (
+        main(
+            [
+                "calibrate",
+                "fit",
+                "--open",
+                str(tmp_path / "open.npz"),
+                "--half",
+                str(tmp_path / "half.npz"),
+                "--closed",
+                str(tmp_path / "closed.npz"),
+                "--output",
+                str(cal),
+            ]
+        )
+        == 0
+    )
+    assert "palm transform" in capsys.readouterr().out
+    Calibration.load(cal)
+    assert main(["glove", "synth", "--seconds", "1.0", "--output", str(tmp_path / "g.npz")]) == 0
+    assert (
+        main(
+            [
+                "retarget",
+                "--input",
+                str(tmp_path / "g.npz"),
+                "--calibration",
+                str(cal),
+                "--output",
+                str(tmp_path / "q.npz"),
+            ]
+        )
+        == 0
+    )
+    with np.load(tmp_path / "q.npz") as z:
+        assert z["q"].shape == (120, 16) and z["ok"].all()
+    out = tmp_path / "bench.json"
+    assert (
+        main(
+            [
+                "bench",
+                "retarget",
+                "--input",
+                str(tmp_path / "g.npz"),
+                "--methods",
+                "hybrid",
+                "direct",
+                "--json",
+                str(out),
+                "--save",
+                str(tmp_path / "base.json"),
+            ]
+        )
+        == 0
+    )
+    result = json.loads(out.read_text())
+    assert set(result["methods"]) == {"hybrid", "direct"} and result["frames"] == 120
+    assert set(result["methods"]["hybrid"]) == {
+        "p50_us",
+        "p99_us",
+        "thumb_err_mm_median",
+        "thumb_err_mm_p95",
+        "opposition_err_deg_median",
+        "max_step_rad",
+    }
+    assert (
+        main(
+            [
+                "bench",
+                "retarget",
+                "--input",
+                str(tmp_path / "g.npz"),
+                "--methods",
+                "direct",
+                "--compare",
+                str(tmp_path / "base.json"),
+            ]
+        )
+        == 0
+    )
+    assert "comparison" in capsys.readouterr().out
+    (tmp_path / "broken.json").write_text("{")
+    assert (
+        main(
+            [
+                "retarget",
+                "--input",
+                str(tmp_path / "g.npz"),
+                "--calibration",
+                str(tmp_path / "broken.json"),
+                "--output",
+                str(tmp_path / "q2.npz"),
+            ]
+        )
+        == 2
+    )
+    assert "not valid JSON" in capsys.readouterr().err
