@@ -104,14 +104,6 @@ def evaluate(retargeter: Retargeter, traj: GloveTrajectory, hand: LeapHandModel)
     }
 
 
-def _dex_retargeting_peer() -> Any | None:
-    try:
-        import dex_retargeting  # noqa: F401
-    except ImportError:
-        return None
-    return None  # see the closing note of issue 2: the adapter is not wired yet
-
-
 def run(input_path: str | None = None, methods: tuple[str, ...] = METHODS, seed: int = 0) -> dict[str, Any]:
     hand = LeapHandModel()
     calibration = Calibration.nominal()
