@@ -11,7 +11,7 @@ with P = I - n n' and takes q += step * dq, clipped to the joint limits.
 Units: the position residual is measured in `length_unit_m` (default 1 cm). The paper gives the
 weights but not the unit; in metres lambda_smooth = 0.05 outweighs J'J (~3e-3 for a 5 cm lever)
 twentyfold and the thumb trails the glove by tens of frames, so whirl reads them with positions in
-centimetres (see `tests/test_thumb_ik.py` and the benchmark for both readings).
+centimetres (set `length_unit_m=1.0` for the metre reading).
 """
 
 from __future__ import annotations
