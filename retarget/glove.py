@@ -11,8 +11,6 @@ z dorsal (out of the back of the hand).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -21,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from retarget.atomic import atomic_write
 from retarget.convention import N_ERGONOMICS, N_GLOVE_FINGERS
 from retarget.errors import GloveFileError, InvalidInputError
 
@@ -119,18 +118,7 @@ class GloveTrajectory:
         path = Path(path)
         if path.suffix != ".npz":
             raise InvalidInputError(f"glove trajectory files end in .npz, got {path.name!r}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, t=self.t, ergonomics=self.ergonomics, tips=self.tips)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda f: np.savez(f, t=self.t, ergonomics=self.ergonomics, tips=self.tips))
 
     @classmethod
     def load(cls, path: str | Path) -> GloveTrajectory:
