@@ -5,6 +5,12 @@ on errors) and returns a `Devices` bundle. Stand-ins are the honest lowest level
 a ZeroMQ PUSH socket on loopback speaking the Manus bridge's format to the real `ManusZmqGlove`, the
 SpaceMouse stand-in feeds raw HID reports to pyspacemouse under the real `SpaceMouseDriver`, the pedal
 stand-in injects evdev events into the real `EvdevPedal`.
+
+With a simulated clock (`open_devices(..., clock=SimulatedClock())`, faster-than-real-time experiments) every
+driver stamps and debounces on that clock, and the glove stand-in is the in-process `LiveGlovePublisher` in
+lock-step (`Devices.glove_live`, posture in `Devices.glove_posture`): whoever plays the operator calls
+`Devices.publish_glove(now)` once per tick, which sends one frame and waits until the driver's socket has it.
+Real devices cannot run on a simulated clock.
 """
 
 from __future__ import annotations
@@ -16,8 +22,10 @@ from typing import Literal, get_args
 
 from retarget.errors import ConfigError
 from teleop.camera import Camera
+from teleop.clock import Clock
 from teleop.errors import DeviceConnectionError
 from teleop.glove.manus_zmq import ManusZmqConfig, ManusZmqGlove
+from teleop.glove.live_standin import GlovePostureState, LiveGlovePublisher
 from teleop.glove.standin_process import GlovePublisherProcess
 from teleop.interfaces import Glove, Pedal, Robot, SpaceMouse
 from teleop.pedal import EvdevPedal, PedalConfig
@@ -68,14 +76,25 @@ class Devices:
     spacemouse_standin: ScriptedSpaceMouse | None = None
     pedal_standin: InjectedInputDevice | None = None
     cameras: list[Camera] = field(default_factory=list)
+    # Lock-step glove stand-in (simulated clock only).
+    glove_live: LiveGlovePublisher | None = None
+    glove_posture: GlovePostureState | None = None
+
+    def publish_glove(self, now: float, timeout_s: float = 0.05) -> bool:
+        """Lock-step glove: send the posture's next frame stamped `now` and wait until the driver can read it."""
+        if self.glove_live is None:
+            raise ConfigError("publish_glove needs the lock-step glove stand-in (open_devices with a simulated clock)")
+        self.glove_live.step(now)
+        assert isinstance(self.glove, ManusZmqGlove)
+        return self.glove.wait_readable(timeout_s)
 
 
-def _robot(config: DevicesConfig) -> Robot:
+def _robot(config: DevicesConfig, task: str | None) -> Robot:
     if config.robot == "sim":
+        from teleop.sim.registry import sim_scene
         from teleop.sim.rig import SimRig
-        from teleop.sim.scene import build_scene
 
-        return SimRig(build_scene(meshes=config.sim_meshes))
+        return SimRig(sim_scene(task, meshes=config.sim_meshes))
     from teleop.dynamixel.leap_hand import LeapHandConfig, LeapHandDriver
     from teleop.franka import FrankaConfig, FrankyArm
     from teleop.real_robot import RealRobot
@@ -104,8 +123,14 @@ def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack) -> list[Came
     return cams
 
 
-def open_devices(config: DevicesConfig, stack: ExitStack) -> Devices:
-    robot = stack.enter_context(_robot(config))
+def open_devices(
+    config: DevicesConfig, stack: ExitStack, clock: Clock | None = None, task: str | None = None
+) -> Devices:
+    """Open everything `config` asks for; `task` picks the simulator's scene (its objects), `clock` the
+    drivers' time base (None: wall clock)."""
+    if clock is not None and clock.simulated:
+        return _open_lockstep(config, stack, clock, task)
+    robot = stack.enter_context(_robot(config, task))
     cameras = _cameras(config, robot, stack)
     if config.replay is not None:
         from teleop.replay import open_replay
@@ -129,3 +154,34 @@ def open_devices(config: DevicesConfig, stack: ExitStack) -> Devices:
     pedal_standin = InjectedInputDevice(key=config.pedal_config.key) if config.pedal == "standin" else None
     pedal = stack.enter_context(EvdevPedal(config.pedal_config, device=pedal_standin))
     return Devices(robot, glove, spacemouse, pedal, publisher, sm_standin, pedal_standin, cameras)
+
+
+def _open_lockstep(config: DevicesConfig, stack: ExitStack, clock: Clock, task: str | None) -> Devices:
+    if config.robot != "sim" or "real" in (config.glove, config.spacemouse, config.pedal):
+        raise ConfigError("a simulated clock runs the simulator and stand-in devices only (robot sim, all stand-ins)")
+    if config.replay is not None or config.cameras:
+        raise ConfigError("a simulated clock supports neither --replay nor cameras")
+    t = clock.now
+    robot = stack.enter_context(_robot(config, task))
+    posture = GlovePostureState("open")
+    live = stack.enter_context(_Opened(LiveGlovePublisher(posture, seed=config.glove_seed)))
+    glove_config = ManusZmqConfig(address=live.endpoint, bind=False, hand="right", format="msgpack")
+    glove = stack.enter_context(ManusZmqGlove(glove_config, clock=t))
+    sm_standin = ScriptedSpaceMouse(clock=t)
+    spacemouse = stack.enter_context(SpaceMouseDriver(config.spacemouse_config, opener=sm_standin, clock=t))
+    pedal_standin = InjectedInputDevice(key=config.pedal_config.key, clock=t)
+    pedal = stack.enter_context(EvdevPedal(config.pedal_config, device=pedal_standin, clock=t))
+    return Devices(robot, glove, spacemouse, pedal, None, sm_standin, pedal_standin, [], live, posture)
+
+
+class _Opened:
+    """Context manager that opens a `LiveGlovePublisher` without starting its thread, and stops it on exit."""
+
+    def __init__(self, pub: LiveGlovePublisher) -> None:
+        self.pub = pub
+
+    def __enter__(self) -> LiveGlovePublisher:
+        return self.pub.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.pub.stop()

@@ -6,6 +6,9 @@ missed are skipped (counted), never bunched. One thread does everything, in this
 robot.advance (a simulator catches up), read robot, poll glove and pedal, pedal -> mode, hand command,
 and on control ticks the SpaceMouse, observation, policy and arm target.
 
+Time comes from a `Clock` (teleop/clock.py): the wall clock on the rig, or a `SimulatedClock` with which
+the same loop runs faster than real time (experiments); durations and timestamps are then simulated.
+
 Device errors from the robot stop the loop with an emergency stop; a glove, SpaceMouse or policy that
 misbehaves is dropped and counted by the mux and drivers while the last safe command is held. Ctrl-C
 stops the loop cleanly and the report is still returned.
@@ -16,7 +19,6 @@ from __future__ import annotations
 import gc
 import os
 import sys
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
@@ -26,13 +28,14 @@ from numpy.typing import NDArray
 from retarget.base import Retargeter
 from retarget.errors import ConfigError
 from teleop.camera import Camera
+from teleop.clock import Clock, WallClock
 from teleop.episode import NO_FEEDBACK, EpisodeTracker, Outcome, TaskMonitor
 from teleop.errors import DeviceError
 from teleop.interfaces import ArmState, Glove, HandState, Pedal, PedalState, Robot, SpaceMouse
 from teleop.mux import Mode, MuxConfig, Policy, TakeoverMux, Transition
 from teleop.observation import build_observation
 from teleop.sink import LoopSink
-from teleop.timing import LoopReport, TimingStats, wait_until
+from teleop.timing import LoopReport, TimingStats
 from teleop.workspace import TaskSpec
 
 _PEDAL_OFF = PedalState(0.0, False, False, 0)
@@ -87,6 +90,8 @@ class TeleopLoop:
         task_monitor: TaskMonitor | None = None,
         on_episode_end: Callable[[Outcome], object] | None = None,
         cameras: Sequence[Camera] = (),
+        clock: Clock | None = None,
+        reset_robot: Callable[[], object] | None = None,
     ) -> None:
         self.robot, self.glove, self.spacemouse, self.pedal = robot, glove, spacemouse, pedal
         self.policy = policy
@@ -103,6 +108,9 @@ class TeleopLoop:
         self.task = task
         self.task_monitor = task_monitor
         self.on_episode_end = on_episode_end  # e.g. reset the simulator's objects
+        #: After an episode's end: put the robot back at the task's reset pose (the simulator teleports it);
+        #: the mux then restarts its targets from the measured state and the policy is reset.
+        self.reset_robot = reset_robot
         self.episodes = EpisodeTracker(self.config.horizon or task.horizon)
         self.cameras = tuple(cameras)
         self.outcomes: list[Outcome] = []
@@ -112,6 +120,7 @@ class TeleopLoop:
         self.transitions = 0
         self.human_transitions = 0
         self.realtime = "off"
+        self.clock: Clock = clock or WallClock()
 
     def stop(self) -> None:
         """Ask the loop to finish after the current tick (thread-safe: a flag)."""
@@ -136,7 +145,8 @@ class TeleopLoop:
             self._enter_realtime()
             if self.config.gil_switch_interval_s is not None:
                 sys.setswitchinterval(self.config.gil_switch_interval_s)
-            t0 = time.monotonic()
+            clock = self.clock
+            t0 = clock.now()
             robot.advance(t0)
             mux.initialise(robot.arm.read(), robot.hand.read())
             end = None if self.config.duration_s is None else t0 + self.config.duration_s
@@ -146,11 +156,11 @@ class TeleopLoop:
                 if end is not None and deadline >= end:
                     stopped_by = "duration"
                     break
-                wait_until(deadline, self.config.spin_s)
-                t_tick = time.monotonic()
+                clock.wait_until(deadline, self.config.spin_s)
+                t_tick = clock.now()
                 self.stats.period_err.append(t_tick - deadline)
                 self._tick(k, t_tick)
-                t_done = time.monotonic()
+                t_done = clock.now()
                 self.sink.end_tick()
                 self.stats.work.append(t_done - t_tick)
                 k += 1
@@ -205,7 +215,7 @@ class TeleopLoop:
         q_cmd = mux.hand_tick(now, sample, hand)
         robot.hand.command(q_cmd)
         if sample is not None:
-            self.stats.glove_to_cmd.append(time.monotonic() - sample.t)
+            self.stats.glove_to_cmd.append(self.clock.now() - sample.t)
             sink.glove(sample)
         sink.hand_command(now, q_cmd)
         sink.hand_state(hand)
@@ -252,12 +262,19 @@ class TeleopLoop:
         self.sink.episode_end(now, ep.index, outcome, ep.step + 1)
         if self.on_episode_end is not None:
             self.on_episode_end(outcome)
+        if self.reset_robot is not None:
+            self.reset_robot()
+            self.robot.advance(now)  # a simulator re-anchors its clock here
+            self.mux.initialise(self.robot.arm.read(), self.robot.hand.read())
+            reset = getattr(self.policy, "reset", None)
+            if callable(reset):
+                reset()
 
     def _close_episode(self) -> None:
         if self.episodes.active:
             self.episodes.end()
             self.outcomes.append(Outcome.ABORTED)
-            self.sink.episode_end(time.monotonic(), self.episodes.index, Outcome.ABORTED, self.episodes.step)
+            self.sink.episode_end(self.clock.now(), self.episodes.index, Outcome.ABORTED, self.episodes.step)
 
     def _enter_realtime(self) -> None:
         cpus = self.config.cpu_affinity
@@ -295,7 +312,7 @@ class TeleopLoop:
     def _emergency_hold(self, reason: str) -> None:
         try:
             hand, arm = self.robot.hand.read(), self.robot.arm.read()
-            self.mux.estop(time.monotonic(), hand, arm, reason)
+            self.mux.estop(self.clock.now(), hand, arm, reason)
             self.robot.arm.hold()
             self.robot.hand.command(hand.q)
         except DeviceError:

@@ -4,6 +4,10 @@
 The published hand moves toward the set posture with a first-order lag (`time_constant_s`, like a
 human hand, not a jump), carries a little tremor, and its fingertips come from the same human-hand
 model as the synthetic glove. Messages are whirl's msgpack v1 (`teleop.glove.wire`).
+
+`start()` publishes from a thread at `rate_hz` on the wall clock. Lock-step use (a simulated clock, see
+teleop/clock.py): leave it unstarted and call `step(t)` once per loop tick; each call publishes one
+frame stamped `t`, the lag and tremor advancing by one period.
 """
 
 from __future__ import annotations
@@ -79,6 +83,8 @@ class LiveGlovePublisher:
         self._sock: zmq.Socket[bytes] | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._alpha = 1.0 - math.exp(-1.0 / (rate_hz * time_constant_s))  # first-order lag per frame
+        self._seq = 0
         self.sent = 0
 
     @property
@@ -134,23 +140,29 @@ class LiveGlovePublisher:
     ) -> None:
         self.stop()
 
+    def step(self, t: float) -> bool:
+        """Publish one frame stamped `t` [s] (sender clock); -> whether the socket took it."""
+        sock = self._sock
+        if sock is None:
+            raise DeviceConnectionError("live glove stand-in: open() it before step()")
+        target = self.state.target()
+        self._ergo = self._ergo + self._alpha * (target - self._ergo) + self._rng.normal(0.0, self.tremor, N_ERGONOMICS)
+        tips = self.state.hand.fingertips(self._ergo)
+        msg = wire.encode_msgpack(t, "right", self._ergo, tips, seq=self._seq)
+        self._seq += 1
+        try:
+            sock.send(msg, zmq.NOBLOCK)
+        except zmq.Again:
+            return False  # nobody connected yet, or the reader is slow: the newest posture follows
+        self.sent += 1
+        return True
+
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
-        alpha = 1.0 - math.exp(-period / self.tau)
         t0 = time.monotonic()
         k = 0
-        sock = self._sock
-        assert sock is not None
         while not self._stop.is_set():
-            target = self.state.target()
-            self._ergo = self._ergo + alpha * (target - self._ergo) + self._rng.normal(0.0, self.tremor, N_ERGONOMICS)
-            tips = self.state.hand.fingertips(self._ergo)
-            msg = wire.encode_msgpack(time.monotonic(), "right", self._ergo, tips, seq=k)
-            try:
-                sock.send(msg, zmq.NOBLOCK)
-                self.sent += 1
-            except zmq.Again:
-                pass  # nobody connected yet, or the reader is slow: the newest posture follows
+            self.step(time.monotonic())
             k += 1
             delay = t0 + k * period - time.monotonic()
             if delay > 0:

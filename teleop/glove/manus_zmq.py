@@ -17,8 +17,8 @@ not a measurement; such samples are counted in `stats.tips_from_model` and flagg
 `last_tips_from_model`. A skeleton message yields a sample when ergonomics were received within
 `stale_after_s` (the two bridge streams are asynchronous, so such a sample may pair tips and angles
 up to `stale_after_s` apart). With `format="skeleton_csv"` measured tips are required: ergonomics
-without a fresh skeleton are dropped ("skeleton_stale"). Every sample's `t` is `time.monotonic()` when
-`poll()` received it.
+without a fresh skeleton are dropped ("skeleton_stale"). Every sample's `t` is the driver's clock (`time.monotonic()`
+by default) when `poll()` received it.
 
 Drop reasons in `stats.dropped`: the `GloveWireError.reason` of the parse ("malformed", "wrong_count",
 "non_finite", "unknown_version"), "unexpected_format" (a valid message of a kind `format` excludes),
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -135,9 +136,10 @@ class ManusZmqGlove(Glove):
 
     name = "manus-zmq glove"
 
-    def __init__(self, config: ManusZmqConfig | None = None) -> None:
+    def __init__(self, config: ManusZmqConfig | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         super().__init__()
         self.config = config or ManusZmqConfig()
+        self._clock = clock  # receive stamps and staleness (a SimulatedClock in faster-than-real-time runs)
         self._axis = self.config.axis_matrix
         self._model = HumanHand().scaled(self.config.hand_scale) if self.config.hand_scale != 1.0 else HumanHand()
         self._accepts = _ACCEPTS[self.config.format]
@@ -217,8 +219,14 @@ class ManusZmqGlove(Glove):
         return self._last_from_model
 
     def is_stale(self, now: float) -> bool:
-        """No valid sample within `stale_after_s` before `now` (`time.monotonic()`)."""
+        """No valid sample within `stale_after_s` before `now` (on the driver's clock)."""
         return self._last_receive is None or now - self._last_receive > self.config.stale_after_s
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        """Block up to `timeout_s` until a message is waiting (for lock-step stand-ins; the loop never calls it)."""
+        self._require_connected()
+        assert self._sock is not None
+        return bool(self._sock.poll(max(0, round(timeout_s * 1e3)), zmq.POLLIN))
 
     def poll(self) -> GloveSample | None:
         self._require_connected()
@@ -233,7 +241,7 @@ class ManusZmqGlove(Glove):
             except zmq.ZMQError:
                 self._stats.drop("socket_error")
                 break
-            now = time.monotonic()
+            now = self._clock()
             self._stats.received += 1
             sample = self._handle(payload, now)
             if sample is not None:

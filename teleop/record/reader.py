@@ -149,14 +149,21 @@ def session_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:
     return out
 
 
-def load_transitions(paths: str | Path | Sequence[str | Path]) -> TransitionBatch:
+def load_transitions(
+    paths: str | Path | Sequence[str | Path], outcomes: Sequence[str] | None = None
+) -> TransitionBatch:
+    """Every transition pair of the sessions; `outcomes` (e.g. ``("success",)``) keeps only episodes that
+    ended so (the demonstrations a person would keep)."""
     rows: list[tuple[Any, ...]] = []
     episodes: list[tuple[str, int]] = []
     nan22 = np.full(22, np.nan)
     for path in session_files(paths):
         s = read_session(path, topics=[S.TRANSITION.topic, S.EPISODE.topic, S.EVENT.topic])
         by_ep: dict[int, list[dict[str, Any]]] = {}
+        keep = None if outcomes is None else {e.index for e in s.episodes if e.outcome in outcomes}
         for tr in s.messages.get(S.TRANSITION.topic, []):
+            if keep is not None and tr["episode"] not in keep:
+                continue
             by_ep.setdefault(tr["episode"], []).append(tr)
         for ep, recs in sorted(by_ep.items()):
             recs.sort(key=lambda r: r["step"])

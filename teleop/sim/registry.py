@@ -1,0 +1,98 @@
+"""Which simulated scene and task belong to a task name, and the simulator's episode reset.
+
+`sim_scene(task)` builds the workcell with that task's objects (the cube for the pick family, the drawer
+cabinet for the drawer family); `sim_task(rig, spec)` returns the task object that observes the object's
+state and judges success from the simulator (`PickCube`, `PullDrawer`), or None when the task has no
+simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose (`tab:workspace`; the joint
+posture is solved once by IK), opens the hand and re-randomises the objects: what an operator does
+between real episodes, done here by teleporting.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import mink
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from retarget.errors import ConfigError
+from teleop.episode import Outcome, TaskFeedback
+from teleop.interfaces import ArmState, HandState
+from teleop.sim.rig import SimRig
+from teleop.sim.scene import FLANGE_SITE, Scene, build_scene
+from teleop.workspace import TaskSpec
+
+PICK_TASKS = ("pick_cube", "pick_lego", "pick_place")
+DRAWER_TASKS = ("pull_drawer", "long_horizon")
+SIMULATED_TASKS = ("pick_cube", "pull_drawer")
+
+
+class SimTask(Protocol):
+    def state(self) -> NDArray[np.float64]: ...
+
+    def __call__(self, arm: ArmState, hand: HandState) -> TaskFeedback: ...
+
+    def reset(self, outcome: Outcome | None = None) -> object: ...
+
+
+def sim_scene(task: str | None, meshes: str = "primitive") -> Scene:
+    if task in DRAWER_TASKS:
+        from teleop.sim.drawer import drawer_scene
+
+        return drawer_scene(meshes=meshes)
+    return build_scene(meshes=meshes)
+
+
+def sim_task(rig: object, spec: TaskSpec, seed: int = 0) -> SimTask | None:
+    """The simulated task for `spec` on `rig` (a `SimRig`), or None (a real robot, or no such task yet)."""
+    if not isinstance(rig, SimRig):
+        return None
+    if spec.name == "pick_cube":
+        from teleop.sim.tasks import PickCube
+
+        return PickCube(rig, spec, seed=seed)
+    if spec.name == "pull_drawer":
+        from teleop.sim.drawer import PullDrawer
+
+        return PullDrawer(rig, spec, seed=seed)
+    return None
+
+
+def solve_reset_posture(rig: SimRig, T_base_ee: NDArray[np.float64], iterations: int = 400) -> NDArray[np.float64]:
+    """Joint posture (7,) [rad] whose flange pose is `T_base_ee`, by damped IK from the home posture on the
+    arm-only model; raises ConfigError when it does not converge to 1 mm / 0.01 rad."""
+    model = rig.arm.ik_model
+    cfg = mink.Configuration(model)
+    cfg.update(np.asarray(rig.config.q_arm_home, dtype=np.float64))
+    task = mink.FrameTask(FLANGE_SITE, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0)
+    task.set_target(mink.SE3.from_matrix(T_base_ee))
+    posture = mink.PostureTask(model, cost=1e-3)
+    posture.set_target(np.asarray(rig.config.q_arm_home, dtype=np.float64))
+    limits = [mink.ConfigurationLimit(model)]
+    for _ in range(iterations):
+        v = mink.solve_ik(cfg, [task, posture], 0.05, "daqp", damping=1e-4, limits=limits)
+        cfg.integrate_inplace(v, 0.05)
+    err = task.compute_error(cfg)
+    if np.linalg.norm(err[:3]) > 1e-3 or np.linalg.norm(err[3:]) > 1e-2:
+        raise ConfigError(f"no joint posture reaches the reset pose (error {err}); is it inside the FR3's reach?")
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, FLANGE_SITE)
+    assert site >= 0
+    return cfg.q.copy()
+
+
+class EpisodeReset:
+    """Between episodes: arm to the reset pose, hand open, objects re-randomised (`task.reset`)."""
+
+    def __init__(self, rig: SimRig, spec: TaskSpec, task: SimTask | None) -> None:
+        self.rig, self.task = rig, task
+        self.q_arm = solve_reset_posture(rig, spec.T_reset)
+        self.q_hand = np.asarray(rig.config.q_hand_home, dtype=np.float64)
+        self.resets = 0
+
+    def __call__(self) -> None:
+        self.rig.reset(self.q_arm, self.q_hand)
+        if self.task is not None:
+            self.task.reset()
+        self.resets += 1
