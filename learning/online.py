@@ -153,31 +153,7 @@ class OnlineLearner(LoopSink):
     def _drain(self) -> None:
         with self._lock:
             pairs, self._pending = self._pending, []
-        if not pairs:
-            return
-        a, b = [p[0] for p in pairs], [p[1] for p in pairs]
-
-        def prior(tr: Transition) -> NDArray[np.float64]:
-            return tr.action if tr.prior_action is None else tr.prior_action
-
-        rows = {
-            "obs": np.stack([x.obs for x in a]),
-            "action": np.stack([x.action for x in a]),
-            "prior_action": np.stack([prior(x) for x in a]),
-            "next_obs": np.stack([y.obs for y in b]),
-            "next_prior_action": np.stack([prior(y) for y in b]),
-            "reward": np.array([y.reward for y in b]),
-            "done": np.array([float(y.done) for y in b]),
-            "label": np.array([float(x.label) for x in a]),
-            "next_label": np.array([float(y.label) for y in b]),
-            "mask": np.array([float(x.label_available and y.label_available) for x, y in zip(a, b, strict=True)]),
-        }
-        intv = rows["label"] > 0.5
-        _demo, auto, intervention = self.replay.buffers
-        auto.add({k: v[~intv] for k, v in rows.items()})
-        if self.replay.use_interventions:
-            intervention.add({k: v[intv] for k, v in rows.items()})
-        self.rows += len(pairs)
+        self.rows += add_pairs(self.replay, pairs)
 
     def _run(self) -> None:
         torch.set_num_threads(1)  # leave the other core to the loop
@@ -199,3 +175,97 @@ class OnlineLearner(LoopSink):
                 time.sleep(0)  # let the loop thread take the interpreter lock
         except BaseException as exc:  # surfaced by stop()
             self.error = exc
+
+
+def transition_rows(pairs: list[tuple[Transition, Transition]]) -> dict[str, NDArray[np.float64]]:
+    """Replay rows from consecutive steps (k, k+1) of an episode (see the module docstring)."""
+    a, b = [p[0] for p in pairs], [p[1] for p in pairs]
+
+    def prior(tr: Transition) -> NDArray[np.float64]:
+        return tr.action if tr.prior_action is None else tr.prior_action
+
+    return {
+        "obs": np.stack([x.obs for x in a]),
+        "action": np.stack([x.action for x in a]),
+        "prior_action": np.stack([prior(x) for x in a]),
+        "next_obs": np.stack([y.obs for y in b]),
+        "next_prior_action": np.stack([prior(y) for y in b]),
+        "reward": np.array([y.reward for y in b]),
+        "done": np.array([float(y.done) for y in b]),
+        "label": np.array([float(x.label) for x in a]),
+        "next_label": np.array([float(y.label) for y in b]),
+        "mask": np.array([float(x.label_available and y.label_available) for x, y in zip(a, b, strict=True)]),
+    }
+
+
+def add_pairs(replay: Replay, pairs: list[tuple[Transition, Transition]]) -> int:
+    """Route new online transitions: label 0 -> autonomous buffer, label 1 -> intervention buffer (dropped
+    when the method uses no interventions: ResFiT never sees them). -> rows taken."""
+    if not pairs:
+        return 0
+    rows = transition_rows(pairs)
+    intv = rows["label"] > 0.5
+    _demo, auto, intervention = replay.buffers
+    auto.add({k: v[~intv] for k, v in rows.items()})
+    if replay.use_interventions:
+        intervention.add({k: v[intv] for k, v in rows.items()})
+    return len(pairs)
+
+
+class AgentPolicy:
+    """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks)."""
+
+    def __init__(self, agent: WhirlAgent, deterministic: bool = False) -> None:
+        self.agent, self.deterministic = agent, deterministic
+
+    def reset(self) -> None:
+        self.agent.reset()
+
+    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
+        with torch.no_grad():
+            a, a_bc = self.agent.act(obs, deterministic=self.deterministic)
+        return PolicyOutput(a, a_bc)
+
+
+class SyncLearner(LoopSink):
+    """Updates inside the loop thread, `updates_per_step` per new transition once `min_rows` rows are in replay.
+
+    It blocks the loop while it learns, so it is for simulated-clock runs only (`whirl experiment`), where
+    blocking costs no simulated time and makes the update-to-data ratio exact and the run deterministic."""
+
+    def __init__(
+        self, agent: WhirlAgent, replay: Replay, updates_per_step: int = 1, min_rows: int = 256, seed: int = 0
+    ) -> None:
+        self.agent, self.replay = agent, replay
+        self.updates_per_step, self.min_rows = updates_per_step, min_rows
+        self.updates = 0
+        self.rows = 0
+        self.metrics: list[dict[str, float]] = []
+        self._prev: Transition | None = None
+        self._gen = torch.Generator().manual_seed(seed)
+        self._sum: dict[str, float] = {}
+        self._n = 0
+
+    def episode_begin(self, t: float, episode: int, task: str) -> None:
+        self._prev = None
+
+    def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
+        self._prev = None
+        if self._n:
+            self.metrics.append({"updates": self.updates, **{k: v / self._n for k, v in self._sum.items()}})
+            self._sum, self._n = {}, 0
+
+    def transition(self, tr: Transition) -> None:
+        prev = self._prev
+        self._prev = None if (tr.done or tr.truncated) else tr
+        if prev is None or tr.episode != prev.episode or tr.step != prev.step + 1:
+            return
+        self.rows += add_pairs(self.replay, [(prev, tr)])
+        if sum(self.replay.sizes) < self.min_rows:
+            return
+        for _ in range(self.updates_per_step):
+            m = self.agent.update(self.replay.sample(generator=self._gen))
+            self.updates += 1
+            for k, v in m.items():
+                self._sum[k] = self._sum.get(k, 0.0) + float(v)
+            self._n += 1

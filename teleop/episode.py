@@ -2,7 +2,7 @@
 
 Step record k of an episode carries o_k, the reward r_k and termination d_k of *arriving* at o_k
 (r_0 = 0), and the action a_k executed from o_k. An episode ends at the step where the task reports
-success or failure (d_k = 1), where the operator marks an outcome, or at the horizon (k = H: a
+success or failure (d_k = 1), where the operator marks an outcome, or at the horizon (k = H - 1, the H-th transition: a
 time-out, a truncation with d_k = 0). The reader turns this into (o_k, a_k, r_{k+1}, d_{k+1}, ...).
 """
 
@@ -60,7 +60,7 @@ class EpisodeTracker:
             return feedback.outcome or Outcome.FAILURE
         if self._marked is not None:
             return self._marked
-        if self.step >= self.horizon:
+        if self.step >= self.horizon - 1:  # steps 0 .. horizon-1: `horizon` transitions
             return Outcome.TIMEOUT
         return None
 

@@ -78,6 +78,10 @@ TASKS: dict[str, TaskSpec] = {
 }  # fmt: skip
 
 
+#: Tasks with a simulated counterpart (scene objects, success check, scripted expert): teleop/sim/registry.py.
+SIMULATED_TASKS: tuple[str, ...] = ("pick_cube", "pull_drawer")
+
+
 def task_spec(name: str) -> TaskSpec:
     try:
         return TASKS[name]

@@ -276,6 +276,29 @@ def _cmd_glove_synth(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demos(a: argparse.Namespace) -> int:
+    from tools.sim_session import record_demos
+
+    rep = record_demos(a.task, a.n, a.output, seed=a.seed, max_episodes=a.max_episodes)
+    print(json.dumps(rep.summary(), indent=2))
+    return 0 if rep.successes >= a.n else 1
+
+
+def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
+    from tools.experiment import LadderConfig, quick, run_ladder
+
+    cfg = LadderConfig(
+        task=a.task, seeds=a.seeds, steps=a.steps, demos=a.demos, prior_steps=a.prior_steps,
+        eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
+        methods=tuple(a.methods) if a.methods else None,
+    )  # fmt: skip
+    if a.quick:
+        cfg = quick(cfg)
+    report = run_ladder(cfg, a.output, command=["whirl", *sys.argv[1:]])
+    print((Path(a.output) / "report.md").read_text())
+    return 0 if report["success"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="whirl", description="Dexterous teleoperation and HIL RL toolkit.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -421,6 +444,33 @@ def build_parser() -> argparse.ArgumentParser:
     trp.add_argument("--steps", type=int)
     trp.add_argument("--seed", type=int, default=0)
     trp.set_defaults(func=_cmd_train_prior)
+
+    from teleop.workspace import SIMULATED_TASKS
+
+    dm = sub.add_parser("demos", help="record demonstrations: a scripted expert teleoperates the simulator")
+    dm.add_argument("--task", choices=list(SIMULATED_TASKS), default="pick_cube")
+    dm.add_argument("--n", type=int, default=20, help="successful demonstrations to record")
+    dm.add_argument("--max-episodes", type=int, help="give up after this many episodes (default 2n)")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--output", required=True, help="folder for the session file (MCAP)")
+    dm.set_defaults(func=_cmd_demos)
+
+    ex = sub.add_parser("experiment", help="simulated HIL experiments")
+    exsub = ex.add_subparsers(dest="experiment_command", required=True)
+    la = exsub.add_parser("ladder", help="bc -> resfit -> residual_rl -> whirl on several seeds, then the report")
+    la.add_argument("--task", choices=list(SIMULATED_TASKS), default="pick_cube")
+    la.add_argument("--seeds", type=int, default=3)
+    la.add_argument("--first-seed", type=int, default=0)
+    la.add_argument("--steps", type=int, default=8000, help="online transitions per (seed, method)")
+    la.add_argument("--demos", type=int, default=20)
+    la.add_argument("--prior-steps", type=int, default=2000)
+    la.add_argument("--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (drawer)")
+    la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")
+    la.add_argument("--methods", nargs="+", choices=list(LEARN_METHODS), help="run only these methods")
+    la.add_argument("--jobs", type=int, default=2, help="worker processes")
+    la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
+    la.add_argument("--output", required=True)
+    la.set_defaults(func=_cmd_experiment_ladder)
 
     g = sub.add_parser("glove", help="glove utilities")
     gsub = g.add_subparsers(dest="glove_command", required=True)

@@ -93,15 +93,15 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
     cal = Calibration.load(config.calibration) if config.calibration else Calibration.nominal()
     retargeter = make_retargeter(config.method, cal)
     with ExitStack() as stack:
-        d = open_devices(config.devices, stack)
+        d = open_devices(config.devices, stack, task=config.task)
         if config.record is not None:
             rec = SessionRecorder(session_path(config.record, config.task), _metadata(config, cal), config.recorder)
             stack.enter_context(rec)
             sink = rec if sink is None else TeeSink(sink, rec)
             recorder_path = rec.path
-        from teleop.sim.tasks import sim_task_hooks
+        from teleop.sim.registry import sim_task
 
-        pick = sim_task_hooks(d.robot, task)
+        pick = sim_task(d.robot, task)
         on_tick = None
         if config.scripted:
             assert d.pedal_standin is not None and d.spacemouse_standin is not None

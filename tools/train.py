@@ -2,7 +2,8 @@
 
 A run folder holds `config.json` (the resolved learner config), `synergy.npz`, `prior.pt`, `agent.pt`
 (the latest checkpoint; `--resume` continues from it; every load uses `weights_only=True`) and
-`metrics.jsonl` (one JSON line per logged step).
+`metrics.jsonl` (one JSON line per logged step) and the same figures as TensorBoard scalars under `tb/`
+(`tensorboard --logdir RUN/tb`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from learning.config import LearnerConfig, method_config
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis, fit_synergies
+from learning.tensorboard import ScalarWriter
 from retarget.errors import InvalidInputError
 from teleop.record.reader import TransitionBatch, load_transitions, session_files
 
@@ -94,13 +96,14 @@ def train(
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
-    with open(run / "metrics.jsonl", "a") as log:
+    with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb") as tb:
         for step in range(start, steps):
             last = agent.update(replay.sample(generator=gen))
             if (step + 1) % log_every == 0 or step + 1 == steps:
                 rate = (step + 1 - start) / (time.perf_counter() - t0)
                 log.write(json.dumps({"step": step + 1, "updates_per_s": rate, **last}) + "\n")
                 log.flush()
+                tb.add(step + 1, {"updates_per_s": rate, **last})
                 keys = [k for k in ("critic", "actor", "wm", "wm_intv") if k in last]
                 figures = " ".join(f"{k} {last[k]:.4g}" for k in keys)
                 bar = "#" * int(30 * (step + 1) / steps)

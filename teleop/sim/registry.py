@@ -10,7 +10,9 @@ between real episodes, done here by teleporting.
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import mink
 import mujoco
@@ -22,11 +24,13 @@ from teleop.episode import Outcome, TaskFeedback
 from teleop.interfaces import ArmState, HandState
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import FLANGE_SITE, Scene, build_scene
-from teleop.workspace import TaskSpec
+from teleop.workspace import SIMULATED_TASKS, TaskSpec
+
+if TYPE_CHECKING:
+    from teleop.sim.operator import Expert, GraspWatch
 
 PICK_TASKS = ("pick_cube", "pick_lego", "pick_place")
 DRAWER_TASKS = ("pull_drawer", "long_horizon")
-SIMULATED_TASKS = ("pick_cube", "pull_drawer")
 
 
 class SimTask(Protocol):
@@ -96,3 +100,62 @@ class EpisodeReset:
         if self.task is not None:
             self.task.reset()
         self.resets += 1
+
+
+@dataclass(frozen=True)
+class OperatorHooks:
+    """What the simulated operator needs to know about a task: which bodies it grasps, its key hand
+    postures (for shaping the glove like the robot's hand), whether the object is held up and still graspable."""
+
+    watch: GraspWatch
+    mirror_postures: tuple[NDArray[np.float64], ...] | None
+    lifted: Callable[[], bool] | None
+    graspable: Callable[[], bool] | None
+
+
+def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
+    """The scripted expert of a simulated task; `noisy` varies each episode (demonstrations differ)."""
+    if spec.name == "pick_cube":
+        from teleop.sim.pick_expert import PickCubeExpert, PickExpertConfig
+
+        cfg = PickExpertConfig(speed_noise=0.3, approach_noise_m=0.004, grasp_blend=0.5) if noisy else None
+        return PickCubeExpert(spec, cfg, seed=seed)
+    if spec.name == "pull_drawer":
+        from teleop.sim.drawer_expert import PullDrawerExpert, noisy_config
+
+        return PullDrawerExpert(spec, noisy_config() if noisy else None, seed=seed)
+    raise ConfigError(f"no scripted expert for task {spec.name!r}; simulated: {SIMULATED_TASKS}")
+
+
+def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
+    from teleop.sim.operator import GraspWatch
+
+    if spec.name == "pick_cube":
+        from teleop.sim import pick_expert as pe
+        from teleop.sim.tasks import PickCube
+
+        assert isinstance(task, PickCube)
+        rest_z = float(task.state()[2])
+        lo, hi = task.placement_region()
+
+        def lifted() -> bool:
+            return bool(task.state()[2] > rest_z + 0.015)
+
+        def graspable() -> bool:  # on the table, where the hand can reach it
+            p = task.state()[:3]
+            return bool(p[2] > rest_z - 0.01 and np.all(p[:2] >= lo - 0.02) and np.all(p[:2] <= hi + 0.02))
+
+        return OperatorHooks(
+            GraspWatch(rig, ("cube",)), (pe.ERGO_OPEN, pe.ERGO_PREGRASP, pe.ERGO_GRASP), lifted, graspable
+        )
+    if spec.name == "pull_drawer":
+        from teleop.sim import drawer_expert as de
+
+        names = [mujoco.mj_id2name(rig.model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(rig.model.nbody)]
+        handle = tuple(n for n in names if "handle" in n) or tuple(n for n in names if "drawer" in n)
+
+        def opened() -> bool:
+            return bool(task.state()[3] > 0.01)
+
+        return OperatorHooks(GraspWatch(rig, handle), de.MIRROR_POSTURES, opened, None)
+    raise ConfigError(f"no operator hooks for task {spec.name!r}")

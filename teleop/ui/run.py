@@ -79,13 +79,14 @@ def _robot(config: TeleopRunConfig) -> tuple[Robot, Scene, bool]:
     """The robot, the scene the mirror draws, and whether the robot is the simulator of that scene."""
     dev = config.devices
     if dev.robot == "sim":
+        from teleop.sim.registry import sim_scene
         from teleop.sim.rig import SimRig
 
-        rig = SimRig(build_scene(meshes=dev.sim_meshes))
+        rig = SimRig(sim_scene(config.task, meshes=dev.sim_meshes))
         return rig, rig.scene, True
     from teleop.devices import _robot as open_real
 
-    return open_real(dev), build_scene(meshes=dev.sim_meshes), False
+    return open_real(dev, config.task), build_scene(meshes=dev.sim_meshes), False
 
 
 def _cameras(config: TeleopRunConfig, robot: Robot, stack: ExitStack) -> list[Camera]:
@@ -195,9 +196,9 @@ def run_with_ui(
         stack.callback(app.stop)
         app.start()
 
-        from teleop.sim.tasks import sim_task_hooks
+        from teleop.sim.registry import sim_task
 
-        pick = sim_task_hooks(robot, task)
+        pick = sim_task(robot, task)
         loop = TeleopLoop(
             robot,
             glove,

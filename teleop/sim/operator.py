@@ -1,0 +1,357 @@
+"""A simulated human operator who works the stand-in devices, for demonstrations and HIL training runs.
+
+It plays the person at the rig: it watches the simulator (never the policy's internals), steps on the pedal
+(injected evdev events with contact bounce), pushes the SpaceMouse cap (HID reports through pyspacemouse's
+decoder) and shapes its gloved hand (the lock-step glove stand-in, through the retargeter), all through the
+same drivers, mux, safety layer and recorder as a real session.
+
+Roles:
+
+- ``demonstrate``: it holds the pedal for whole episodes and drives a scripted expert's plan (`whirl demos`).
+- ``intervene``: the paper's operator procedure (`app:protocol`): it presses the pedal only when (i) the
+  policy is about to leave the task's workspace box (the flange, extrapolated `lookahead_s` ahead at its
+  measured velocity, would be outside) or (ii) the policy has dropped the object or lost grasp while the
+  object is still graspable (it was held, by at least two hand links with the object off its rest, and is
+  no longer). It then recovers: (i) back into the box until `release_margin_m` inside; (ii) the expert's
+  plan from the current state until the object is held again. It releases as soon as the failure mode is
+  averted; no preemptive corrections. `pedal_enabled=False` runs (autonomous evaluation) never press.
+
+Human imperfections: a reaction delay (uniform in `reaction_delay_s`) between noticing and pressing, a
+per-takeover misjudgement of the SpaceMouse gain on each axis, noise on every cap report, a per-takeover
+offset of the hand posture, the glove stand-in's lag and tremor, and a P-controller on the *seen* flange
+position (not on the mux's target). Before pressing, it shapes its hand like the robot's (the pedal rebases
+the hand on the glove pose at the press, paper `eq:teleop_rebase`), choosing the blend of its open and
+grasp postures whose retargeted posture is nearest the measured hand.
+"""
+
+from __future__ import annotations
+
+import enum
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.calibration import Calibration
+from retarget import make_retargeter
+from retarget.errors import ConfigError
+from retarget.glove import GloveSample
+from retarget.synthetic_glove import HumanHand, posture
+from teleop.devices import Devices
+from teleop.interfaces import ArmState, HandState
+from teleop.pedal_standin import InjectedInputDevice
+from teleop.sim.rig import SimRig
+from teleop.sim.scene import HAND_PREFIX
+from teleop.spacemouse import SpaceMouseConfig
+from teleop.spacemouse_standin import ScriptedSpaceMouse, SpaceMouseReport
+from teleop.workspace import TaskSpec
+
+Role = Literal["demonstrate", "intervene"]
+
+
+class ExpertPlan(Protocol):
+    """What a scripted expert returns each 20 Hz step (see teleop/sim/pick_expert.py)."""
+
+    @property
+    def p_target(self) -> NDArray[np.float64]: ...  # (3,) [m] flange target, base frame
+
+    @property
+    def ergonomics(self) -> NDArray[np.float64]: ...  # (20,) [deg] glove posture
+
+    @property
+    def phase(self) -> str: ...
+
+
+class Expert(Protocol):
+    def reset(self) -> None: ...
+
+    def __call__(self, task_state: NDArray[np.float64], arm: ArmState, hand: HandState, /) -> ExpertPlan: ...
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    reaction_delay_s: tuple[float, float] = (0.25, 0.45)  # uniform, noticing -> pedal down
+    lookahead_s: float = 0.15  # (i): extrapolate the flange this far at its measured velocity
+    release_margin_m: float = 0.02  # (i): release once this far inside every face of the box
+    held_links: int = 2  # (ii): the object counts as held when >= this many hand links touch it ...
+    held_lift_m: float = 0.01  # ... and it is this far above its rest height (pick) / moving with the hand
+    gain: float = 4.0  # [1/s] P-gain from seen position error to commanded speed
+    gain_error: float = 0.15  # std of the per-takeover, per-axis misjudged SpaceMouse gain (multiplicative)
+    deflection_noise: float = 0.04  # std of noise on each cap report, fraction of full scale
+    posture_noise_deg: float = 2.0  # std of the per-takeover offset of the hand posture [deg]
+    report_every: int = 2  # SpaceMouse cap reports every this many 120 Hz ticks (60 Hz)
+    max_takeover_s: float = 8.0  # give up a recovery after this long (releases; the policy continues)
+    bounces: int = 2  # pedal contact bounce cycles per press
+
+    def __post_init__(self) -> None:
+        lo, hi = self.reaction_delay_s
+        if not 0.0 <= lo <= hi:
+            raise ConfigError(f"reaction_delay_s must be (lo, hi) with 0 <= lo <= hi, got {self.reaction_delay_s}")
+        for name in ("lookahead_s", "release_margin_m", "held_lift_m", "gain_error", "deflection_noise"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (self.gain > 0 and self.report_every >= 1 and self.held_links >= 1 and self.max_takeover_s > 0):
+            raise ConfigError("gain and max_takeover_s must be > 0, report_every and held_links >= 1")
+
+
+class Why(enum.Enum):
+    WORKSPACE = "workspace"
+    DROP = "drop"
+    DEMO = "demo"
+
+
+def _twist_to_axes(v_base: NDArray[np.float64], config: SpaceMouseConfig) -> NDArray[np.float64]:
+    """Cap deflection (6,) in [-1, 1] that the driver turns into the base-frame linear velocity `v_base` (3,)
+    [m/s] (no rotation): the inverse of `axes_to_twist`, deadzone included."""
+    twist = np.zeros(6)
+    twist[:3] = v_base
+    d = np.linalg.solve(config.twist_gain, twist)
+    d = np.clip(d, -1.0, 1.0)
+    dz = float(config.deadzone)
+    a = np.where(np.abs(d) > 1e-9, np.sign(d) * (dz + np.abs(d) * (1.0 - dz)), 0.0)
+    return np.clip(a, -1.0, 1.0)
+
+
+class GraspWatch:
+    """Is the task's object held by the hand? Contacts between hand links and the object's bodies."""
+
+    def __init__(self, rig: SimRig, object_bodies: tuple[str, ...]) -> None:
+        m = rig.model
+        self.rig = rig
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in object_bodies]
+        if any(i < 0 for i in ids) or not ids:
+            raise ConfigError(f"no bodies {object_bodies} in the scene")
+        self.object_ids = frozenset(ids)
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(m.nbody)]
+        self.hand_ids = frozenset(b for b, n in enumerate(names) if n.startswith(HAND_PREFIX))
+
+    def links_touching(self) -> int:
+        d, m = self.rig.data, self.rig.model
+        links: set[int] = set()
+        for c in d.contact[: d.ncon]:
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            if b1 in self.object_ids and b2 in self.hand_ids:
+                links.add(b2)
+            elif b2 in self.object_ids and b1 in self.hand_ids:
+                links.add(b1)
+        return len(links)
+
+
+class SimulatedOperator:
+    """Call `on_tick(now)` at the start of every loop tick (`TeleopLoop(on_tick=...)`) and `on_episode_end`
+    after each episode; see the module docstring."""
+
+    def __init__(
+        self,
+        devices: Devices,
+        rig: SimRig,
+        spec: TaskSpec,
+        task_state: Callable[[], NDArray[np.float64]],
+        expert: Expert,
+        watch: GraspWatch,
+        role: Role = "intervene",
+        config: OperatorConfig | None = None,
+        spacemouse_config: SpaceMouseConfig | None = None,
+        seed: int = 0,
+        mirror_postures: tuple[NDArray[np.float64], ...] | None = None,
+        object_graspable: Callable[[], bool] | None = None,
+        object_lifted: Callable[[], bool] | None = None,
+    ) -> None:
+        if devices.glove_posture is None or devices.pedal_standin is None or devices.spacemouse_standin is None:
+            raise ConfigError(
+                "the simulated operator works the lock-step stand-ins (open_devices with a SimulatedClock)"
+            )
+        if role not in ("demonstrate", "intervene"):
+            raise ConfigError(f"role must be 'demonstrate' or 'intervene', got {role!r}")
+        self.devices, self.rig, self.spec, self.expert, self.watch = devices, rig, spec, expert, watch
+        self.role: Role = role
+        self.config = config or OperatorConfig()
+        self.sm_config = spacemouse_config or SpaceMouseConfig()
+        self.task_state = task_state  # () -> task state (the object's pose); from the simulator
+        self.object_graspable = object_graspable  # () -> bool; None: always
+        self.object_lifted = object_lifted  # () -> bool: the object is off its rest (held up); None: use contacts
+        self.pedal: InjectedInputDevice = devices.pedal_standin
+        self.spacemouse: ScriptedSpaceMouse = devices.spacemouse_standin
+        self.rng = np.random.default_rng(seed)
+        self.box_lo, self.box_hi = np.asarray(spec.workspace.lo), np.asarray(spec.workspace.hi)
+        self._open = posture("open")
+        keys = mirror_postures if mirror_postures is not None else (self._open, posture("closed"))
+        self._mirror_ergo, self._mirror_q = self._mirror_table([np.asarray(k, np.float64) for k in keys])
+        self._tick = 0
+        self._pressed = False
+        self._why: Why | None = None
+        self._v_cmd = np.zeros(3)
+        self._noticed_at: float | None = None
+        self._pending: Why | None = None
+        self._press_t = 0.0
+        self._gain = np.ones(3)
+        self._posture_offset = np.zeros(20)
+        self._p_prev: NDArray[np.float64] | None = None
+        self._t_prev = 0.0
+        self._v = np.zeros(3)
+        self._was_held = False
+        self._plan: ExpertPlan | None = None
+        self._demo_armed = role == "demonstrate"
+        self.enabled = True  # False: never press (autonomous evaluation)
+        self.takeovers: dict[str, int] = {w.value: 0 for w in Why}
+        self.gave_up = 0
+
+    # -- set-up --------------------------------------------------------------------------------------
+    @staticmethod
+    def _mirror_table(keys: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Glove postures (S, 20) along the path through the key postures (open -> ... -> grasp) and their
+        retargeted LEAP postures (S, 16): to shape the hand like the robot's before pressing."""
+        retargeter = make_retargeter("hybrid", Calibration.nominal())
+        hand = HumanHand()
+        ergos = [(1 - s) * a + s * b for a, b in itertools.pairwise(keys) for s in np.linspace(0.0, 1.0, 11)]
+        qs = []
+        for k, ergo in enumerate(ergos):
+            res = retargeter.retarget(GloveSample(float(k), ergo, hand.fingertips(ergo)))
+            qs.append(res.q if res.ok else np.full(16, np.nan))
+        return np.asarray(ergos), np.asarray(qs)
+
+    def _mirror_posture(self, q_hand: NDArray[np.float64]) -> NDArray[np.float64]:
+        err = np.nansum((self._mirror_q - q_hand) ** 2, axis=1)
+        return self._mirror_ergo[int(np.argmin(err))].copy()
+
+    # -- the loop's hooks ----------------------------------------------------------------------------
+    def on_episode_end(self, outcome: object = None) -> None:
+        """A demonstrator keeps the pedal down into the next episode (the hand's rebase stays valid: the reset
+        opens both the robot's hand and the glove); an intervening operator lets go."""
+        if self._pressed and self.role == "intervene":
+            self._release(self.rig.clock())
+        if self.role == "demonstrate":
+            self.expert.reset()
+            self.devices.glove_posture.set_ergonomics(self._open)  # type: ignore[union-attr]
+        self._pending = None
+        self._noticed_at = None
+        self._was_held = False
+        self._p_prev = None
+
+    def on_tick(self, now: float) -> None:
+        arm, hand = self.rig.arm.state(), self.rig.hand.state()
+        self._observe(now, arm)
+        c = self.config
+        if self._pressed:
+            give_up = self._why is not Why.DEMO and now - self._press_t > c.max_takeover_s
+            if self._averted(now, arm) or give_up:
+                self.gave_up += give_up
+                self._release(now)
+            elif self._tick % 6 == 0:
+                self._drive(now, arm, hand)
+        elif self.enabled:
+            self._watch(now, arm, hand)
+        if self._tick % c.report_every == 0 and self._pressed:
+            self._send_cap(now)
+        self.devices.publish_glove(now)
+        self._tick += 1
+
+    # -- perception ----------------------------------------------------------------------------------
+    def _observe(self, now: float, arm: ArmState) -> None:
+        p = arm.T_base_ee[:3, 3]
+        if self._p_prev is not None and now > self._t_prev:
+            v = (p - self._p_prev) / (now - self._t_prev)
+            self._v = 0.7 * self._v + 0.3 * v  # what a person sees is smoothed
+        self._p_prev, self._t_prev = p.copy(), now
+
+    def _held(self) -> bool:
+        touching = self.watch.links_touching() >= self.config.held_links
+        lifted = True if self.object_lifted is None else self.object_lifted()
+        return touching and lifted
+
+    def _failure(self, arm: ArmState) -> Why | None:
+        p = arm.T_base_ee[:3, 3]
+        p_ahead = p + self._v * self.config.lookahead_s
+        if np.any(p_ahead < self.box_lo) or np.any(p_ahead > self.box_hi):
+            return Why.WORKSPACE
+        held = self._held()
+        if held:
+            self._was_held = True
+        elif self._was_held:
+            graspable = True if self.object_graspable is None else self.object_graspable()
+            self._was_held = False
+            if graspable:
+                return Why.DROP
+        return None
+
+    def _watch(self, now: float, arm: ArmState, hand: HandState) -> None:
+        if self._demo_armed:
+            self._demo_armed = False
+            self._press(now, Why.DEMO, hand)
+            return
+        if self.role != "intervene":
+            return
+        if self._pending is None:
+            why = self._failure(arm)
+            if why is not None:
+                lo, hi = self.config.reaction_delay_s
+                self._pending, self._noticed_at = why, now + float(self.rng.uniform(lo, hi))
+                self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
+        elif self._noticed_at is not None and now >= self._noticed_at:
+            why, self._pending, self._noticed_at = self._pending, None, None
+            self._press(now, why, hand)
+
+    def _averted(self, now: float, arm: ArmState) -> bool:
+        if self._why is Why.DEMO:
+            return False
+        if self._why is Why.WORKSPACE:
+            p = arm.T_base_ee[:3, 3]
+            m = self.config.release_margin_m
+            return bool(np.all(p >= self.box_lo + m) and np.all(p <= self.box_hi - m))
+        held = self._held()
+        if held:
+            self._was_held = True
+        return held
+
+    # -- acting --------------------------------------------------------------------------------------
+    def _press(self, now: float, why: Why, hand: HandState) -> None:
+        c = self.config
+        self._why = why
+        self._press_t = now
+        self._gain = np.clip(self.rng.normal(1.0, c.gain_error, 3), 0.5, 1.5)
+        self._posture_offset = self.rng.normal(0.0, c.posture_noise_deg, 20)
+        if why is not Why.DEMO:
+            self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
+        self.expert.reset()
+        self._plan = None
+        self.pedal.press(now, bounces=c.bounces)
+        self._pressed = True
+        self.takeovers[why.value] += 1
+
+    def _release(self, now: float) -> None:
+        self.pedal.release(now, bounces=1)
+        self._pressed = False
+        self._why = None
+        self._v_cmd = np.zeros(3)
+        self._send_cap(now, zero=True)
+
+    def _drive(self, now: float, arm: ArmState, hand: HandState) -> None:
+        p = arm.T_base_ee[:3, 3]
+        if self._why is Why.WORKSPACE:
+            m = self.config.release_margin_m + 0.01
+            goal = np.clip(p, self.box_lo + m, self.box_hi - m)
+            ergo = None  # the hand holds (the glove stays as it was shaped at the press)
+        else:
+            self._plan = self.expert(self.task_state(), arm, hand)
+            goal = np.clip(self._plan.p_target, self.box_lo, self.box_hi)
+            ergo = self._plan.ergonomics
+        v_max = self.sm_config.max_linear_speed_mps
+        self._v_cmd = np.clip(self.config.gain * (goal - p), -v_max, v_max) * self._gain
+        if ergo is not None:
+            self.devices.glove_posture.set_ergonomics(np.asarray(ergo) + self._posture_offset)  # type: ignore[union-attr]
+
+    def _send_cap(self, now: float, zero: bool = False) -> None:
+        t_open = self.spacemouse.opened_at
+        if t_open is None:
+            return
+        if zero:
+            axes = np.zeros(6)
+        else:
+            axes = _twist_to_axes(self._v_cmd, self.sm_config)
+            axes[:3] += self.rng.normal(0.0, self.config.deflection_noise, 3) * (np.abs(axes[:3]) > 0)
+            axes = np.clip(axes, -1.0, 1.0)
+        self.spacemouse.extend([SpaceMouseReport(max(0.0, now - t_open), tuple(float(a) for a in axes))])

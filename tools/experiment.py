@@ -1,0 +1,266 @@
+"""`whirl experiment ladder`: the paper's baseline ladder (bc -> resfit -> residual_rl -> whirl, and with
+`--ablations` whirl_ai0) in simulation, on several seeds, with a simulated operator; then the report.
+
+Per seed:
+1. Demonstrations: the scripted expert teleoperates through the stand-in devices (`whirl demos`) until
+   `demos` episodes succeeded; they are recorded sessions like a person's (`seed<k>/demos/*.mcap`).
+2. The synergy basis (K = 3) and the frozen behaviour prior are fit on the successful demonstrations.
+3. Each method trains online for `steps` 20 Hz transitions (tallied at episode ends, as in the paper's
+   `app:protocol`) through the same session path: the policy drives, the simulated operator follows the
+   paper's procedure (pedal only for residual_rl / whirl / whirl_ai0: ResFiT and BC run with the pedal off),
+   the learner updates `updates_per_step` times per transition inside the loop (simulated time stands still
+   while it learns, so the update-to-data ratio is exact). bc does not train.
+4. Each converged policy is evaluated autonomously with the pedal disabled: `eval_episodes` rollouts (30 for
+   the pick tasks, 20 for the drawer) under fresh in-region randomisation.
+
+Cells (seed, method) run in `jobs` worker processes (one torch thread each); a cell whose result file
+exists is not run again, so an interrupted experiment resumes. The report (`report.md`, `report.json`,
+PNG figures) is written by `tools.ladder_report` from the cell files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from retarget.errors import ConfigError
+
+LADDER = ("bc", "resfit", "residual_rl", "whirl")
+ABLATIONS = ("whirl_ai0",)
+HIL_METHODS = ("residual_rl", "whirl", "whirl_ai0")
+
+
+@dataclass(frozen=True)
+class LadderConfig:
+    task: str = "pick_cube"
+    seeds: int = 3
+    steps: int = 8000  # online transitions per (seed, method) [paper app:protocol: ~8,000 for pick and drawer]
+    demos: int = 20  # successful demonstrations per seed [paper: 15-30]
+    prior_steps: int = 2000
+    eval_episodes: int | None = None  # None: 30 for pick tasks, 20 for the drawer [paper]
+    ablations: bool = False
+    jobs: int = 2
+    updates_per_step: int = 1
+    min_rows: int = 256  # replay rows before the first update
+    first_seed: int = 0
+    methods: tuple[str, ...] | None = None  # None: the ladder (+ ablations)
+
+    def __post_init__(self) -> None:
+        from teleop.sim.registry import SIMULATED_TASKS
+
+        if self.task not in SIMULATED_TASKS:
+            raise ConfigError(f"task {self.task!r} is not simulated; choose one of {SIMULATED_TASKS}")
+        for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_episodes is not None and self.eval_episodes < 1:
+            raise ConfigError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        from learning.config import METHODS
+
+        for m in self.methods or ():
+            if m not in METHODS:
+                raise ConfigError(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
+
+    @property
+    def n_eval(self) -> int:
+        if self.eval_episodes is not None:
+            return self.eval_episodes
+        return 20 if self.task in ("pull_drawer", "long_horizon") else 30
+
+    @property
+    def method_list(self) -> tuple[str, ...]:
+        if self.methods is not None:
+            return self.methods
+        return LADDER + (ABLATIONS if self.ablations else ())
+
+    @property
+    def seed_list(self) -> tuple[int, ...]:
+        return tuple(range(self.first_seed, self.first_seed + self.seeds))
+
+
+def quick(config: LadderConfig) -> LadderConfig:
+    """A tiny budget for CI smoke tests: one seed, 2 demos, 64 prior steps, 120 online steps, 2 evaluations."""
+    return dataclasses.replace(
+        config, seeds=1, demos=2, prior_steps=64, steps=120, eval_episodes=2, min_rows=32, jobs=1
+    )
+
+
+# -- the work of one seed / one cell (run in worker processes) ---------------------------------------------
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
+    """Demonstrations, synergy basis and prior for one seed (skipped when already there)."""
+    import torch
+
+    from learning.prior import fit_prior
+    from learning.synergy import fit_synergies
+    from teleop.record.reader import load_transitions
+    from tools.sim_session import record_demos
+
+    sdir = Path(out) / f"seed{seed}"
+    done = sdir / "prepared.json"
+    if done.is_file():
+        return dict(json.loads(done.read_text()))
+    _worker_init()
+    demos_dir = sdir / "demos"
+    t0 = time.perf_counter()
+    rep = record_demos(cfg.task, cfg.demos, demos_dir, seed=seed, max_episodes=3 * cfg.demos)
+    t_demos = time.perf_counter() - t0
+    batch = load_transitions(demos_dir, outcomes=("success",))
+    if len(batch) == 0:
+        raise ConfigError(f"seed {seed}: the expert succeeded in none of {len(rep.episodes)} demonstrations")
+    from learning.config import LearnerConfig
+
+    lc = LearnerConfig()
+    synergy = fit_synergies(batch, lc.residual.synergies)
+    synergy.save(sdir / "synergy.npz")
+    torch.manual_seed(seed)
+    prior, losses = fit_prior(batch, dataclasses.replace(lc.prior, steps=cfg.prior_steps), seed)
+    prior.save(sdir / "prior.pt")
+    info = {
+        "seed": seed,
+        "demo_episodes": len(rep.episodes),
+        "demo_successes": rep.successes,
+        "expert_success_rate": rep.successes / max(1, len(rep.episodes)),
+        "demo_transitions": len(batch),
+        "demo_wall_s": t_demos,
+        "prior_final_loss": losses[-1] if losses else float("nan"),
+        "prior_wall_s": time.perf_counter() - t0 - t_demos,
+    }
+    done.write_text(json.dumps(info, indent=2))
+    return info
+
+
+def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, Any]:
+    """Online training (unless bc) and autonomous evaluation of one (seed, method) cell."""
+    import torch
+
+    from learning.agent import WhirlAgent
+    from learning.config import method_config
+    from learning.online import AgentPolicy, SyncLearner
+    from learning.prior import BehaviourPrior
+    from learning.replay import Replay
+    from learning.synergy import SynergyBasis
+    from teleop.record.reader import load_transitions
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    path = Path(out) / "cells" / f"{method}_seed{seed}.json"
+    if path.is_file():
+        return dict(json.loads(path.read_text()))
+    _worker_init()
+    sdir = Path(out) / f"seed{seed}"
+    torch.manual_seed(seed)
+    synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
+    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    config = dataclasses.replace(method_config(method), seed=seed)
+    agent = WhirlAgent(config, demos.obs.shape[1], synergy, prior)
+    result: dict[str, Any] = {"seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps}
+    t0 = time.perf_counter()
+    if config.method.learn_residual:
+        replay = Replay(config.replay, agent.obs_dim, use_interventions=config.method.use_interventions)
+        replay.add_transitions(demos, demo=True, prior=prior)
+        learner = SyncLearner(agent, replay, cfg.updates_per_step, cfg.min_rows, seed=seed)
+        hil = method in HIL_METHODS
+        train = run_sim_session(
+            SimSessionConfig(task=cfg.task, episodes=10**6, steps=cfg.steps, role="intervene", operator=hil,
+                             seed=10_000 + 100 * seed, method=method),
+            AgentPolicy(agent, deterministic=False),
+            sinks=(learner,),
+        )  # fmt: skip
+        result["train"] = train.summary()
+        result["train_episodes"] = [dataclasses.asdict(e) for e in train.episodes]
+        result["learner"] = {"updates": learner.updates, "rows": learner.rows, "per_episode": learner.metrics}
+        agent.save(Path(out) / "cells" / f"{method}_seed{seed}.pt")
+        _tensorboard(Path(out) / "tb" / f"{method}_seed{seed}", result)
+    result["train_wall_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    ev = run_sim_session(
+        SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method),
+        AgentPolicy(agent, deterministic=True),
+    )
+    result["eval"] = ev.summary()
+    result["eval_episodes"] = [dataclasses.asdict(e) for e in ev.episodes]
+    result["eval_wall_s"] = time.perf_counter() - t1
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(path)
+    return result
+
+
+def _tensorboard(logdir: Path, result: dict[str, Any]) -> None:
+    """Per training episode: u_i / T_i, rho_k, success, and the learner's mean losses over the episode."""
+    import numpy as np
+
+    from learning.metrics import rolling_intervention_fraction
+    from learning.tensorboard import ScalarWriter
+
+    eps = result["train_episodes"]
+    u = np.array([e["human_steps"] for e in eps], dtype=float)
+    T = np.array([e["steps"] for e in eps], dtype=float)
+    rho = rolling_intervention_fraction(u, T) if len(eps) else np.zeros(0)
+    per_update = {int(m["updates"]): m for m in result["learner"]["per_episode"]}
+    with ScalarWriter(logdir) as tb:
+        total = 0
+        for i, e in enumerate(eps):
+            total += e["steps"]
+            tb.add(total, {"episode/u_over_T": u[i] / T[i], "episode/rho_k": rho[i],
+                           "episode/success": float(e["outcome"] == "success")})  # fmt: skip
+        for n, m in sorted(per_update.items()):
+            tb.add(n, {f"learner/{k}": v for k, v in m.items() if k != "updates"})
+
+
+# -- orchestration -----------------------------------------------------------------------------------------
+
+
+def _log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None = None) -> dict[str, Any]:
+    from tools.ladder_report import write_report
+
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    t0 = time.perf_counter()
+    seeds = cfg.seed_list
+    cells = [(s, m) for m in cfg.method_list for s in seeds]
+    # The slow cells (world model) first, so the workers finish together.
+    cost = {"whirl": 4, "whirl_ai0": 4, "residual_rl": 2, "resfit": 2, "bc": 1}
+    cells.sort(key=lambda c: -cost.get(c[1], 1))
+    if cfg.jobs == 1:
+        for s in seeds:
+            _log(f"seed {s}: demonstrations and prior")
+            prepare_seed(cfg, s, str(out))
+        for s, m in cells:
+            _log(f"cell {m} seed {s}")
+            r = run_cell(cfg, s, m, str(out))
+            _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
+    else:
+        ctx = get_context("spawn")
+        with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=ctx, initializer=_worker_init) as pool:
+            for s, info in zip(seeds, pool.map(prepare_seed, [cfg] * len(seeds), seeds, [str(out)] * len(seeds)),
+                               strict=True):  # fmt: skip
+                _log(f"seed {s}: {info['demo_successes']}/{info['demo_episodes']} demonstrations succeeded")
+            futures = {pool.submit(run_cell, cfg, s, m, str(out)): (s, m) for s, m in cells}
+            for fut, (s, m) in futures.items():
+                r = fut.result()
+                _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
+    wall = time.perf_counter() - t0
+    return write_report(out, cfg, wall_s=wall, command=command)

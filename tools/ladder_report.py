@@ -1,0 +1,278 @@
+"""The ladder experiment's report from its cell files: `report.json`, `report.md` and the figures.
+
+- Success table (`tab:main` style): per method, successes / N pooled over seeds, rate, Wilson 95% interval,
+  per-seed counts, and the one-sided Fisher exact p of whirl vs residual_rl (pooled; also per seed).
+- `rho_k.png` (`fig:main` style): the step-weighted rolling-5 intervention fraction over training episodes,
+  mean over seeds with the min-max band, residual_rl vs whirl.
+- `raw_traces.png` (`fig:raw-traces`): per-episode u_i / T_i.
+- `ablation.png` (`fig:ablation`): whirl, whirl_ai0, residual_rl (when the ablation ran).
+- The exact command, versions and machine that produced it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from learning.metrics import fisher_one_sided, intervention_fraction, rolling_intervention_fraction, wilson_interval
+
+COLORS = {"whirl": "#1f5fbf", "residual_rl": "#c0392b", "whirl_ai0": "#7d3c98", "resfit": "#7f8c8d", "bc": "#2c3e50"}
+LABELS = {
+    "bc": "Behaviour prior (BC)",
+    "resfit": "ResFiT",
+    "residual_rl": "Residual RL (WHIRL w/o WM)",
+    "whirl": "WHIRL",
+    "whirl_ai0": "WHIRL (alpha_i = 0)",
+}
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "machine": platform.machine(), "platform": platform.platform()}
+    for mod in ("numpy", "torch", "mujoco", "mink", "scipy"):
+        try:
+            out[mod] = str(__import__(mod).__version__)
+        except Exception:
+            out[mod] = "missing"
+    try:
+        out["git_commit"] = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain"], capture_output=True, text=True, cwd=Path(__file__).parent
+        )
+        out["git_dirty"] = str(bool(dirty.stdout.strip()))
+    except (OSError, subprocess.CalledProcessError):
+        out["git_commit"] = "unknown"
+    return out
+
+
+def load_cells(out: Path) -> dict[str, dict[int, dict[str, Any]]]:
+    cells: dict[str, dict[int, dict[str, Any]]] = {}
+    for p in sorted((out / "cells").glob("*_seed*.json")):
+        r = json.loads(p.read_text())
+        cells.setdefault(r["method"], {})[int(r["seed"])] = r
+    return cells
+
+
+def rho_traces(cells: dict[int, dict[str, Any]]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per seed: (rho_k, u_i / T_i) over the training episodes."""
+    out = {}
+    for seed, r in sorted(cells.items()):
+        eps = r.get("train_episodes") or []
+        if not eps:
+            continue
+        u = np.array([e["human_steps"] for e in eps], dtype=float)
+        T = np.array([e["steps"] for e in eps], dtype=float)
+        out[seed] = (rolling_intervention_fraction(u, T), intervention_fraction(u, T))
+    return out
+
+
+def success_table(cells: dict[str, dict[int, dict[str, Any]]], methods: Sequence[str]) -> list[dict[str, Any]]:
+    rows = []
+    for m in methods:
+        if m not in cells:
+            continue
+        per_seed = {s: (r["eval"]["successes"], r["eval"]["episodes"]) for s, r in sorted(cells[m].items())}
+        k = sum(v[0] for v in per_seed.values())
+        n = sum(v[1] for v in per_seed.values())
+        lo, hi = wilson_interval(k, n) if n else (float("nan"), float("nan"))
+        final_rho = []
+        for rho, _ in rho_traces(cells[m]).values():
+            final_rho.append(float(rho[-1]))
+        train_success = [
+            float(np.mean([e["outcome"] == "success" for e in r.get("train_episodes", [])] or [np.nan]))
+            for r in cells[m].values()
+        ]
+        rows.append({
+            "method": m,
+            "successes": k,
+            "n": n,
+            "rate": k / n if n else float("nan"),
+            "wilson95": [lo, hi],
+            "per_seed": {str(s): f"{a}/{b}" for s, (a, b) in per_seed.items()},
+            "final_rho_k_mean": float(np.mean(final_rho)) if final_rho else None,
+            "final_rho_k_per_seed": final_rho,
+            "train_episodes": [len(r.get("train_episodes", [])) for r in cells[m].values()],
+            "train_success_rate": train_success,
+            "train_wall_s": [r.get("train_wall_s", 0.0) for r in cells[m].values()],
+        })  # fmt: skip
+    return rows
+
+
+def _band_plot(ax: Any, traces: dict[int, np.ndarray], color: str, label: str) -> None:
+    if not traces:
+        return
+    n = min(len(t) for t in traces.values())
+    if n == 0:
+        return
+    stack = np.stack([t[:n] for t in traces.values()])
+    k = np.arange(1, n + 1)
+    ax.plot(k, stack.mean(0), color=color, lw=1.8, label=f"{label} ({len(traces)} seeds)")
+    if len(traces) > 1:
+        ax.fill_between(k, stack.min(0), stack.max(0), color=color, alpha=0.18, lw=0)
+
+
+def _figures(out: Path, cells: dict[str, dict[int, dict[str, Any]]], task: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
+    for m in ("residual_rl", "whirl"):
+        if m in cells:
+            _band_plot(ax, {s: t[0] for s, t in rho_traces(cells[m]).items()}, COLORS[m], LABELS[m])
+    ax.set_xlabel("training episode k")
+    ax.set_ylabel("rolling-5 intervention fraction rho_k")
+    ax.set_title(f"{task}: rho_k (lower is better), mean and min-max over seeds", fontsize=9)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "rho_k.png")
+    plt.close(fig)
+    made.append("rho_k.png")
+
+    fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
+    markers = {"whirl": "o", "residual_rl": "s", "whirl_ai0": "^"}
+    for m in ("residual_rl", "whirl"):
+        for s, (_, raw) in rho_traces(cells.get(m, {})).items():
+            ax.plot(np.arange(1, len(raw) + 1), raw, marker=markers[m], ms=2.5, lw=0.6, color=COLORS[m], alpha=0.7,
+                    label=f"{LABELS[m]}" if s == min(cells[m]) else None)  # fmt: skip
+    ax.set_xlabel("training episode i")
+    ax.set_ylabel("u_i / T_i")
+    ax.set_title(f"{task}: raw per-episode intervention fraction, every seed", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "raw_traces.png")
+    plt.close(fig)
+    made.append("raw_traces.png")
+
+    if "whirl_ai0" in cells:
+        fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
+        for m in ("residual_rl", "whirl_ai0", "whirl"):
+            if m in cells:
+                _band_plot(ax, {s: t[0] for s, t in rho_traces(cells[m]).items()}, COLORS[m], LABELS[m])
+        ax.set_xlabel("training episode k")
+        ax.set_ylabel("rho_k")
+        ax.set_title(f"{task}: mechanism ablation", fontsize=9)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "ablation.png")
+        plt.close(fig)
+        made.append("ablation.png")
+    return made
+
+
+def _fmt(x: float | None, pct: bool = False) -> str:
+    if x is None or not np.isfinite(x):
+        return "-"
+    return f"{100 * x:.0f}%" if pct else f"{x:.3f}"
+
+
+def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list[str] | None = None) -> dict[str, Any]:
+    out = Path(out)
+    cells = load_cells(out)
+    methods = [m for m in ("bc", "resfit", "residual_rl", "whirl", "whirl_ai0") if m in cells]
+    table = success_table(cells, methods)
+    by = {r["method"]: r for r in table}
+    fisher: dict[str, Any] = {}
+    if "whirl" in by and "residual_rl" in by:
+        w, b = by["whirl"], by["residual_rl"]
+        fisher["pooled"] = fisher_one_sided(w["successes"], w["n"], b["successes"], b["n"])
+        per = {}
+        for s in sorted(set(cells["whirl"]) & set(cells["residual_rl"])):
+            ew, eb = cells["whirl"][s]["eval"], cells["residual_rl"][s]["eval"]
+            per[str(s)] = fisher_one_sided(ew["successes"], ew["episodes"], eb["successes"], eb["episodes"])
+        fisher["per_seed"] = per
+    seeds_info = []
+    for p in sorted(out.glob("seed*/prepared.json")):
+        seeds_info.append(json.loads(p.read_text()))
+    figures = _figures(out, cells, cfg.task) if cells else []
+    targets = {}
+    if "whirl" in by and "residual_rl" in by:
+        w, b = by["whirl"], by["residual_rl"]
+        targets = {
+            "whirl_success_ge_90pct": bool(w["rate"] >= 0.9),
+            "whirl_beats_residual_rl_by_15pp": bool(w["rate"] - b["rate"] >= 0.15),
+            "whirl_final_rho_le_half_residual_rl": (
+                None
+                if w["final_rho_k_mean"] is None or b["final_rho_k_mean"] is None
+                else bool(w["final_rho_k_mean"] <= 0.5 * b["final_rho_k_mean"])
+            ),
+        }
+        if "whirl_ai0" in by and by["whirl_ai0"]["final_rho_k_mean"] is not None and w["final_rho_k_mean"] is not None:
+            a0 = by["whirl_ai0"]["final_rho_k_mean"]
+            targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= (b["final_rho_k_mean"] or 0.0))
+    report = {
+        "task": cfg.task,
+        "config": dataclasses.asdict(cfg),
+        "command": command or sys.argv,
+        "versions": _versions(),
+        "wall_s": wall_s,
+        "seeds": seeds_info,
+        "success": table,
+        "fisher_one_sided_whirl_vs_residual_rl": fisher,
+        "targets": targets,
+        "figures": figures,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(_markdown(report))
+    return report
+
+
+def _markdown(r: dict[str, Any]) -> str:
+    cfg = r["config"]
+    lines = [
+        f"# Simulated HIL ladder: {r['task']}",
+        "",
+        f"Command: `{' '.join(r['command'])}`",
+        "",
+        f"Seeds {cfg['seeds']} (from {cfg['first_seed']}), {cfg['steps']} online transitions per cell, "
+        f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps, "
+        f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
+        f"rollouts per cell (pedal disabled). Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
+        "",
+        "## Success (autonomous evaluation, pooled over seeds)",
+        "",
+        "| method | successes / N | rate | Wilson 95% | per seed | final rho_k (mean) | training episodes |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in r["success"]:
+        lo, hi = row["wilson95"]
+        lines.append(
+            f"| {LABELS.get(row['method'], row['method'])} | {row['successes']}/{row['n']} | {_fmt(row['rate'], True)} "
+            f"| [{_fmt(lo, True)}, {_fmt(hi, True)}] | {', '.join(row['per_seed'].values())} "
+            f"| {_fmt(row['final_rho_k_mean'])} | {', '.join(map(str, row['train_episodes']))} |"
+        )
+    f = r["fisher_one_sided_whirl_vs_residual_rl"]
+    if f:
+        per = ", ".join(f"seed {s}: {p:.3f}" for s, p in f["per_seed"].items())
+        lines += ["", f"One-sided Fisher exact p, WHIRL vs Residual RL: pooled {f['pooled']:.4f} ({per})."]
+    if r["targets"]:
+        lines += ["", "## The issue's targets", ""]
+        lines += [f"- {k}: {'met' if v else 'NOT met' if v is not None else 'n/a'}" for k, v in r["targets"].items()]
+    if r["seeds"]:
+        lines += ["", "## Demonstrations and prior", "", "| seed | expert success | demo transitions | prior loss |"]
+        lines += ["|---|---|---|---|"]
+        for s in r["seeds"]:
+            lines.append(
+                f"| {s['seed']} | {s['demo_successes']}/{s['demo_episodes']} | {s['demo_transitions']} "
+                f"| {s['prior_final_loss']:.4f} |"
+            )
+    lines += ["", "## Figures", ""] + [f"![{fig}]({fig})" for fig in r["figures"]]
+    v = r["versions"]
+    lines += ["", "## Versions", "", ", ".join(f"{k} {val}" for k, val in v.items()), ""]
+    return "\n".join(lines)

@@ -1,0 +1,223 @@
+"""Simulated sessions through the whole teleop path, faster than real time: `whirl demos`, and the HIL
+training and autonomous evaluation runs of `whirl experiment`.
+
+One session = the simulator (the task's scene), the lock-step stand-in devices on a `SimulatedClock`, the
+real drivers, the mux with its safety layer, the task monitor, the episode reset, a simulated operator
+(`teleop.sim.operator`) and optionally the MCAP recorder, run by the same `TeleopLoop` as a live session.
+It stops at an episode's end once `episodes` episodes (or `successes` successes, or `steps` transitions)
+are reached.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.calibration import Calibration
+from retarget import make_retargeter
+from retarget.errors import ConfigError
+from teleop.action import ACTION_DIM, ARM_POS, ARM_ROT, HAND
+from teleop.clock import SimulatedClock
+from teleop.devices import DevicesConfig, open_devices
+from teleop.episode import Outcome
+from teleop.loop import LoopConfig, TeleopLoop
+from teleop.mux import Policy, PolicyOutput, Transition
+from teleop.record.recorder import SessionMetadata, SessionRecorder, session_path
+from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
+from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task
+from teleop.sim.rig import SimRig
+from teleop.sink import LoopSink, TeeSink
+from teleop.workspace import task_spec
+
+
+class HoldPolicy:
+    """Holds the observed flange pose and hand posture (what runs in the instants before a demonstrator's
+    pedal press registers)."""
+
+    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
+        a = np.empty(ACTION_DIM)
+        a[ARM_POS] = obs[14:17]
+        a[ARM_ROT] = obs[17:20]
+        a[HAND] = obs[20:36]
+        return PolicyOutput(a, prior_action=None)
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    index: int
+    outcome: str
+    steps: int  # T_i
+    human_steps: int  # u_i
+    takeovers: int
+
+
+class EpisodeLog(LoopSink):
+    """Per-episode T_i, u_i, takeovers and outcome; asks the loop to stop when the session's goal is met."""
+
+    def __init__(self, episodes: int, successes: int | None, steps: int | None) -> None:
+        self.goal_episodes, self.goal_successes, self.goal_steps = episodes, successes, steps
+        self.records: list[EpisodeRecord] = []
+        self.transitions = 0
+        self._u = 0
+        self._pressed_before = False
+        self._takeovers = 0
+        self.loop: TeleopLoop | None = None
+
+    def transition(self, tr: Transition) -> None:
+        self.transitions += 1
+        self._u += tr.label
+        if tr.label and not self._pressed_before:
+            self._takeovers += 1
+        self._pressed_before = bool(tr.label)
+
+    def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
+        self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers))
+        self._u, self._takeovers, self._pressed_before = 0, 0, False
+        if self.loop is not None and self.done:
+            self.loop.stop()
+
+    @property
+    def successes(self) -> int:
+        return sum(r.outcome == Outcome.SUCCESS.value for r in self.records)
+
+    @property
+    def done(self) -> bool:
+        if self.goal_successes is not None and self.successes >= self.goal_successes:
+            return True
+        if self.goal_steps is not None and self.transitions >= self.goal_steps:
+            return True
+        return len(self.records) >= self.goal_episodes
+
+
+@dataclass(frozen=True)
+class SimSessionConfig:
+    task: str = "pick_cube"
+    episodes: int = 10  # stop after this many episodes (a cap when `successes` or `steps` is set)
+    successes: int | None = None  # stop after this many successful episodes
+    steps: int | None = None  # stop at the first episode end after this many 20 Hz transitions
+    role: Role = "intervene"
+    operator: bool = True  # False: nobody at the pedal, the pedal is not read (autonomous evaluation)
+    seed: int = 0
+    record: str | None = None  # a directory: the session's MCAP file goes there
+    method: str = "sim"  # metadata only
+    operator_config: OperatorConfig = field(default_factory=OperatorConfig)
+    expert_noise: bool = True  # demonstrations vary (approach offset, speed, grasp posture)
+
+    def __post_init__(self) -> None:
+        if self.task not in SIMULATED_TASKS:
+            raise ConfigError(f"task {self.task!r} has no simulated counterpart yet; simulated: {SIMULATED_TASKS}")
+        if self.episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
+        if self.role == "demonstrate" and not self.operator:
+            raise ConfigError("a demonstration needs the operator (operator=True)")
+
+
+@dataclass(frozen=True)
+class SimSessionReport:
+    episodes: list[EpisodeRecord]
+    transitions: int
+    wall_s: float
+    sim_s: float
+    operator_takeovers: dict[str, int]
+    operator_gave_up: int
+    counters: dict[str, int]
+    recording: str | None
+
+    @property
+    def successes(self) -> int:
+        return sum(r.outcome == Outcome.SUCCESS.value for r in self.episodes)
+
+    def summary(self) -> dict[str, Any]:
+        n = len(self.episodes)
+        return {
+            "episodes": n,
+            "successes": self.successes,
+            "success_rate": self.successes / n if n else float("nan"),
+            "transitions": self.transitions,
+            "human_transitions": sum(r.human_steps for r in self.episodes),
+            "wall_s": self.wall_s,
+            "sim_s": self.sim_s,
+            "realtime_factor": self.sim_s / self.wall_s if self.wall_s > 0 else float("nan"),
+            "operator_takeovers": self.operator_takeovers,
+            "operator_gave_up": self.operator_gave_up,
+            "recording": self.recording,
+        }
+
+
+def run_sim_session(
+    config: SimSessionConfig, policy: Policy | None = None, sinks: tuple[LoopSink, ...] = ()
+) -> SimSessionReport:
+    spec = task_spec(config.task)
+    clock = SimulatedClock()
+    cal = Calibration.nominal()
+    log = EpisodeLog(config.episodes, config.successes, config.steps)
+    with ExitStack() as stack:
+        d = open_devices(DevicesConfig(glove_seed=config.seed), stack, clock=clock, task=config.task)
+        rig = d.robot
+        assert isinstance(rig, SimRig)
+        task = sim_task(rig, spec, seed=config.seed)
+        assert task is not None
+        reset = EpisodeReset(rig, spec, task)
+        reset()
+        expert = sim_expert(spec, seed=config.seed + 1000, noisy=config.expert_noise)
+        hooks = operator_hooks(rig, spec, task)
+        operator = SimulatedOperator(
+            d, rig, spec, task.state, expert, hooks.watch, role=config.role, config=config.operator_config,
+            seed=config.seed + 2000, mirror_postures=hooks.mirror_postures,
+            object_graspable=hooks.graspable, object_lifted=hooks.lifted,
+        )  # fmt: skip
+        operator.enabled = config.operator
+        sink: LoopSink = TeeSink(log, *sinks) if sinks else log
+        recording = None
+        if config.record is not None:
+            meta = SessionMetadata(
+                task=config.task,
+                robot="sim",
+                devices={"glove": "standin", "spacemouse": "standin", "pedal": "standin", "operator": config.role},
+                calibration=cal.to_json(),
+                method=config.method,
+            )
+            rec = stack.enter_context(SessionRecorder(session_path(config.record, config.task), meta))
+            sink = TeeSink(sink, rec)
+            recording = str(rec.path)
+        loop = TeleopLoop(
+            rig, d.glove, d.spacemouse, d.pedal, make_retargeter("hybrid", cal), spec,
+            policy=policy or HoldPolicy(),
+            config=LoopConfig(pedal_enabled=config.operator, freeze_gc=False, gil_switch_interval_s=None),
+            sink=sink, on_tick=operator.on_tick, task_state=task.state, task_monitor=task,
+            on_episode_end=operator.on_episode_end, reset_robot=reset, clock=clock,
+        )  # fmt: skip
+        log.loop = loop
+        t0 = time.perf_counter()
+        report = loop.run()
+        wall = time.perf_counter() - t0
+    if report.stopped_by.startswith("error"):
+        raise RuntimeError(f"simulated session stopped: {report.stopped_by}")
+    return SimSessionReport(
+        episodes=log.records,
+        transitions=log.transitions,
+        wall_s=wall,
+        sim_s=clock.now(),
+        operator_takeovers=dict(operator.takeovers),
+        operator_gave_up=operator.gave_up,
+        counters=dict(report.counters),
+        recording=recording,
+    )
+
+
+def record_demos(
+    task: str, n: int, output: str | Path, seed: int = 0, max_episodes: int | None = None
+) -> SimSessionReport:
+    """`whirl demos`: a scripted expert teleoperates through the stand-ins until `n` episodes succeeded
+    (at most `max_episodes`, default 2n); every episode is recorded, failures included (their outcome says so)."""
+    cfg = SimSessionConfig(
+        task=task, episodes=max_episodes or 2 * n, successes=n, role="demonstrate", seed=seed, record=str(output),
+        method="demonstration",
+    )  # fmt: skip
+    return run_sim_session(cfg)
