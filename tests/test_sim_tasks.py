@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 
+from retarget.errors import ConfigError
 from teleop.episode import Outcome
 from teleop.record import schema as S
 from teleop.record.reader import read_session
+from teleop.sim.pick_expert import (
+    ERGO_GRASP,
+    PickCubeExpert,
+    PickExpertConfig,
+    PickHarness,
+    cube_hand_contacts,
+    cube_penetration,
+    evaluate_expert,
+    run_episode,
+)
 from teleop.sim.rig import SimRig
-from teleop.sim.tasks import TASK_STATE_DIM, PickCube
+from teleop.sim.tasks import GRASP_OFFSET_M, TASK_STATE_DIM, PickCube
 from teleop.workspace import task_spec
 from tools.teleop_run import TeleopRunConfig, run_teleop
 
@@ -31,7 +43,7 @@ def test_pick_cube_success_failure_and_reset() -> None:
     fb = pick(arm, hand)
     assert fb.done and fb.reward == 0.0 and fb.outcome is Outcome.FAILURE
     spots = np.array([pick.reset() for _ in range(50)])
-    centre = np.asarray(TASK.reset_ee_m[:2])
+    centre = pick.placement_centre
     assert np.all(np.abs(spots - centre) <= TASK.object_randomization_m + 1e-12)
     assert spots.std(axis=0).min() > 0.03  # randomised, not fixed
     assert abs(pick.state()[2] - rest[2]) < 1e-12 and not pick(arm, hand).done
@@ -43,3 +55,74 @@ def test_teleop_observes_the_cube(tmp_path) -> None:
     obs = np.array(s.messages[S.TRANSITION.topic][0]["obs"])
     assert obs.shape == (36 + TASK_STATE_DIM,)
     np.testing.assert_allclose(obs[36:39], (0.5, 0.0, 0.025), atol=0.01)  # the cube at its initial spot
+
+
+def test_placements_inside_the_documented_region_and_reproducible() -> None:
+    pick = PickCube(SimRig(), TASK, seed=7)
+    lo, hi = pick.placement_region()
+    # The documented region (teleop/sim/tasks.py): x 0.305..0.465, y -0.023..0.187 m.
+    np.testing.assert_allclose(lo, (0.305, -0.023), atol=1e-9)
+    np.testing.assert_allclose(hi, (0.465, 0.187), atol=1e-9)
+    spots = np.array([pick.reset() for _ in range(200)])
+    assert np.all(spots >= lo - 1e-12) and np.all(spots <= hi + 1e-12)
+    assert np.all(np.abs(spots - pick.placement_centre) <= TASK.object_randomization_m + 1e-12)
+    # The flange that grasps each spot lies 1 cm inside the workspace box.
+    flange = spots - np.asarray(GRASP_OFFSET_M)
+    assert np.all(flange >= np.asarray(TASK.workspace.lo[:2]) + 0.01 - 1e-9)
+    assert np.all(flange <= np.asarray(TASK.workspace.hi[:2]) - 0.01 + 1e-9)
+    assert (spots.max(axis=0) - spots.min(axis=0)).min() > 0.15  # spread over the region
+    again = PickCube(SimRig(), TASK, seed=7)
+    np.testing.assert_array_equal(spots, np.array([again.reset() for _ in range(200)]))
+    other = PickCube(SimRig(), TASK, seed=8)
+    assert not np.allclose(spots[:5], np.array([other.reset() for _ in range(5)]))
+
+
+def test_expert_picks_random_placements() -> None:
+    r = evaluate_expert(10, seed=0)
+    assert r["successes"] >= 9, r["failures"]
+    assert max(r["steps"]) < 200  # < 10 s at 20 Hz
+    assert r["min_margin_m"] > 0.009  # commanded and measured flange ~1 cm inside the workspace box
+    assert r["max_penetration_m"] < 0.005
+    assert r["max_tilt_deg"] < 2.0  # the flange keeps the reset orientation
+
+
+def test_noisy_expert_still_picks() -> None:
+    cfg = PickExpertConfig(approach_noise_m=0.015, speed_noise=0.5, grasp_blend=1.0)
+    r = evaluate_expert(4, seed=50, config=cfg)
+    assert r["successes"] >= 3, r["failures"]
+    assert r["min_margin_m"] > 0.009
+
+
+def test_grasped_cube_is_held_by_contact_not_penetration() -> None:
+    h = PickHarness(TASK, seed=3)
+    expert = PickCubeExpert(TASK, seed=3)
+    ep = run_episode(h, expert)
+    assert ep.success, ep.reason
+    z_lifted = h.pick.state()[2]
+    # Keep holding the cube up for 1 s: it stays in the hand, on the finger pads.
+    for _ in range(20):
+        cmd = expert(h.pick.state(), h.rig.arm.state(), h.rig.hand.state())
+        assert cmd.phase in ("lift", "done")
+        h.step(cmd)
+    z = h.pick.state()[2]
+    assert z > 0.025 + 0.05 and z > z_lifted - 0.005
+    touching = set(cube_hand_contacts(h.rig))
+    assert {"hand/th_pad", "hand/if_pad"} <= touching, touching
+    assert cube_penetration(h.rig) < 0.005
+    table = mujoco.mj_name2id(h.rig.model, mujoco.mjtObj.mjOBJ_GEOM, "table_top")
+    cube = mujoco.mj_name2id(h.rig.model, mujoco.mjtObj.mjOBJ_GEOM, "cube_geom")
+    pairs = {(int(c.geom1), int(c.geom2)) for c in h.rig.data.contact[: h.rig.data.ncon]}
+    assert (table, cube) not in pairs and (cube, table) not in pairs
+
+
+def test_expert_commands_and_config() -> None:
+    rig = SimRig()
+    pick = PickCube(rig, TASK, seed=0)
+    expert = PickCubeExpert(TASK, seed=0)
+    cmd = expert(pick.state(), rig.arm.state(), rig.hand.state())
+    assert cmd.p_target.shape == (3,) and cmd.ergonomics.shape == (20,) and cmd.phase == "approach"
+    assert TASK.workspace.contains(cmd.p_target)
+    assert ERGO_GRASP.shape == (20,) and np.all(np.abs(ERGO_GRASP) <= 90.0)
+    for bad in ({"speed_scale": 0.0}, {"approach_noise_m": -0.01}, {"grasp_blend": 1.5}, {"close_steps": 0}):
+        with pytest.raises(ConfigError):
+            PickExpertConfig(**bad)  # type: ignore[arg-type]

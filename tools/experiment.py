@@ -162,6 +162,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     path = Path(out) / "cells" / f"{method}_seed{seed}.json"
     if path.is_file():
         return dict(json.loads(path.read_text()))
+    path.parent.mkdir(parents=True, exist_ok=True)
     _worker_init()
     sdir = Path(out) / f"seed{seed}"
     torch.manual_seed(seed)

@@ -185,6 +185,7 @@ class SimulatedOperator:
         self._pressed = False
         self._why: Why | None = None
         self._v_cmd = np.zeros(3)
+        self._goal_prev: NDArray[np.float64] | None = None
         self._noticed_at: float | None = None
         self._pending: Why | None = None
         self._press_t = 0.0
@@ -226,6 +227,7 @@ class SimulatedOperator:
             self._release(self.rig.clock())
         if self.role == "demonstrate":
             self.expert.reset()
+            self._goal_prev = None
             self.devices.glove_posture.set_ergonomics(self._open)  # type: ignore[union-attr]
         self._pending = None
         self._noticed_at = None
@@ -318,6 +320,7 @@ class SimulatedOperator:
             self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
         self.expert.reset()
         self._plan = None
+        self._goal_prev = None
         self.pedal.press(now, bounces=c.bounces)
         self._pressed = True
         self.takeovers[why.value] += 1
@@ -340,7 +343,10 @@ class SimulatedOperator:
             goal = np.clip(self._plan.p_target, self.box_lo, self.box_hi)
             ergo = self._plan.ergonomics
         v_max = self.sm_config.max_linear_speed_mps
-        self._v_cmd = np.clip(self.config.gain * (goal - p), -v_max, v_max) * self._gain
+        # Follow the plan: its own motion (feed-forward) plus a correction of what is seen to lag.
+        v_ff = np.zeros(3) if self._goal_prev is None else (goal - self._goal_prev) / 0.05
+        self._goal_prev = goal
+        self._v_cmd = np.clip(v_ff + self.config.gain * (goal - p), -v_max, v_max) * self._gain
         if ergo is not None:
             self.devices.glove_posture.set_ergonomics(np.asarray(ergo) + self._posture_offset)  # type: ignore[union-attr]
 

@@ -4,7 +4,7 @@
 cabinet for the drawer family); `sim_task(rig, spec)` returns the task object that observes the object's
 state and judges success from the simulator (`PickCube`, `PullDrawer`), or None when the task has no
 simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose (`tab:workspace`; the joint
-posture is solved once by IK), opens the hand and re-randomises the objects: what an operator does
+posture is solved once by IK), opens the hand (the calibration's open posture) and re-randomises the objects: what an operator does
 between real episodes, done here by teleporting.
 """
 
@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration.reference import REFERENCE_Q
 from retarget.errors import ConfigError
 from teleop.episode import Outcome, TaskFeedback
 from teleop.interfaces import ArmState, HandState
@@ -92,7 +93,9 @@ class EpisodeReset:
     def __init__(self, rig: SimRig, spec: TaskSpec, task: SimTask | None) -> None:
         self.rig, self.task = rig, task
         self.q_arm = solve_reset_posture(rig, spec.T_reset)
-        self.q_hand = np.asarray(rig.config.q_hand_home, dtype=np.float64)
+        # The LEAP's "open" calibration posture: what an operator's open hand retargets to, so the pedal's
+        # rebase at the start of an episode (paper eq:teleop_rebase) adds no offset for an open glove.
+        self.q_hand = np.asarray(REFERENCE_Q["open"], dtype=np.float64)
         self.resets = 0
 
     def __call__(self) -> None:

@@ -385,7 +385,7 @@ def _set_options(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     spec.stat.extent = 1.0
 
 
-def build_scene(config: SceneConfig | None = None, **overrides: object) -> Scene:
+def build_scene(config: SceneConfig | None = None, /, **overrides: object) -> Scene:
     """Build and compile the workcell.
 
     `build_scene()` gives the default scene; fields of `SceneConfig` may be passed as keywords
