@@ -24,8 +24,8 @@ from retarget.errors import ConfigError
 from teleop.camera import Camera
 from teleop.clock import Clock
 from teleop.errors import DeviceConnectionError
-from teleop.glove.manus_zmq import ManusZmqConfig, ManusZmqGlove
 from teleop.glove.live_standin import GlovePostureState, LiveGlovePublisher
+from teleop.glove.manus_zmq import ManusZmqConfig, ManusZmqGlove
 from teleop.glove.standin_process import GlovePublisherProcess
 from teleop.interfaces import Glove, Pedal, Robot, SpaceMouse
 from teleop.pedal import EvdevPedal, PedalConfig

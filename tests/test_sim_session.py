@@ -111,3 +111,77 @@ def test_operator_takes_over_before_the_workspace_box_is_left_and_releases_insid
     assert len(ends) >= 1
     assert all(sink.items[i + 1].obs[14] <= hi for i in ends)
     assert rep.episodes[0].human_steps == int(labels.sum())
+
+
+class DroppingPolicy:
+    """Picks the cube like the expert (its plan, retargeted), then stops and opens its fingers once the cube is
+    2.5 cm up: it drops the object while it is still graspable, the second situation of the operator's procedure."""
+
+    def __init__(self) -> None:
+        from calibration.calibration import Calibration
+        from retarget import make_retargeter
+        from retarget.synthetic_glove import HumanHand
+        from teleop.sim.pick_expert import PickCubeExpert
+
+        self.spec = task_spec("pick_cube")
+        self.expert = PickCubeExpert(self.spec)
+        self.retargeter = make_retargeter("hybrid", Calibration.nominal())
+        self.human = HumanHand()
+        self.k = 0
+        self.rest_z: float | None = None
+        self.dropped = False
+        self.t = 0.0
+
+    def reset(self) -> None:
+        self.expert.reset()
+        self.rest_z = None
+
+    def __call__(self, obs: np.ndarray) -> PolicyOutput:
+        from calibration.reference import REFERENCE_Q
+        from retarget.glove import GloveSample
+        from teleop.action import rotvec_to_matrix
+        from teleop.interfaces import ArmState, HandState
+
+        self.t += 0.05
+        T = np.eye(4)
+        T[:3, :3] = self.spec.R_reset @ rotvec_to_matrix(obs[17:20])
+        T[:3, 3] = obs[14:17]
+        arm = ArmState(self.t, obs[0:7], obs[7:14], T)
+        hand = HandState(self.t, obs[20:36], np.zeros(16), np.zeros(16))
+        cube = obs[36:43]
+        if self.rest_z is None:
+            self.rest_z = float(cube[2])
+        cmd = self.expert(cube, arm, hand)
+        res = self.retargeter.retarget(GloveSample(self.t, cmd.ergonomics, self.human.fingertips(cmd.ergonomics)))
+        q = res.q if res.ok else obs[20:36]
+        if cube[2] > self.rest_z + 0.025 and not self.dropped:
+            self.dropped = True
+            self.p_hold = obs[14:17].copy()  # stop and let go
+        a = np.empty(ACTION_DIM)
+        a[ARM_POS] = self.p_hold if self.dropped else cmd.p_target
+        a[ARM_ROT] = 0.0
+        if self.dropped:  # the fingers let go (opened), the thumb stays
+            q = obs[20:36].copy()
+            q[:12] = REFERENCE_Q["open"][:12]
+        a[HAND] = q
+        return PolicyOutput(a, prior_action=a.copy())
+
+
+def test_operator_recovers_a_dropped_cube_and_releases_once_it_is_held_again() -> None:
+    sink = Transitions()
+    policy = DroppingPolicy()
+    rep = run_sim_session(SimSessionConfig(task="pick_cube", episodes=1, seed=2), policy, sinks=(sink,))
+    assert policy.dropped
+    assert rep.operator_takeovers["drop"] >= 1 and rep.operator_takeovers["workspace"] == 0
+    labels = np.array([t.label for t in sink.items])
+    first = int(np.argmax(labels))
+    z = np.array([t.obs[38] for t in sink.items])
+    rest = z[0]
+    # The policy had lifted the cube and let it fall before the operator took over (no preemptive correction).
+    assert z[:first].max() > rest + 0.02
+    assert labels[: int(np.argmax(z > rest + 0.02))].sum() == 0
+    # The operator re-grasped it: while it drove, the cube was lifted again, then it let go.
+    human = np.flatnonzero(labels)
+    assert z[human].max() > rest + 0.015
+    # ... and let go once it was held again: a human segment followed by the policy's.
+    assert np.any((labels[:-1] == 1) & (labels[1:] == 0))

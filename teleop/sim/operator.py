@@ -98,6 +98,15 @@ class OperatorConfig:
             raise ConfigError("gain and max_takeover_s must be > 0, report_every and held_links >= 1")
 
 
+#: (glove ergonomics slice, LEAP motors) per finger: thumb, index, middle, ring.
+_FINGER_SLICES: tuple[tuple[slice, slice], ...] = (
+    (slice(0, 4), slice(12, 16)),
+    (slice(4, 8), slice(0, 4)),
+    (slice(8, 12), slice(4, 8)),
+    (slice(12, 16), slice(8, 12)),
+)
+
+
 class Why(enum.Enum):
     WORKSPACE = "workspace"
     DROP = "drop"
@@ -200,15 +209,29 @@ class SimulatedOperator:
         self.enabled = True  # False: never press (autonomous evaluation)
         self.takeovers: dict[str, int] = {w.value: 0 for w in Why}
         self.gave_up = 0
+        self.cancelled = 0
 
     # -- set-up --------------------------------------------------------------------------------------
     @staticmethod
     def _mirror_table(keys: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Glove postures (S, 20) along the path through the key postures (open -> ... -> grasp) and their
-        retargeted LEAP postures (S, 16): to shape the hand like the robot's before pressing."""
+        """Glove postures (S, 20) and their retargeted LEAP postures (S, 16), to shape the glove like the robot's
+        hand before pressing: the path through the key postures (open -> ... -> grasp), plus grids of thumb
+        angles and of finger flexions spanning them (the hand can be anywhere after a policy's drop)."""
         retargeter = make_retargeter("hybrid", Calibration.nominal())
         hand = HumanHand()
         ergos = [(1 - s) * a + s * b for a, b in itertools.pairwise(keys) for s in np.linspace(0.0, 1.0, 11)]
+        K = np.stack(keys)
+        lo, hi = K.min(0) - 10.0, K.max(0) + 10.0
+        base = keys[0]
+        for grid in itertools.product(*(np.linspace(lo[i], hi[i], 6) for i in range(4))):  # thumb
+            e = base.copy()
+            e[0:4] = grid
+            ergos.append(e)
+        for mcp, pip, dip in itertools.product(*(np.linspace(max(0.0, lo[5 + j]), hi[5 + j], 7) for j in range(3))):
+            e = base.copy()
+            for f in range(1, 5):  # the same flexion on every finger: each is mapped on its own
+                e[4 * f + 1 : 4 * f + 4] = (mcp, pip, dip)
+            ergos.append(e)
         qs = []
         for k, ergo in enumerate(ergos):
             res = retargeter.retarget(GloveSample(float(k), ergo, hand.fingertips(ergo)))
@@ -216,8 +239,14 @@ class SimulatedOperator:
         return np.asarray(ergos), np.asarray(qs)
 
     def _mirror_posture(self, q_hand: NDArray[np.float64]) -> NDArray[np.float64]:
-        err = np.nansum((self._mirror_q - q_hand) ** 2, axis=1)
-        return self._mirror_ergo[int(np.argmin(err))].copy()
+        """Per finger, the table posture whose retargeted joints are nearest the robot's (the retargeter maps
+        each non-thumb finger on its own, the thumb from the thumb's angles)."""
+        ergo = np.empty(20)
+        for ergo_idx, motors in _FINGER_SLICES:
+            err = np.nansum((self._mirror_q[:, motors] - q_hand[motors]) ** 2, axis=1)
+            ergo[ergo_idx] = self._mirror_ergo[int(np.argmin(err)), ergo_idx]
+        ergo[16:20] = ergo[12:16]  # the pinky (not on the LEAP) follows the ring finger
+        return ergo
 
     # -- the loop's hooks ----------------------------------------------------------------------------
     def on_episode_end(self, outcome: object = None) -> None:
@@ -292,10 +321,21 @@ class SimulatedOperator:
             if why is not None:
                 lo, hi = self.config.reaction_delay_s
                 self._pending, self._noticed_at = why, now + float(self.rng.uniform(lo, hi))
-                self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
-        elif self._noticed_at is not None and now >= self._noticed_at:
+            return
+        # Meanwhile the operator shapes its gloved hand like the robot's (the press rebases on it) and
+        # steps on the pedal once the reaction time has passed and its hand has settled.
+        self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
+        if self._noticed_at is not None and now >= self._noticed_at and self._glove_settled():
             why, self._pending, self._noticed_at = self._pending, None, None
+            if why is Why.DROP and self.object_graspable is not None and not self.object_graspable():
+                self.cancelled += 1  # it rolled out of reach meanwhile: nothing left to rescue
+                return
             self._press(now, why, hand)
+
+    def _glove_settled(self, tol_deg: float = 4.0) -> bool:
+        live, target = self.devices.glove_live, self.devices.glove_posture
+        assert live is not None and target is not None
+        return bool(np.abs(live.ergonomics - target.target()).max() <= tol_deg)
 
     def _averted(self, now: float, arm: ArmState) -> bool:
         if self._why is Why.DEMO:
@@ -316,8 +356,6 @@ class SimulatedOperator:
         self._press_t = now
         self._gain = np.clip(self.rng.normal(1.0, c.gain_error, 3), 0.5, 1.5)
         self._posture_offset = self.rng.normal(0.0, c.posture_noise_deg, 20)
-        if why is not Why.DEMO:
-            self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
         self.expert.reset()
         self._plan = None
         self._goal_prev = None
