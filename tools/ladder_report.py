@@ -88,7 +88,7 @@ def success_table(cells: dict[str, dict[int, dict[str, Any]]], methods: Sequence
         for rho, _ in rho_traces(cells[m]).values():
             final_rho.append(float(rho[-1]))
         train_success = [
-            float(np.mean([e["outcome"] == "success" for e in r.get("train_episodes", [])] or [np.nan]))
+            float(np.mean([e["outcome"] == "success" for e in eps])) if (eps := r.get("train_episodes")) else None
             for r in cells[m].values()
         ]
         rows.append({
