@@ -43,26 +43,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.calibration import Calibration
-from retarget import make_retargeter
 from retarget.errors import ConfigError
-from retarget.glove import GloveSample
-from retarget.synthetic_glove import HumanHand, posture
+from retarget.synthetic_glove import posture
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
-from teleop.safety import HandRateLimiter
 from teleop.sim.drawer import Drawer, PullDrawer, PullDrawerConfig, drawer_scene
-from teleop.sim.pick_expert import ExpertCommand
-from teleop.sim.registry import solve_reset_posture
+from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene
 from teleop.workspace import TASKS, TaskSpec
 
 #: SpaceMouse full deflection: 0.1 m/s per axis, integrated at 20 Hz.
-MAX_STEP_M = 0.1 * 0.05
-CONTROL_HZ = 20.0
-HAND_HZ = 120.0
-HAND_SUBSTEPS = 6  # 120 Hz hand ticks per 20 Hz step
 
 
 def _ergo(thumb: tuple[float, ...], finger: tuple[float, float, float]) -> NDArray[np.float64]:
@@ -247,14 +238,8 @@ class DrawerEpisode:
     phases: dict[str, int] = field(default_factory=dict)  # first step of each phase
 
 
-def box_margin(p: NDArray[np.float64], task: TaskSpec) -> float:
-    """Signed distance of `p` to the workspace box's faces [m] (> 0 inside)."""
-    lo, hi = np.asarray(task.workspace.lo), np.asarray(task.workspace.hi)
-    return float(min((p - lo).min(), (hi - p).min()))
-
-
-class DrawerHarness:
-    """The real loop's command path around a `SimRig` + `PullDrawer` (see the module docstring)."""
+class DrawerHarness(ExpertHarness):
+    """`ExpertHarness` on a fresh `SimRig` + `PullDrawer`."""
 
     def __init__(
         self,
@@ -264,52 +249,10 @@ class DrawerHarness:
         scene: Scene | None = None,
         task_config: PullDrawerConfig | None = None,
     ) -> None:
-        self.task = task = task or TASKS["pull_drawer"]
-        self.rig = SimRig(scene if scene is not None else drawer_scene(cameras=False))
-        self.rig.connect()
-        self.pull = PullDrawer(self.rig, task, task_config, seed=seed)
-        self.q_reset = solve_reset_posture(self.rig, task.T_reset)
-        self.retargeter = make_retargeter("hybrid", Calibration.nominal())
-        self.human = HumanHand()
-        self.limiter = HandRateLimiter(8.0, 1.0 / HAND_HZ)
-        self._alpha = 1.0 - math.exp(-1.0 / (HAND_HZ * glove_tau_s)) if glove_tau_s > 0 else 1.0
-        n = round(1.0 / (CONTROL_HZ * self.rig.dt))
-        base, extra = divmod(n, HAND_SUBSTEPS)
-        self._substeps = [base + (1 if k >= HAND_SUBSTEPS - extra else 0) for k in range(HAND_SUBSTEPS)]
-        self._T = np.eye(4)
-        self._T[:3, :3] = task.R_reset
-        self._ergo = ERGO_OPEN.copy()
-        self._p_cmd = np.zeros(3)
-        self.t = 0.0
-
-    def reset(self) -> None:
-        """Arm at the task's reset pose (held), hand open, drawer closed, cabinet at a new random spot."""
-        rig = self.rig
-        rig.reset(self.q_reset)
-        self.pull.reset()
-        self._ergo = ERGO_OPEN.copy()
-        self.retargeter.reset()
-        q0 = rig.hand.state().q
-        self.limiter.reset(q0)
-        self.retargeter.seed(q0)
-        self._p_cmd = rig.arm.state().T_base_ee[:3, 3].copy()
-
-    def step(self, cmd: ExpertCommand) -> None:
-        """One 20 Hz step: SpaceMouse-rate arm target, six 120 Hz glove -> retarget -> rate-limit ticks."""
-        rig = self.rig
-        self._p_cmd += np.clip(cmd.p_target - self._p_cmd, -MAX_STEP_M, MAX_STEP_M)
-        self._T[:3, 3] = self._p_cmd
-        rig.arm.command_pose(self._T)
-        for n in self._substeps:
-            self._ergo += self._alpha * (cmd.ergonomics - self._ergo)
-            self.t += 1.0 / HAND_HZ
-            res = self.retargeter.retarget(GloveSample(self.t, self._ergo, self.human.fingertips(self._ergo)))
-            rig.hand.command(self.limiter(res.q))
-            rig.step(n)
-
-    @property
-    def p_cmd(self) -> NDArray[np.float64]:
-        return self._p_cmd.copy()
+        task = task or TASKS["pull_drawer"]
+        rig = SimRig(scene if scene is not None else drawer_scene(cameras=False))
+        self.pull = PullDrawer(rig, task, task_config, seed=seed)
+        super().__init__(task, rig, self.pull, ERGO_OPEN, glove_tau_s)
 
 
 def run_episode(h: DrawerHarness, expert: PullDrawerExpert, horizon: int | None = None) -> DrawerEpisode:

@@ -47,24 +47,15 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.calibration import Calibration
-from retarget import make_retargeter
 from retarget.errors import ConfigError
-from retarget.glove import GloveSample
-from retarget.synthetic_glove import HumanHand
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
-from teleop.safety import HandRateLimiter
+from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene, build_scene
 from teleop.sim.tasks import GRASP_OFFSET_M, PickCube
 from teleop.workspace import TASKS, TaskSpec
 
-#: SpaceMouse full deflection: 0.1 m/s per axis (teleop/spacemouse.py), integrated at 20 Hz.
-MAX_STEP_M = 0.1 * 0.05
-CONTROL_HZ = 20.0
-HAND_HZ = 120.0
-HAND_SUBSTEPS = 6  # 120 Hz hand ticks per 20 Hz step
 #: Flange height at the grasp [m]: the cube's centre (0.025 m) is then 0.18 m below the flange.
 GRASP_HEIGHT_M = 0.205
 
@@ -131,13 +122,6 @@ class PickExpertConfig:
             raise ConfigError("xy_tolerance_m must be in (0, 0.05] m and box_margin_m in [0, 0.05] m")
         if len(self.grasp_offset_m) != 2 or not all(math.isfinite(v) for v in self.grasp_offset_m):
             raise ConfigError(f"grasp_offset_m must be 2 finite values [m], got {self.grasp_offset_m}")
-
-
-@dataclass(frozen=True)
-class ExpertCommand:
-    p_target: NDArray[np.float64]  # (3,) [m] flange target position, base frame (inside the workspace box)
-    ergonomics: NDArray[np.float64]  # (20,) [deg] the glove posture the operator's hand makes
-    phase: str  # approach, descend, close, lift, done
 
 
 #: Fingertips of the pre-grasp posture below the flange [m] (the lowest: the thumb).
@@ -218,12 +202,6 @@ class _Episode:
     phases: dict[str, int] = field(default_factory=dict)
 
 
-def _box_margin(p: NDArray[np.float64], task: TaskSpec) -> float:
-    """Signed distance of `p` to the workspace box's faces (> 0 inside) [m]."""
-    lo, hi = np.asarray(task.workspace.lo), np.asarray(task.workspace.hi)
-    return float(min((p - lo).min(), (hi - p).min()))
-
-
 def _tilt_deg(T: NDArray[np.float64], R_ref: NDArray[np.float64]) -> float:
     """Angle between the flange's rotation and `R_ref` [deg]."""
     c = (np.trace(R_ref.T @ T[:3, :3]) - 1.0) / 2.0
@@ -257,55 +235,13 @@ def cube_hand_contacts(rig: SimRig, body: str = "cube") -> list[str]:
     return out
 
 
-class PickHarness:
-    """The real loop's command path around a `SimRig` + `PickCube` (see the module docstring)."""
+class PickHarness(ExpertHarness):
+    """`ExpertHarness` on a fresh `SimRig` + `PickCube`."""
 
     def __init__(self, task: TaskSpec, seed: int = 0, glove_tau_s: float = 0.12, scene: Scene | None = None) -> None:
-        self.task = task
-        self.rig = SimRig(scene if scene is not None else build_scene())
-        self.rig.connect()
-        self.pick = PickCube(self.rig, task, seed=seed)
-        self.retargeter = make_retargeter("hybrid", Calibration.nominal())
-        self.human = HumanHand()
-        self.limiter = HandRateLimiter(8.0, 1.0 / HAND_HZ)
-        self._alpha = 1.0 - math.exp(-1.0 / (HAND_HZ * glove_tau_s)) if glove_tau_s > 0 else 1.0
-        n = round(1.0 / (CONTROL_HZ * self.rig.dt))
-        base, extra = divmod(n, HAND_SUBSTEPS)
-        self._substeps = [base + (1 if k >= HAND_SUBSTEPS - extra else 0) for k in range(HAND_SUBSTEPS)]
-        self.t = 0.0
-
-    def reset(self, q_hand: NDArray[np.float64] | None = None) -> None:
-        """Arm at the task's reset pose (held), hand open, cube at a new random spot."""
-        rig, task = self.rig, self.task
-        rig.reset()
-        rig.arm.set_target(task.T_reset)
-        rig.step(int(2.0 / rig.dt))  # settle at the reset pose
-        self.pick.reset()
-        self._ergo = ERGO_OPEN.copy()
-        self.retargeter.reset()
-        q0 = rig.hand.state().q if q_hand is None else q_hand
-        self.limiter.reset(q0)
-        self.retargeter.seed(q0)
-        self._p_cmd = rig.arm.state().T_base_ee[:3, 3].copy()
-
-    def step(self, cmd: ExpertCommand) -> None:
-        """One 20 Hz step: SpaceMouse-rate arm target, six 120 Hz glove -> retarget -> rate-limit ticks."""
-        rig = self.rig
-        self._p_cmd += np.clip(cmd.p_target - self._p_cmd, -MAX_STEP_M, MAX_STEP_M)
-        T = np.eye(4)
-        T[:3, :3] = self.task.R_reset
-        T[:3, 3] = self._p_cmd
-        rig.arm.command_pose(T)
-        for n in self._substeps:
-            self._ergo += self._alpha * (cmd.ergonomics - self._ergo)
-            self.t += 1.0 / HAND_HZ
-            res = self.retargeter.retarget(GloveSample(self.t, self._ergo, self.human.fingertips(self._ergo)))
-            rig.hand.command(self.limiter(res.q))
-            rig.step(n)
-
-    @property
-    def p_cmd(self) -> NDArray[np.float64]:
-        return self._p_cmd.copy()
+        rig = SimRig(scene if scene is not None else build_scene())
+        self.pick = PickCube(rig, task, seed=seed)
+        super().__init__(task, rig, self.pick, ERGO_OPEN, glove_tau_s)
 
 
 def run_episode(h: PickHarness, expert: PickCubeExpert, horizon: int | None = None) -> _Episode:
@@ -320,10 +256,10 @@ def run_episode(h: PickHarness, expert: PickCubeExpert, horizon: int | None = No
         arm, hand = h.rig.arm.state(), h.rig.hand.state()
         cmd = expert(h.pick.state(), arm, hand)
         phases.setdefault(cmd.phase, k)
-        margin = min(margin, _box_margin(cmd.p_target, task), _box_margin(h.p_cmd, task))
+        margin = min(margin, box_margin(cmd.p_target, task), box_margin(h.p_cmd, task))
         h.step(cmd)
         T = h.rig.arm.state().T_base_ee
-        margin = min(margin, _box_margin(T[:3, 3], task))
+        margin = min(margin, box_margin(T[:3, 3], task))
         tilt = max(tilt, _tilt_deg(T, task.R_reset))
         if cmd.phase in ("lift", "done"):
             pen = max(pen, cube_penetration(h.rig))

@@ -3,9 +3,9 @@
 `sim_scene(task)` builds the workcell with that task's objects (the cube for the pick family, the drawer
 cabinet for the drawer family); `sim_task(rig, spec)` returns the task object that observes the object's
 state and judges success from the simulator (`PickCube`, `PullDrawer`), or None when the task has no
-simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose (`tab:workspace`; the joint
-posture is solved once by IK), opens the hand (the calibration's open posture) and re-randomises the objects: what an operator does
-between real episodes, done here by teleporting.
+simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose (`tab:workspace`; the
+joint posture is solved once by IK), opens the hand (the calibration's open posture) and re-randomises
+the objects: what an operator does between real episodes, done here by teleporting.
 """
 
 from __future__ import annotations
