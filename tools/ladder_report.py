@@ -126,24 +126,25 @@ def _figures(out: Path, cells: dict[str, dict[int, dict[str, Any]]], task: str) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made = []
-    fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
-    for m in ("residual_rl", "whirl"):
-        if m in cells:
-            _band_plot(ax, {s: t[0] for s, t in rho_traces(cells[m]).items()}, COLORS[m], LABELS[m])
-    ax.set_xlabel("training episode k")
-    ax.set_ylabel("rolling-5 intervention fraction rho_k")
-    ax.set_title(f"{task}: rho_k (lower is better), mean and min-max over seeds", fontsize=9)
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "rho_k.png")
-    plt.close(fig)
-    made.append("rho_k.png")
+    def rho_figure(name: str, methods: tuple[str, ...], title: str) -> str:
+        fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
+        for m in methods:
+            if m in cells:
+                _band_plot(ax, {s: t[0] for s, t in rho_traces(cells[m]).items()}, COLORS[m], LABELS[m])
+        ax.set_xlabel("training episode k")
+        ax.set_ylabel("rolling-5 intervention fraction rho_k")
+        ax.set_title(f"{task}: {title}", fontsize=9)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / name)
+        plt.close(fig)
+        return name
 
+    made = [rho_figure("rho_k.png", ("residual_rl", "whirl"), "rho_k (lower is better), mean and min-max over seeds")]
     fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
-    markers = {"whirl": "o", "residual_rl": "s", "whirl_ai0": "^"}
+    markers = {"whirl": "o", "residual_rl": "s"}
     for m in ("residual_rl", "whirl"):
         for s, (_, raw) in rho_traces(cells.get(m, {})).items():
             ax.plot(np.arange(1, len(raw) + 1), raw, marker=markers[m], ms=2.5, lw=0.6, color=COLORS[m], alpha=0.7,
@@ -157,22 +158,8 @@ def _figures(out: Path, cells: dict[str, dict[int, dict[str, Any]]], task: str) 
     fig.savefig(out / "raw_traces.png")
     plt.close(fig)
     made.append("raw_traces.png")
-
     if "whirl_ai0" in cells:
-        fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
-        for m in ("residual_rl", "whirl_ai0", "whirl"):
-            if m in cells:
-                _band_plot(ax, {s: t[0] for s, t in rho_traces(cells[m]).items()}, COLORS[m], LABELS[m])
-        ax.set_xlabel("training episode k")
-        ax.set_ylabel("rho_k")
-        ax.set_title(f"{task}: mechanism ablation", fontsize=9)
-        ax.set_ylim(bottom=0)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "ablation.png")
-        plt.close(fig)
-        made.append("ablation.png")
+        made.append(rho_figure("ablation.png", ("residual_rl", "whirl_ai0", "whirl"), "mechanism ablation"))
     return made
 
 
