@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import ctypes
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,11 +39,27 @@ from learning.networks import (
     WorldModelOutput,
     action_features,
     low_precision,
-    sync_low_precision_grads,
 )
 from learning.prior import BehaviourPrior
 from learning.replay import Batch
 from learning.synergy import SynergyBasis
+
+
+def retain_freed_memory() -> bool:
+    """glibc only: serve every tensor of the update from the heap and stop returning freed memory to the OS.
+
+    By default glibc maps each allocation above a (dynamic) threshold with mmap and unmaps it on free, and trims
+    the heap top, so each update's multi-MB gradients and activations arrive as fresh pages (thousands of page
+    faults an update, costly on VMs). Raising the mmap threshold to its 32 MiB maximum and the trim threshold to
+    1 GiB keeps the memory of one update for the next. Process-wide and idempotent; False where unavailable."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(M_TRIM_THRESHOLD, 1 << 30))
 
 
 @dataclass(frozen=True)
@@ -66,6 +84,8 @@ class WhirlAgent:
         prior: BehaviourPrior | None = None,
     ) -> None:
         self.config, self.obs_dim, self.prior = config, obs_dim, prior
+        if config.retain_memory:
+            retain_freed_memory()
         ac, res, wm = config.ac, config.residual, config.world_model
         W = synergy.components if isinstance(synergy, SynergyBasis) else synergy
         W_t = torch.as_tensor(np.asarray(W), dtype=torch.float32)
@@ -128,7 +148,10 @@ class WhirlAgent:
 
     def _low_precision(self) -> contextlib.AbstractContextManager[None]:
         dtype = torch.bfloat16 if self.config.bf16 else None
-        return low_precision([self.critic, self.target_critic, self.world_model], dtype)
+        mods: list[torch.nn.Module] = [self.critic, self.target_critic]
+        if self.config.method.use_world_model:  # (no cast of a model that the update does not use)
+            mods.append(self.world_model)
+        return low_precision(mods, dtype)
 
     # --- the losses of one update ---------------------------------------------------------------------------
     def losses(self, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
@@ -145,6 +168,7 @@ class WhirlAgent:
         c, wmc, res = self.config.ac, self.config.world_model, self.config.residual
         use_wm = self.config.method.use_world_model
         alpha = self.alpha.detach()
+        B = len(b)
         with self._low_precision():
             z = self.encode(b.obs)  # (B, d_z), gradient to the encoder (critic losses only)
             zd = z.detach()
@@ -152,39 +176,51 @@ class WhirlAgent:
                 z_next = self.encode(b.next_obs)
                 z_next_tgt = self.encode(b.next_obs, target=True)
                 nxt = self.actor(z_next, b.next_prior_action, generator=self.generator)
-                q_next = self.target_critic(z_next_tgt, self.features(nxt.action, b.next_prior_action))
+                feat_next = self.features(nxt.action, b.next_prior_action)
                 r = L.calibrate_real_reward(b.reward, wmc.r_succ, wmc.r_step) if c.calibrate_td_reward else b.reward
-                y_td = L.td_target(r, b.done, q_next, nxt.log_prob, alpha, c.gamma)
             pi: ActorSample = self.actor(zd, b.prior_action, generator=self.generator)
             feat_real = self.features(b.action, b.prior_action)
             feat_pi = self.features(pi.action, b.prior_action)  # gradient to the actor
+            feat_pi_d = feat_pi.detach()
             parts: dict[str, Tensor] = {}
             l_wm: Tensor | None = None
             l_wmc: Tensor | None = None
             l_wma: Tensor | None = None
             if use_wm:
-                B = len(b)
-                q_both = self.critic(torch.cat([z, z]), torch.cat([feat_real, feat_pi.detach()]))
-                q_data, q_prop = q_both[:, :B], q_both[:, B:]
-                out_real = self.world_model(zd, feat_real)  # WM training
-                out_pi = self.world_model(zd, feat_pi, detach=True)  # actor path: parameters as constants
+                # ONE world-model call: rows [0, B) the data (trains the model), rows [B, 2B) the actor's
+                # proposal (the model as a constant, gradient to the action only)
+                out = self.world_model(
+                    torch.cat([zd, zd]), torch.cat([feat_real, feat_pi]), param_rows=B, input_rows_from=B
+                )
+                out_real, out_pi = out.split(B)
                 l_wm, parts = L.world_model_loss(
                     out_real.z_next, z_next, out_real.reward_logit, b.reward, out_real.done_logit, b.done,
                     out_real.intervention_logit, b.next_label, b.mask,
                 )  # fmt: skip
                 t = self.wm_terms(out_pi)
-                with torch.no_grad():
-                    q_imag = self.target_critic(out_pi.z_next_mean.detach(), feat_pi.detach())
+                with torch.no_grad():  # ONE target-critic call: the real next state and the imagined one
+                    q_tgt = self.target_critic(
+                        torch.cat([z_next_tgt, out_pi.z_next_mean.detach()]), torch.cat([feat_next, feat_pi_d])
+                    )
+                    q_next, q_imag = q_tgt.split(B, dim=1)
                     y_imag = L.imagined_target(t.r_hat.detach(), t.d_hat.detach(), q_imag, c.gamma)
+                # ONE critic call: rows [0, 2B) train the critic and encoder (data, detached proposal), rows
+                # [2B, 3B) the actor's Q (critic as a constant on the detached latent, gradient to the action)
+                q_all = self.critic(torch.cat([z, z, zd]), torch.cat([feat_real, feat_pi_d, feat_pi]), param_rows=2 * B)
+                q_data, q_prop, q_pi = q_all.split(B, dim=1)
                 l_wmc = L.critic_wm_loss(q_prop, y_imag, t.gate.detach())
                 alpha_i = self.config.alpha_i
                 J = L.wm_utility(t.r_hat, t.d_hat, t.p_intv, t.u, c.alpha_d, alpha_i, c.alpha_u)
                 l_wma = L.actor_wm_loss(t.gate, J)
             else:
-                q_data = self.critic(z, feat_real)
+                with torch.no_grad():
+                    q_next = self.target_critic(z_next_tgt, feat_next)
+                q_all = self.critic(torch.cat([z, zd]), torch.cat([feat_real, feat_pi]), param_rows=B)
+                q_data, q_pi = q_all.split(B, dim=1)
+            with torch.no_grad():
+                y_td = L.td_target(r, b.done, q_next, nxt.log_prob, alpha, c.gamma)
             l_td = L.critic_td_loss(q_data, y_td)
             l_critic = L.critic_loss(l_td, l_wmc, c.lambda_c)
-            q_pi = self.critic(zd, feat_pi, detach=True)
             k = self._penalty_scale()
             l_actor = L.actor_loss(
                 q_pi, pi.log_prob, alpha, pi.delta_arm, pi.z_hand, k * res.alpha_arm, k * res.alpha_hand
@@ -230,10 +266,8 @@ class WhirlAgent:
         return dict(zip(names, values, strict=True))
 
     def backward(self, total: Tensor) -> None:
-        """total.backward(), then the bf16 shadow weights' gradients onto the fp32 parameters."""
+        """total.backward() (the low-precision layers deliver their gradients to the fp32 parameters)."""
         total.backward()
-        if self.config.bf16:
-            sync_low_precision_grads([self.critic, self.world_model])
 
     def target_update(self) -> None:
         """Polyak: target <- target + tau (online - target), critic and encoder."""

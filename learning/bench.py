@@ -1,16 +1,21 @@
 """Update-rate bench: one full update (critic + world model + actor + temperature) at the paper's sizes.
 
 `run_bench(steps)` times `WhirlAgent.update` on replay batches of 128 from a synthetic `TransitionBatch`, for
-`whirl` and the model-free `residual_rl`, per thread count and precision. Per method it reports updates/s (from
-the median), p50 / p99 per-update wall times [ms], the process-CPU-time rate (less sensitive to other load on the
-machine), and the shares of one update: forward (all losses), backward, optimiser step + target update. The world
-model's share is `1 - t(residual_rl) / t(whirl)` (the two differ only by the world model pathway).
+`whirl` and the model-free `residual_rl`, per thread count and precision (bf16 compute copies or fp32). Per method
+it reports updates/s (from the median), p50 / p99 per-update wall times [ms] (and the rates they mean), the
+process-CPU-time rate (less sensitive to other load on the machine), the shares of one update -- forward (all
+losses), backward, optimiser step + target update -- and, from a second, instrumented pass, each part's share of
+the update: the low-precision weight casts, encoder (3 calls), actor (2), world model, critic, target critic, the
+loss arithmetic ("losses"), backward and optimiser. The world model's share of a whirl update is also given as
+`1 - t(residual_rl) / t(whirl)` (the two differ only by the world model pathway).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -18,9 +23,68 @@ import torch
 
 from learning.agent import WhirlAgent
 from learning.config import LearnerConfig, method_config
-from learning.replay import Replay
+from learning.replay import Batch, Replay
 from learning.synergy import fit_synergies
 from learning.synthetic import OBS_DIM, synthetic_batch
+
+
+def _step(agent: WhirlAgent, b: Batch) -> tuple[float, float, float]:
+    """One update as `WhirlAgent.update` does it, timed: (forward, backward, optimiser) [s]."""
+    t0 = time.perf_counter()
+    total, metrics = agent.losses(b)
+    t1 = time.perf_counter()
+    agent.optimizer.zero_grad(set_to_none=True)
+    agent.backward(total)
+    t2 = time.perf_counter()
+    agent.optimizer.step()
+    agent.target_update()
+    agent.updates += 1
+    _ = float(metrics["critic"])
+    t3 = time.perf_counter()
+    return t1 - t0, t2 - t1, t3 - t2
+
+
+@contextlib.contextmanager
+def _timed_parts(agent: WhirlAgent, acc: dict[str, float]) -> Iterator[None]:
+    """Within the block, the forwards of the agent's networks and its weight casts add their wall time to `acc`."""
+
+    def timed(key: str, f: Callable[..., Any]) -> Callable[..., Any]:
+        def g(*args: Any, **kw: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return f(*args, **kw)
+            finally:
+                acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
+
+        return g
+
+    mods = {
+        "encoder": (agent.encoder, agent.target_encoder),
+        "actor": (agent.actor,),
+        "world_model": (agent.world_model,),
+        "critic": (agent.critic,),
+        "target_critic": (agent.target_critic,),
+    }
+    original_lp = agent._low_precision
+
+    @contextlib.contextmanager
+    def lp() -> Iterator[None]:
+        t0 = time.perf_counter()
+        with original_lp():
+            acc["cast"] = acc.get("cast", 0.0) + time.perf_counter() - t0
+            yield
+
+    try:
+        for key, ms in mods.items():
+            for m in ms:
+                m.forward = timed(key, m.forward)
+        agent._low_precision = lp  # type: ignore[method-assign]
+        yield
+    finally:
+        for ms in mods.values():
+            for m in ms:
+                del m.forward
+        del agent._low_precision
 
 
 def _time_method(name: str, steps: int, warmup: int, bf16: bool, seed: int) -> dict[str, Any]:
@@ -36,36 +100,44 @@ def _time_method(name: str, steps: int, warmup: int, bf16: bool, seed: int) -> d
     wall, fwd, bwd, opt = [], [], [], []
     c0 = time.process_time()
     for i in range(steps):
-        b = batches[i % len(batches)]
-        t0 = time.perf_counter()
-        total, metrics = agent.losses(b)
-        t1 = time.perf_counter()
-        agent.optimizer.zero_grad(set_to_none=True)
-        agent.backward(total)
-        t2 = time.perf_counter()
-        agent.optimizer.step()
-        agent.target_update()
-        agent.updates += 1
-        _ = float(metrics["critic"])
-        t3 = time.perf_counter()
-        wall.append(t3 - t0)
-        fwd.append(t1 - t0)
-        bwd.append(t2 - t1)
-        opt.append(t3 - t2)
+        f, b, o = _step(agent, batches[i % len(batches)])
+        wall.append(f + b + o)
+        fwd.append(f)
+        bwd.append(b)
+        opt.append(o)
     cpu = (time.process_time() - c0) / steps
+    # the instrumented pass (its timers cost a little): each part's share of the update
+    acc: dict[str, float] = {}
+    n_parts = max(1, min(steps, 20))
+    with _timed_parts(agent, acc):
+        t_all = 0.0
+        for i in range(n_parts):
+            f, b, o = _step(agent, batches[i % len(batches)])
+            t_all += f + b + o
+            acc["forward"] = acc.get("forward", 0.0) + f
+            acc["backward"] = acc.get("backward", 0.0) + b
+            acc["optimizer"] = acc.get("optimizer", 0.0) + o
+    nets = ("cast", "encoder", "actor", "world_model", "critic", "target_critic")
+    parts = {k: acc.get(k, 0.0) / t_all for k in nets}
+    parts["losses"] = max(0.0, acc["forward"] / t_all - sum(parts.values()))
+    parts["backward"] = acc["backward"] / t_all
+    parts["optimizer"] = acc["optimizer"] / t_all
     w = np.asarray(wall)
     total_t = float(np.sum(w))
+    p50, p99 = float(np.percentile(w, 50)), float(np.percentile(w, 99))
     return {
         "updates_per_s": 1.0 / float(np.median(w)),
         "updates_per_s_mean": steps / total_t,
+        "updates_per_s_p99": 1.0 / p99,  # the rate of the slowest 1 % of updates
         "updates_per_s_cpu": 1.0 / cpu if cpu > 0 else float("inf"),
-        "p50_ms": 1e3 * float(np.percentile(w, 50)),
-        "p99_ms": 1e3 * float(np.percentile(w, 99)),
+        "p50_ms": 1e3 * p50,
+        "p99_ms": 1e3 * p99,
         "share": {
             "forward": float(np.sum(fwd)) / total_t,
             "backward": float(np.sum(bwd)) / total_t,
             "optimizer": float(np.sum(opt)) / total_t,
         },
+        "parts": parts,
     }
 
 
@@ -77,14 +149,14 @@ def run_bench(
     methods: Sequence[str] = ("whirl", "residual_rl"),
     seed: int = 0,
 ) -> dict[str, Any]:
-    """{"runs": [{threads, bf16, method: {...}, wm_share}], "best": the fastest whirl run} (see the module doc)."""
+    """{"runs": [{threads, bf16, precision, method: {...}, wm_share}], "best": the fastest whirl run, ...}."""
     before = torch.get_num_threads()
     runs: list[dict[str, Any]] = []
     try:
         for n in threads:
             torch.set_num_threads(n)
             for bf16 in precisions:
-                run: dict[str, Any] = {"threads": n, "bf16": bf16}
+                run: dict[str, Any] = {"threads": n, "bf16": bf16, "precision": "bf16" if bf16 else "fp32"}
                 for m in methods:
                     run[m] = _time_method(m, steps, warmup, bf16, seed)
                 if "whirl" in run and "residual_rl" in run:
@@ -94,4 +166,12 @@ def run_bench(
         torch.set_num_threads(before)
     with_whirl = [r for r in runs if "whirl" in r]
     best = max(with_whirl, key=lambda r: r["whirl"]["updates_per_s"]) if with_whirl else None
-    return {"runs": runs, "best": best, "batch_size": LearnerConfig().replay.batch_size, "steps": steps}
+    return {
+        "runs": runs,
+        "best": best,
+        "batch_size": LearnerConfig().replay.batch_size,
+        "steps": steps,
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "load_avg": list(os.getloadavg()),  # other load on the machine while it ran (start)
+    }

@@ -131,7 +131,10 @@ class LearnerConfig:
     prior: PriorConfig = field(default_factory=PriorConfig)
     method: MethodFlags = field(default_factory=MethodFlags)
     seed: int = 0
-    bf16: bool = False  # bf16 autocast for the world-model / critic matmuls (CPU AMX) [ours]
+    bf16: bool = False  # bf16 compute copies for the world-model / critic matmuls (CPU AMX); fp32 masters [ours]
+    # glibc malloc: keep freed memory for reuse (no mmap / page-fault churn of the ~MB tensors of each update;
+    # ~3 ms of kernel time an update on a VM); process-wide, set when an agent is built, no numeric effect [ours]
+    retain_memory: bool = True
 
     @property
     def alpha_i(self) -> float:

@@ -22,6 +22,7 @@ import contextlib
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -54,6 +55,63 @@ class Normalizer(nn.Module):
         return (x - self.mean) / self.std
 
 
+class _EnsembleMatmul(torch.autograd.Function):
+    """y = b + x @ w member-wise (`torch.baddbmm`), computed with the compute copies (w_c, b_c) of the parameters
+    (w, b), whose gradients come out in the parameters' dtype.
+
+    Row routing (the point of a custom backward): only the first `param_rows` rows of the batch contribute to the
+    parameter gradients (None: all rows), while every row gets its input gradient. One call thus evaluates, in one
+    matmul per layer, rows that train the layer and rows that see it as a constant (the `detach` of the actor's
+    paths), with exactly the gradients of two separate calls: every other op of the MLPs acts row-wise. Rows before
+    `input_rows_from` get a zero input gradient (the caller guarantees no gradient is needed there)."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        x: Tensor,
+        w: Tensor,
+        b: Tensor,
+        w_c: Tensor,
+        b_c: Tensor,
+        shared: bool,
+        param_rows: int | None,
+        input_rows_from: int,
+    ) -> Tensor:
+        xe = x.unsqueeze(0).expand(w_c.shape[0], *x.shape) if shared else x
+        ctx.save_for_backward(x, w_c)
+        ctx.shared, ctx.param_rows, ctx.input_rows_from = shared, param_rows, input_rows_from
+        ctx.param_dtype = w.dtype
+        return torch.baddbmm(b_c, xe, w_c)
+
+    @staticmethod
+    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:
+        x, w_c = ctx.saved_tensors
+        shared, n, k0 = ctx.shared, ctx.param_rows, ctx.input_rows_from
+        g = g.to(w_c.dtype)
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gk = g[:, k0:] if k0 else g
+            if w_c.shape[-1] == 1:  # a (member-wise) vector-valued output: an outer product, no matmul
+                d = gk * w_c.transpose(1, 2)
+            else:
+                d = torch.bmm(gk, w_c.transpose(1, 2))
+            d = d.sum(0) if shared else d
+            if k0:
+                gx = d.new_zeros(x.shape)
+                (gx[k0:] if shared else gx[:, k0:]).copy_(d)
+            else:
+                gx = d
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            gp = g if n is None else g[:, :n]
+            if ctx.needs_input_grad[1]:
+                xp = x if n is None else (x[:n] if shared else x[:, :n])
+                xt = xp.t().unsqueeze(0).expand(w_c.shape[0], *xp.t().shape) if shared else xp.transpose(1, 2)
+                gw = torch.bmm(xt, gp).to(ctx.param_dtype)
+            if ctx.needs_input_grad[2]:
+                gb = gp.sum(1, keepdim=True, dtype=ctx.param_dtype)
+        return gx, gw, gb, None, None, None, None, None
+
+
 class EnsembleLinear(nn.Module):
     """E independent linear maps applied member-wise: x (E, B, i) -> (E, B, o); `shared_input`: x (B, i)."""
 
@@ -64,59 +122,53 @@ class EnsembleLinear(nn.Module):
         # shared_input: x (B, i) is fed to every member (expanded with stride 0, no copy of the batch per member)
         self.weight = nn.Parameter(torch.empty(members, d_in, d_out).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(members, 1, d_out).uniform_(-bound, bound))
-        self.cast: tuple[Tensor, Tensor] | None = None  # what forward uses instead of (weight, bias)
-        self.shadow: tuple[Tensor, Tensor] | None = None  # low-precision copies, see `low_precision`
+        self.cast: tuple[Tensor, Tensor] | None = None  # the compute copies within `low_precision`
+        self._buffers_lp: tuple[Tensor, Tensor] | None = None  # their persistent storage
 
-    def forward(self, x: Tensor, detach: bool = False) -> Tensor:
-        """`detach`: use the parameters as constants (no gradient reaches them; inputs still get one)."""
-        w, b = self.cast if self.cast is not None else (self.weight, self.bias)
-        if detach:
+    def forward(
+        self, x: Tensor, detach: bool = False, param_rows: int | None = None, input_rows_from: int = 0
+    ) -> Tensor:
+        """`detach`: the parameters as constants (no gradient reaches them; inputs still get one); `param_rows` n:
+        only rows [0, n) train the parameters (see `_EnsembleMatmul`); `input_rows_from` k: rows [0, k) need no
+        input gradient."""
+        w: Tensor = self.weight
+        b: Tensor = self.bias
+        w_c, b_c = self.cast if self.cast is not None else (w, b)
+        if detach or param_rows == 0:
             w, b = w.detach(), b.detach()
-        x = x.to(w.dtype)
-        if self.shared_input:
-            x = x.unsqueeze(0).expand(self.members, *x.shape)
-        return torch.baddbmm(b, x, w)  # (E, B, o)
+        x = x.to(w_c.dtype)
+        if not torch.is_grad_enabled() or not (x.requires_grad or w.requires_grad):
+            xe = x.unsqueeze(0).expand(self.members, *x.shape) if self.shared_input else x
+            return torch.baddbmm(b_c.detach(), xe, w_c.detach())
+        return _EnsembleMatmul.apply(
+            x, w, b, w_c.detach(), b_c.detach(), self.shared_input, param_rows, input_rows_from
+        )
 
 
 @contextlib.contextmanager
 def low_precision(modules: Iterable[nn.Module], dtype: torch.dtype | None) -> Iterator[None]:
     """Within the block, the `EnsembleLinear` layers of `modules` compute in `dtype` (e.g. bf16 on AMX CPUs).
 
-    Each layer keeps persistent low-precision "shadow" copies of its weight and bias (leaf tensors that collect
-    their own gradients); on entry they are refreshed from the fp32 master parameters in one fused copy, and
-    every call in the block uses them, with or without `detach`. After backward, `sync_low_precision_grads`
-    moves the shadows' gradients onto the fp32 masters (what the optimiser steps). `dtype` None: no change."""
+    Each layer keeps persistent low-precision copies of its weight and bias, refreshed from the fp32 master
+    parameters on entry in one fused copy (once per update, however often the layer is used in the block); the
+    gradients reach the fp32 parameters directly (`_EnsembleMatmul`). `dtype` None: no change."""
     layers = [m for mod in modules for m in mod.modules() if isinstance(m, EnsembleLinear)]
     if dtype is not None:
         for m in layers:
-            if m.shadow is None or m.shadow[0].dtype != dtype:
-                m.shadow = tuple(  # type: ignore[assignment]
-                    torch.empty_like(p, dtype=dtype).requires_grad_(p.requires_grad) for p in (m.weight, m.bias)
-                )
+            if m._buffers_lp is None or m._buffers_lp[0].dtype != dtype:
+                m._buffers_lp = (torch.empty_like(m.weight, dtype=dtype), torch.empty_like(m.bias, dtype=dtype))
         with torch.no_grad():
             torch._foreach_copy_(
-                [t for m in layers for t in m.shadow],  # type: ignore[union-attr]
+                [t for m in layers for t in m._buffers_lp],  # type: ignore[union-attr]
                 [p for m in layers for p in (m.weight, m.bias)],
             )
         for m in layers:
-            m.cast = m.shadow
+            m.cast = m._buffers_lp
     try:
         yield
     finally:
         for m in layers:
             m.cast = None
-
-
-def sync_low_precision_grads(modules: Iterable[nn.Module]) -> None:
-    """Add the shadows' gradients (see `low_precision`) to the fp32 parameters' `.grad` and clear them."""
-    for mod in modules:
-        for m in mod.modules():
-            if isinstance(m, EnsembleLinear) and m.shadow is not None:
-                for shadow, p in zip(m.shadow, (m.weight, m.bias), strict=True):
-                    if shadow.grad is not None:
-                        g = shadow.grad.to(p.dtype)
-                        p.grad = g if p.grad is None else p.grad + g
-                        shadow.grad = None
 
 
 class Encoder(nn.Module):
@@ -128,7 +180,7 @@ class Encoder(nn.Module):
         self.l2 = nn.Linear(hidden, latent_dim)
 
     def forward(self, o: Tensor) -> Tensor:
-        h = F.relu(F.layer_norm(self.l1(o), (self.l1.out_features,)))
+        h = F.relu(F.layer_norm(self.l1(o), (self.l1.out_features,)), inplace=True)
         return torch.tanh(F.layer_norm(self.l2(h), (self.l2.out_features,)))
 
 
@@ -148,11 +200,13 @@ class QEnsemble(nn.Module):
         self.l2 = EnsembleLinear(members, hidden, hidden)
         self.out = EnsembleLinear(members, hidden, 1)
 
-    def forward(self, z: Tensor, feat: Tensor, detach: bool = False) -> Tensor:
+    def forward(self, z: Tensor, feat: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
+        """z (B, d_z), feat (B, 44) -> (2, B). `detach`: parameters as constants; `param_rows` n: only rows
+        [0, n) train the parameters, the others see them as constants (one batched call for both)."""
         x = torch.cat([z, feat], dim=-1)
-        h = F.relu(F.layer_norm(self.l1(x, detach), (self.hidden,)))  # in the layers' dtype
-        h = F.relu(F.layer_norm(self.l2(h, detach), (self.hidden,)))
-        return self.out(h, detach).squeeze(-1).float()
+        h = F.relu(F.layer_norm(self.l1(x, detach, param_rows), (self.hidden,)), inplace=True)  # layers' dtype
+        h = F.relu(F.layer_norm(self.l2(h, detach, param_rows), (self.hidden,)), inplace=True)
+        return self.out(h, detach, param_rows).squeeze(-1).float()
 
 
 @dataclass(frozen=True)
@@ -172,6 +226,17 @@ class WorldModelOutput:
         d = self.z_next - self.z_next.mean(0, keepdim=True)
         return d.pow(2).mean(0).sqrt().mean(-1)
 
+    def split(self, size: int) -> tuple[WorldModelOutput, ...]:
+        """The outputs of consecutive blocks of `size` batch rows (`Tensor.split`: one cat in backward)."""
+        parts = zip(
+            self.z_next.split(size, dim=1),
+            self.reward_logit.split(size),
+            self.done_logit.split(size),
+            self.intervention_logit.split(size),
+            strict=True,
+        )
+        return tuple(WorldModelOutput(*p) for p in parts)
+
 
 class WorldModel(nn.Module):
     """1-step deterministic-latent world model (Section 3.3, `app:design-choice`) as one (M + 3)-member ensemble."""
@@ -187,14 +252,26 @@ class WorldModel(nn.Module):
         self.dyn_out = EnsembleLinear(self.M, h, latent_dim)
         self.head_out = EnsembleLinear(self.HEADS, h, 1)
 
-    def forward(self, z: Tensor, feat: Tensor, detach: bool = False) -> WorldModelOutput:
-        """z (B, d_z) (already detached by the caller), feat (B, 44). `detach`: parameters as constants."""
-        h = F.relu(self.first(torch.cat([z, feat], dim=-1), detach))
+    def forward(
+        self,
+        z: Tensor,
+        feat: Tensor,
+        detach: bool = False,
+        param_rows: int | None = None,
+        input_rows_from: int = 0,
+    ) -> WorldModelOutput:
+        """z (B, d_z) (already detached by the caller), feat (B, 44). `detach`: parameters as constants;
+        `param_rows` n: only rows [0, n) train the parameters, the others see them as constants; `input_rows_from`
+        k: the caller needs no input gradient for rows [0, k) (their inputs are constants)."""
+        r = dict(param_rows=param_rows)
+        h = F.relu(self.first(torch.cat([z, feat], dim=-1), detach, input_rows_from=input_rows_from, **r), inplace=True)
         for layer in self.hidden_layers:
-            h = F.relu(layer(h, detach))
-        g = self.dyn_out(h[: self.M], detach)  # (M, B, d_z)
-        heads = self.head_out(h[self.M :], detach).squeeze(-1)  # (3, B)
-        return WorldModelOutput(z.unsqueeze(0) + g.float(), heads[0].float(), heads[1].float(), heads[2].float())
+            h = F.relu(layer(h, detach, **r), inplace=True)
+        h_dyn, h_heads = h.split([self.M, self.HEADS])  # (split: its backward is one cat, no zero-filled adds)
+        g = self.dyn_out(h_dyn, detach, **r)  # (M, B, d_z)
+        heads = self.head_out(h_heads, detach, **r).squeeze(-1).float()  # (3, B)
+        reward, done, intervention = heads.unbind(0)
+        return WorldModelOutput(z.unsqueeze(0) + g.float(), reward, done, intervention)
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from learning.metrics import (
     rolling_intervention_fraction,
     wilson_interval,
 )
-from learning.networks import WorldModelOutput
+from learning.networks import QEnsemble, WorldModel, WorldModelOutput
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay, mix_counts, prior_actions
 from learning.synergy import SynergyBasis, fit_synergies, fit_synergies_from_postures
@@ -181,8 +181,9 @@ def grads(loss, params):
     return [torch.zeros_like(p) if g is None else g for g, p in zip(gs, params, strict=True)]
 
 
-def test_gradient_rules(data, synergy):
-    agent, replay = make_agent(data, synergy)
+@pytest.mark.parametrize("bf16", [False, True])
+def test_gradient_rules(data, synergy, bf16):
+    agent, replay = make_agent(data, synergy, bf16=bf16)
     b = replay.sample(generator=torch.Generator().manual_seed(0))
     terms, _ = agent.loss_terms(b)
     wm = list(agent.world_model.parameters())
@@ -201,14 +202,67 @@ def test_gradient_rules(data, synergy):
     assert not terms["y_td"].requires_grad and not terms["y_imag"].requires_grad
 
 
+def _param_and_input_grads(loss, params, inputs):
+    return [g for g in grads(loss, [*params, *inputs])]
+
+
+def test_row_routed_ensembles_match_separate_calls():
+    """One batched call with `param_rows` gives exactly the gradients of a training call plus a detached one."""
+    torch.manual_seed(0)
+    latent, feat_dim, n = 8, 6, 5
+    critic = QEnsemble(latent, feat_dim, 16).double()
+    wm = WorldModel(latent, feat_dim, WorldModelConfig(latent_dim=latent, hidden=16, ensemble=3)).double()
+    z = torch.randn(n, latent, dtype=torch.float64, requires_grad=True)
+    fa = torch.randn(n, feat_dim, dtype=torch.float64, requires_grad=True)
+    fb = torch.randn(n, feat_dim, dtype=torch.float64, requires_grad=True)
+    w_out = torch.randn(2, 2 * n, dtype=torch.float64)
+
+    def critic_losses(routed: bool):
+        if routed:
+            q = critic(torch.cat([z, z.detach()]), torch.cat([fa, fb]), param_rows=n)
+        else:
+            q = torch.cat([critic(z, fa), critic(z.detach(), fb, detach=True)], dim=1)
+        return (w_out * q).sum()
+
+    params = list(critic.parameters())
+    ref = _param_and_input_grads(critic_losses(False), params, [z, fa, fb])
+    got = _param_and_input_grads(critic_losses(True), params, [z, fa, fb])
+    assert all(torch.allclose(a, b, atol=1e-12) for a, b in zip(ref, got, strict=True))
+
+    zd = z.detach()
+
+    def wm_losses(routed: bool):
+        if routed:
+            o_a, o_b = wm(torch.cat([zd, zd]), torch.cat([fa.detach(), fb]), param_rows=n, input_rows_from=n).split(n)
+        else:
+            o_a, o_b = wm(zd, fa.detach()), wm(zd, fb, detach=True)
+        return sum(
+            (k + 1) * (x.pow(2).sum() + y.pow(2).sum())
+            for k, (x, y) in enumerate(
+                [
+                    (o_a.z_next, o_b.z_next),
+                    (o_a.reward_logit, o_b.done_logit),
+                    (o_a.intervention_logit, o_b.reward_logit),
+                ]
+            )
+        )
+
+    params = list(wm.parameters())
+    ref = _param_and_input_grads(wm_losses(False), params, [fb])
+    got = _param_and_input_grads(wm_losses(True), params, [fb])
+    assert all(torch.allclose(a, b, atol=1e-12) for a, b in zip(ref, got, strict=True))
+    assert sum(float(g.abs().sum()) for g in got) > 0
+
+
 def perturb_intervention_head(agent: WhirlAgent, amount: float) -> None:
     with torch.no_grad():
         agent.world_model.head_out.weight[2] += amount  # member 2 of the heads: p_intv
         agent.world_model.head_out.bias[2] += amount
 
 
-def test_p_intv_never_enters_critic_target(data, synergy):
-    agent, replay = make_agent(data, synergy)
+@pytest.mark.parametrize("bf16", [False, True])
+def test_p_intv_never_enters_critic_target(data, synergy, bf16):
+    agent, replay = make_agent(data, synergy, bf16=bf16)
     b = replay.sample(generator=torch.Generator().manual_seed(0))
     state = torch.random.get_rng_state()
     agent.generator.manual_seed(5)
@@ -223,8 +277,9 @@ def test_p_intv_never_enters_critic_target(data, synergy):
     assert not torch.equal(t0["actor_wm"], t1["actor_wm"])  # ... but it does shape the actor
 
 
-def test_alpha_i_zero_removes_actor_intervention_term(data, synergy):
-    agent, replay = make_agent(data, synergy, method="whirl_ai0")
+@pytest.mark.parametrize("bf16", [False, True])
+def test_alpha_i_zero_removes_actor_intervention_term(data, synergy, bf16):
+    agent, replay = make_agent(data, synergy, method="whirl_ai0", bf16=bf16)
     assert agent.config.alpha_i == 0.0
     b = replay.sample(generator=torch.Generator().manual_seed(0))
     agent.generator.manual_seed(5)
@@ -402,6 +457,17 @@ def test_end_to_end_lowers_losses_and_is_deterministic(data, synergy, tmp_path):
     assert np.allclose(
         other.residual_action(x[0], a_bc, deterministic=True), agent.residual_action(x[0], a_bc, deterministic=True)
     )
+
+
+def test_bf16_training_is_deterministic(data, synergy):
+    def run():
+        agent, replay = make_agent(data, synergy, bf16=True)
+        gen = torch.Generator().manual_seed(3)
+        return [agent.update(replay.sample(64, generator=gen)) for _ in range(15)]
+
+    h1, h2 = run(), run()
+    assert h1 == h2  # bit-identical for a seed
+    assert all(np.isfinite(v) for m in h1 for v in m.values())
 
 
 def test_bf16_update_runs_and_stays_close(data, synergy):

@@ -115,7 +115,8 @@ def _band_plot(ax: Any, traces: dict[int, np.ndarray], color: str, label: str) -
         return
     stack = np.stack([t[:n] for t in traces.values()])
     k = np.arange(1, n + 1)
-    ax.plot(k, stack.mean(0), color=color, lw=1.8, label=f"{label} ({len(traces)} seeds)")
+    ax.plot(k, stack.mean(0), color=color, lw=1.8, marker="o" if n < 30 else None, ms=3,
+            label=f"{label} ({len(traces)} seeds)")  # fmt: skip
     if len(traces) > 1:
         ax.fill_between(k, stack.min(0), stack.max(0), color=color, alpha=0.18, lw=0)
 
