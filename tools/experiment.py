@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
+from teleop.sink import LoopSink
 
 LADDER = ("bc", "resfit", "residual_rl", "whirl")
 ABLATIONS = ("whirl_ai0",)
@@ -176,12 +177,13 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         replay = Replay(config.replay, agent.obs_dim, use_interventions=config.method.use_interventions)
         replay.add_transitions(demos, demo=True, prior=prior)
         learner = SyncLearner(agent, replay, cfg.updates_per_step, cfg.min_rows, seed=seed)
+        progress = _Progress(f"{method} seed {seed}", cfg.steps, learner)
         hil = method in HIL_METHODS
         train = run_sim_session(
             SimSessionConfig(task=cfg.task, episodes=10**6, steps=cfg.steps, role="intervene", operator=hil,
                              seed=10_000 + 100 * seed, method=method),
             AgentPolicy(agent, deterministic=False),
-            sinks=(learner,),
+            sinks=(learner, progress),
         )  # fmt: skip
         result["train"] = train.summary()
         result["train_episodes"] = [dataclasses.asdict(e) for e in train.episodes]
@@ -202,6 +204,32 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(path)
     return result
+
+
+class _Progress(LoopSink):
+    """A progress line every `every` training episodes: steps, recent success and intervention, update rate."""
+
+    def __init__(self, name: str, budget: int, learner: Any, every: int = 10) -> None:
+        self.name, self.budget, self.learner, self.every = name, budget, learner, every
+        self.steps = 0
+        self.recent: list[tuple[bool, int, int]] = []
+        self._u = 0
+        self._t0 = time.perf_counter()
+
+    def transition(self, tr: Any) -> None:
+        self.steps += 1
+        self._u += tr.label
+
+    def episode_end(self, t: float, episode: int, outcome: Any, steps: int) -> None:
+        self.recent.append((outcome.value == "success", self._u, steps))
+        self._u = 0
+        if len(self.recent) % self.every == 0:
+            last = self.recent[-self.every :]
+            succ = sum(x[0] for x in last) / len(last)
+            rho = sum(x[1] for x in last) / max(1, sum(x[2] for x in last))
+            rate = self.learner.updates / (time.perf_counter() - self._t0)
+            _log(f"{self.name}: episode {len(self.recent)}, {self.steps}/{self.budget} steps, last {self.every}: "
+                 f"success {succ:.0%}, intervention {rho:.3f}; {rate:.1f} upd/s")  # fmt: skip
 
 
 def _tensorboard(logdir: Path, result: dict[str, Any]) -> None:
