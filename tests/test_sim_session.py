@@ -185,3 +185,22 @@ def test_operator_recovers_a_dropped_cube_and_releases_once_it_is_held_again() -
     assert z[human].max() > rest + 0.015
     # ... and let go once it was held again: a human segment followed by the policy's.
     assert np.any((labels[:-1] == 1) & (labels[1:] == 0))
+
+
+def test_whirl_demos_records_sessions_that_train_finds(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from teleop.record.reader import load_transitions, session_files, session_metadata
+    from tools.cli import main
+
+    assert main(["demos", "--task", "pick_cube", "--n", "2", "--output", str(tmp_path / "demos")]) == 0
+    files = session_files(tmp_path / "demos")
+    assert len(files) == 1 and session_metadata(files[0])["kind"] == "demonstration"
+    batch = load_transitions(files, outcomes=("success",))
+    assert len(batch.episodes) >= 2 and batch.label.mean() > 0.95  # the expert drove (pedal down)
+    out = tmp_path / "run"
+    rc = main(["train", "--sessions", str(tmp_path / "demos"), "--method", "bc", "--steps", "2", "--prior-steps", "5",
+               "--output", str(out)])  # fmt: skip
+    assert rc == 0
+    import json
+
+    assert json.loads((out / "config.json").read_text())["demos"] == [str(files[0])]
+    assert list((out / "tb").glob("events.out.tfevents.*"))

@@ -105,7 +105,8 @@ class SimSessionConfig:
     operator: bool = True  # False: nobody at the pedal, the pedal is not read (autonomous evaluation)
     seed: int = 0
     record: str | None = None  # a directory: the session's MCAP file goes there
-    method: str = "sim"  # metadata only
+    method: str = "sim"  # the learning method driving the session (metadata note)
+    kind: str = "training"  # metadata: demonstration | training | evaluation
     operator_config: OperatorConfig = field(default_factory=OperatorConfig)
     expert_noise: bool = True  # demonstrations vary (approach offset, speed, grasp posture)
 
@@ -181,7 +182,8 @@ def run_sim_session(
                 robot="sim",
                 devices={"glove": "standin", "spacemouse": "standin", "pedal": "standin", "operator": config.role},
                 calibration=cal.to_json(),
-                method=config.method,
+                notes=f"simulated session, policy {config.method}",
+                kind=config.kind,
             )
             rec = stack.enter_context(SessionRecorder(session_path(config.record, config.task), meta))
             sink = TeeSink(sink, rec)
@@ -218,6 +220,6 @@ def record_demos(
     (at most `max_episodes`, default 2n); every episode is recorded, failures included (their outcome says so)."""
     cfg = SimSessionConfig(
         task=task, episodes=max_episodes or 2 * n, successes=n, role="demonstrate", seed=seed, record=str(output),
-        method="demonstration",
+        method="scripted expert", kind="demonstration",
     )  # fmt: skip
     return run_sim_session(cfg)

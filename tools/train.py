@@ -24,14 +24,14 @@ from learning.replay import Replay
 from learning.synergy import SynergyBasis, fit_synergies
 from learning.tensorboard import ScalarWriter
 from retarget.errors import InvalidInputError
-from teleop.record.reader import TransitionBatch, load_transitions, session_files
+from teleop.record.reader import TransitionBatch, load_transitions, session_files, session_metadata
 
 
-def _load(paths: list[str]) -> TransitionBatch:
+def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> TransitionBatch:
     files = session_files(paths)
     if not files:
         raise InvalidInputError(f"no session files (*.mcap) in {paths}")
-    batch = load_transitions(files)
+    batch = load_transitions(files, outcomes)
     if len(batch) == 0:
         raise InvalidInputError(f"no transitions in {len(files)} session file(s) under {paths}")
     return batch
@@ -63,14 +63,24 @@ def train(
     log_every: int = 50,
     prior_steps: int | None = None,
 ) -> dict[str, Any]:
-    """Offline training on recorded sessions; demonstrations (default: the sessions themselves) fit the
-    prior and the synergy basis and seed the demo buffer."""
+    """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
+    demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
+    kind "demonstration"; their successful episodes); else the sessions themselves."""
     torch.manual_seed(seed)
     run = Path(output)
     run.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(method_config(method), seed=seed)
+    only_successes: tuple[str, ...] | None = None
+    if not demos:
+        files = session_files(sessions)
+        marked = [f for f in files if session_metadata(f).get("kind") == "demonstration"]
+        if marked:
+            demos = [str(f) for f in marked]
+            rest = [str(f) for f in files if f not in marked]
+            sessions = rest or demos
+            only_successes = ("success",)
     data = _load(sessions)
-    demo_batch = _load(demos) if demos else data
+    demo_batch = _load(demos, only_successes) if demos else data
     resolved = {"method": method, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)}
     (run / "config.json").write_text(json.dumps(resolved, indent=2))
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"

@@ -141,6 +141,11 @@ class TransitionBatch:
         return len(self.reward)
 
 
+def session_metadata(path: str | Path) -> dict[str, str]:
+    """The `whirl.session` metadata record of a session file ({} when it has none)."""
+    return read_session(path, topics=()).metadata
+
+
 def session_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:
     items = [paths] if isinstance(paths, str | Path) else list(paths)
     out: list[Path] = []

@@ -91,6 +91,9 @@ class SessionMetadata:
     method: str = "hybrid"
     operator: str = ""
     notes: str = ""
+    #: What the session is for: "teleop" (a live session), "demonstration" (`whirl demos`; `whirl train`
+    #: takes these as the demonstrations), "training" or "evaluation" (experiment runs).
+    kind: str = "teleop"
 
     def record(self, clock_offset_s: float) -> dict[str, str]:
         return {
@@ -104,6 +107,7 @@ class SessionMetadata:
             "retarget_method": self.method,
             "operator": self.operator or getpass.getuser(),
             "notes": self.notes,
+            "kind": self.kind,
             "started_at": datetime.now(UTC).isoformat(),
             "clock_offset_s": repr(clock_offset_s),  # wall = monotonic + offset
             "host": socket.gethostname(),
