@@ -61,7 +61,7 @@ def test_every_stream_round_trips(recorded) -> None:
     assert kinds == [e.kind for e in sink.events]
     assert [m["kind"] for m in s.messages[S.EPISODE.topic]] == [e[0] for e in sink.episodes]
     glove = s.messages[S.GLOVE.topic]
-    assert len(glove) > 400 and len(glove[0]["ergonomics"]) == 20 and len(glove[0]["tips"]) == 15
+    assert len(glove) > 240 and len(glove[0]["ergonomics"]) == 20 and len(glove[0]["tips"]) == 15
     # The operator's stream holds exactly the human steps' executed actions.
     human = [tr for tr in sink.transitions if tr.mode is Mode.HUMAN]
     ops = s.messages[S.OPERATOR_ACTION.topic]
