@@ -82,8 +82,11 @@ class ResidualConfig:
     arm_scale: float = 1.5e-3  # delta_arm = arm_scale * tanh(.) [m | rad] [paper]
     synergy_scale: float = 0.25  # z_hand = synergy_scale * tanh(.) [rad] [paper]
     hand_scale: float = 0.15  # per-joint saturation of W^T z_hand [rad] [paper]
-    alpha_arm: float = 1e3  # L2 weight on ||delta_arm||^2 [1/m^2] (max penalty ~0.0135) [ours]
-    alpha_hand: float = 0.1  # L2 weight on ||z_hand||^2 [1/rad^2] (max penalty ~0.019) [ours]
+    # The penalties must matter on the critic's scale (returns up to R_succ = 10): at full residual each costs
+    # ~1, a tenth of a success. (1e3 / 0.1, costing ~0.02, let the residual wreck the prior's grasp: on the
+    # simulated pick_cube, residual_rl evaluated 12/30 with them vs 21/30 with these, one seed, prior 25/30.)
+    alpha_arm: float = 7e4  # L2 weight on ||delta_arm||^2 [1/m^2] (max penalty 7e4 * 6 * 1.5e-3^2 = 0.95) [ours]
+    alpha_hand: float = 5.0  # L2 weight on ||z_hand||^2 [1/rad^2] (max penalty 5 * 3 * 0.25^2 = 0.94) [ours]
     penalty_anneal_updates: int = 0  # >0: alpha_arm, alpha_hand fall linearly to 0 over this many updates [ours]
 
 

@@ -290,7 +290,8 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
     cfg = LadderConfig(
         task=a.task, seeds=a.seeds, steps=a.steps, demos=a.demos, prior_steps=a.prior_steps,
         eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
-        methods=tuple(a.methods) if a.methods else None,
+        methods=tuple(a.methods) if a.methods else None, bf16=not a.fp32, alpha_arm=a.alpha_arm,
+        alpha_hand=a.alpha_hand,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -468,6 +469,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")
     la.add_argument("--methods", nargs="+", choices=list(LEARN_METHODS), help="run only these methods")
     la.add_argument("--jobs", type=int, default=2, help="worker processes")
+    la.add_argument("--fp32", action="store_true", help="fp32 learner (default: bf16 compute copies)")
+    la.add_argument("--alpha-arm", type=float, help="residual L2 penalty weight on the arm (default: config)")
+    la.add_argument("--alpha-hand", type=float, help="residual L2 penalty weight on the synergies (default: config)")
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)
     la.set_defaults(func=_cmd_experiment_ladder)

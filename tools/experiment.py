@@ -53,6 +53,9 @@ class LadderConfig:
     min_rows: int = 256  # replay rows before the first update
     first_seed: int = 0
     methods: tuple[str, ...] | None = None  # None: the ladder (+ ablations)
+    bf16: bool = True  # bf16 compute copies in the learner (about 1.5x faster here; fp32 masters)
+    alpha_arm: float | None = None  # override the residual L2 penalty weights (None: the learner's defaults)
+    alpha_hand: float | None = None
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -169,9 +172,19 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     torch.manual_seed(seed)
     synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
     demos = load_transitions(sdir / "demos", outcomes=("success",))
-    config = dataclasses.replace(method_config(method), seed=seed)
+    config = dataclasses.replace(method_config(method), seed=seed, bf16=cfg.bf16)
+    res = config.residual
+    res = dataclasses.replace(
+        res,
+        alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
+        alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
+    )
+    config = dataclasses.replace(config, residual=res)
     agent = WhirlAgent(config, demos.obs.shape[1], synergy, prior)
-    result: dict[str, Any] = {"seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps}
+    result_config = {"bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand}
+    result: dict[str, Any] = {
+        "seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps, "learner": result_config,
+    }  # fmt: skip
     t0 = time.perf_counter()
     if config.method.learn_residual:
         replay = Replay(config.replay, agent.obs_dim, use_interventions=config.method.use_interventions)
@@ -187,7 +200,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         )  # fmt: skip
         result["train"] = train.summary()
         result["train_episodes"] = [dataclasses.asdict(e) for e in train.episodes]
-        result["learner"] = {"updates": learner.updates, "rows": learner.rows, "per_episode": learner.metrics}
+        result["learner"] |= {"updates": learner.updates, "rows": learner.rows, "per_episode": learner.metrics}
         agent.save(Path(out) / "cells" / f"{method}_seed{seed}.pt")
         _tensorboard(Path(out) / "tb" / f"{method}_seed{seed}", result)
     result["train_wall_s"] = time.perf_counter() - t0
