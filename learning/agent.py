@@ -119,6 +119,7 @@ class WhirlAgent:
         self._online: list[Tensor] = [*self.encoder.parameters(), *self.critic.parameters()]
         self._target: list[Tensor] = [*self.target_encoder.parameters(), *self.target_critic.parameters()]
         self.updates = 0
+        self.skipped_updates = 0  # steps dropped for a non-finite loss or gradient
 
     # --- pieces -------------------------------------------------------------------------------------------
     @property
@@ -257,10 +258,20 @@ class WhirlAgent:
             return {}
         total, metrics = self.losses(batch)
         self.optimizer.zero_grad(set_to_none=True)
-        self.backward(total)
-        self.optimizer.step()
-        self.target_update()
+        if torch.isfinite(total):
+            self.backward(total)
+            grads = [p.grad for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
+            finite = bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
+        else:
+            finite = False
+        if finite:
+            self.optimizer.step()
+            self.target_update()
+        else:  # a non-finite loss or gradient: drop the step (counted), the networks stay as they were
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped_updates += 1
         self.updates += 1
+        metrics["skipped_updates"] = torch.tensor(float(self.skipped_updates))
         names = list(metrics)
         values = torch.stack([metrics[n].float() for n in names]).tolist()
         return dict(zip(names, values, strict=True))

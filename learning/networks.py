@@ -223,8 +223,10 @@ class WorldModelOutput:
     @property
     def disagreement(self) -> Tensor:
         """u (B,): the members' std of z_hat_{t+1} (population std over m), averaged over the d_z dims."""
-        d = self.z_next - self.z_next.mean(0, keepdim=True)
-        return d.pow(2).mean(0).sqrt().mean(-1)
+        z = self.z_next.float()  # bf16 members can coincide exactly: take the std in fp32 ...
+        d = z - z.mean(0, keepdim=True)
+        # ... and keep sqrt off 0, where its gradient is infinite (0 * inf = NaN in the actor's backward).
+        return d.pow(2).mean(0).clamp_min(1e-12).sqrt().mean(-1)
 
     def split(self, size: int) -> tuple[WorldModelOutput, ...]:
         """The outputs of consecutive blocks of `size` batch rows (`Tensor.split`: one cat in backward)."""

@@ -175,6 +175,29 @@ def test_disagreement_is_population_std_over_members():
     assert torch.allclose(out.z_next_mean, T([[1.0, 2.0]]))
 
 
+def test_disagreement_gradient_is_finite_when_members_coincide():
+    # All members equal on one dim (bf16 can round them together): the std's sqrt must not give 0 * inf = NaN.
+    zn = T([[[0.0, 2.0]], [[2.0, 2.0]]]).requires_grad_(True)
+    out = WorldModelOutput(zn, T([0.0]), T([0.0]), T([0.0]))
+    out.disagreement.sum().backward()
+    assert zn.grad is not None and torch.isfinite(zn.grad).all()
+    assert zn.grad[:, 0, 1].abs().max() == 0.0  # the coinciding dim has no gradient
+
+
+def test_non_finite_step_is_dropped_and_counted(data, synergy):
+    agent, replay = make_agent(data, synergy)
+    gen = torch.Generator().manual_seed(0)
+    agent.update(replay.sample(64, generator=gen))
+    before = [p.detach().clone() for p in agent.critic.parameters()]
+    bad = replay.sample(64, generator=gen)
+    bad.obs[0, 0] = float("nan")
+    m = agent.update(bad)
+    assert m["skipped_updates"] == 1.0 and agent.skipped_updates == 1
+    assert all(torch.equal(a, b) for a, b in zip(before, agent.critic.parameters(), strict=True))
+    m = agent.update(replay.sample(64, generator=gen))  # and it trains on afterwards
+    assert m["skipped_updates"] == 1.0 and np.isfinite(m["critic"])
+
+
 # --- gradient rules --------------------------------------------------------------------------------------------
 def grads(loss, params):
     gs = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
