@@ -36,11 +36,13 @@ LABELS = {
 
 def _versions() -> dict[str, str]:
     out = {"python": platform.python_version(), "machine": platform.machine(), "platform": platform.platform()}
-    for mod in ("numpy", "torch", "mujoco", "mink", "scipy"):
+    from importlib.metadata import PackageNotFoundError, version
+
+    for dist in ("numpy", "torch", "mujoco", "mink", "scipy", "matplotlib"):
         try:
-            out[mod] = str(__import__(mod).__version__)
-        except Exception:
-            out[mod] = "missing"
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "missing"
     try:
         out["git_commit"] = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
