@@ -197,15 +197,16 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
         targets = {
             "whirl_success_ge_90pct": bool(w["rate"] >= 0.9),
             "whirl_beats_residual_rl_by_15pp": bool(w["rate"] - b["rate"] >= 0.15),
+            # n/a when residual_rl has no interventions left: there is nothing to halve.
             "whirl_final_rho_le_half_residual_rl": (
                 None
-                if w["final_rho_k_mean"] is None or b["final_rho_k_mean"] is None
+                if w["final_rho_k_mean"] is None or not b["final_rho_k_mean"]
                 else bool(w["final_rho_k_mean"] <= 0.5 * b["final_rho_k_mean"])
             ),
         }
-        if "whirl_ai0" in by and by["whirl_ai0"]["final_rho_k_mean"] is not None and w["final_rho_k_mean"] is not None:
-            a0 = by["whirl_ai0"]["final_rho_k_mean"]
-            targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= (b["final_rho_k_mean"] or 0.0))
+        a0 = by.get("whirl_ai0", {}).get("final_rho_k_mean")
+        if a0 is not None and w["final_rho_k_mean"] is not None and b["final_rho_k_mean"]:
+            targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= b["final_rho_k_mean"])
     report = {
         "task": cfg.task,
         "config": dataclasses.asdict(cfg),
