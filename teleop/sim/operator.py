@@ -12,7 +12,8 @@ Roles:
   policy is about to leave the task's workspace box (the flange, extrapolated `lookahead_s` ahead at its
   measured velocity, would be outside) or (ii) the policy has dropped the object or lost grasp while the
   object is still graspable (it was held, by at least two hand links with the object off its rest, and is
-  no longer). It then recovers: (i) back into the box until `release_margin_m` inside; (ii) the expert's
+  no longer), and still so when its reaction time has passed (a grip that came back by itself is left
+  alone). It then recovers: (i) back into the box until `release_margin_m` inside; (ii) the expert's
   plan from the current state until the object is held again. It releases as soon as the failure mode is
   averted; no preemptive corrections. `pedal_enabled=False` runs (autonomous evaluation) never press.
 
@@ -330,7 +331,19 @@ class SimulatedOperator:
             if why is Why.DROP and self.object_graspable is not None and not self.object_graspable():
                 self.cancelled += 1  # it rolled out of reach meanwhile: nothing left to rescue
                 return
+            if not self._still_failing(why, arm):
+                self.cancelled += 1  # averted by itself meanwhile (a contact flicker): no preemptive correction
+                return
             self._press(now, why, hand)
+
+    def _still_failing(self, why: Why, arm: ArmState) -> bool:
+        if why is Why.DROP:
+            if self._held():
+                self._was_held = True
+                return False
+            return True
+        p_ahead = arm.T_base_ee[:3, 3] + self._v * self.config.lookahead_s
+        return bool(np.any(p_ahead < self.box_lo) or np.any(p_ahead > self.box_hi))
 
     def _glove_settled(self, tol_deg: float = 4.0) -> bool:
         live, target = self.devices.glove_live, self.devices.glove_posture
