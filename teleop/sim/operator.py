@@ -291,19 +291,22 @@ class SimulatedOperator:
         self._p_prev, self._t_prev = p.copy(), now
 
     def _held(self) -> bool:
+        """Is the object held now? (A hold, once seen, is remembered for the drop rule.)"""
         touching = self.watch.links_touching() >= self.config.held_links
-        lifted = True if self.object_lifted is None else self.object_lifted()
-        return touching and lifted
+        held = touching and (True if self.object_lifted is None else self.object_lifted())
+        self._was_held |= held
+        return held
+
+    def _leaving_box(self, arm: ArmState) -> bool:
+        """The flange, extrapolated `lookahead_s` at its seen velocity, would be outside the box."""
+        p_ahead = arm.T_base_ee[:3, 3] + self._v * self.config.lookahead_s
+        return bool(np.any(p_ahead < self.box_lo) or np.any(p_ahead > self.box_hi))
 
     def _failure(self, arm: ArmState) -> Why | None:
-        p = arm.T_base_ee[:3, 3]
-        p_ahead = p + self._v * self.config.lookahead_s
-        if np.any(p_ahead < self.box_lo) or np.any(p_ahead > self.box_hi):
+        if self._leaving_box(arm):
             return Why.WORKSPACE
-        held = self._held()
-        if held:
-            self._was_held = True
-        elif self._was_held:
+        was_held = self._was_held
+        if not self._held() and was_held:
             graspable = True if self.object_graspable is None else self.object_graspable()
             self._was_held = False
             if graspable:
@@ -337,13 +340,7 @@ class SimulatedOperator:
             self._press(now, why, hand)
 
     def _still_failing(self, why: Why, arm: ArmState) -> bool:
-        if why is Why.DROP:
-            if self._held():
-                self._was_held = True
-                return False
-            return True
-        p_ahead = arm.T_base_ee[:3, 3] + self._v * self.config.lookahead_s
-        return bool(np.any(p_ahead < self.box_lo) or np.any(p_ahead > self.box_hi))
+        return not self._held() if why is Why.DROP else self._leaving_box(arm)
 
     def _glove_settled(self, tol_deg: float = 4.0) -> bool:
         live, target = self.devices.glove_live, self.devices.glove_posture
@@ -357,10 +354,7 @@ class SimulatedOperator:
             p = arm.T_base_ee[:3, 3]
             m = self.config.release_margin_m
             return bool(np.all(p >= self.box_lo + m) and np.all(p <= self.box_hi - m))
-        held = self._held()
-        if held:
-            self._was_held = True
-        return held
+        return self._held()
 
     # -- acting --------------------------------------------------------------------------------------
     def _press(self, now: float, why: Why, hand: HandState) -> None:
