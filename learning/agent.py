@@ -16,7 +16,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import ctypes
+import os
 import sys
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +63,33 @@ def retain_freed_memory() -> bool:
         return False
     M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
     return bool(mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(M_TRIM_THRESHOLD, 1 << 30))
+
+
+def _spare_core() -> bool:
+    """Whether a second thread of work can have a core of its own: one torch intra-op thread (with more, each thread
+    would bring its own OpenMP team and oversubscribe the cores) and at least two CPUs for this thread."""
+    if torch.get_num_threads() != 1:
+        return False
+    try:
+        return len(os.sched_getaffinity(0)) >= 2
+    except AttributeError:  # (not on Linux)
+        return (os.cpu_count() or 1) >= 2
+
+
+@dataclass(frozen=True)
+class _UpdateInputs:
+    """What the losses of one update share (B rows)."""
+
+    z: Tensor  # (B, d_z) the encoder's latent of o_t (gradient to the encoder)
+    zd: Tensor  # (B, d_z) the same, detached
+    z_next: Tensor  # (B, d_z) the online encoder's latent of o_{t+1} (no grad): the dynamics target
+    z_next_tgt: Tensor  # (B, d_z) the target encoder's latent of o_{t+1} (no grad)
+    next_log_prob: Tensor  # (B,) log pi(a~_{t+1} | o_{t+1}) (no grad)
+    feat_next: Tensor  # (B, 44) features of the next-step proposal (no grad)
+    r: Tensor  # (B,) the reward that y_TD uses
+    pi: ActorSample  # the reparameterised proposal a~_t (gradient to the actor)
+    feat_real: Tensor  # (B, 44) features of the recorded action
+    feat_pi: Tensor  # (B, 44) features of the proposal (gradient to the actor)
 
 
 @dataclass(frozen=True)
@@ -108,18 +138,25 @@ class WhirlAgent:
             p.requires_grad_(False)
         self.log_alpha = torch.tensor(float(np.log(ac.init_alpha)), requires_grad=True)
         self.target_entropy = -(ARM_DIM + W_t.shape[0]) if ac.target_entropy is None else ac.target_entropy
+        critic_params = [*self.encoder.parameters(), *self.critic.parameters()]
+        actor_params = list(self.actor.net.parameters())
         groups = [
-            {"params": [*self.encoder.parameters(), *self.critic.parameters()], "lr": ac.critic_lr},
-            {"params": list(self.actor.net.parameters()), "lr": ac.actor_lr},
+            {"params": critic_params, "lr": ac.critic_lr},
+            {"params": actor_params, "lr": ac.actor_lr},
             {"params": [self.log_alpha], "lr": ac.alpha_lr},
         ]
-        if config.method.use_world_model:
-            groups.append({"params": list(self.world_model.parameters()), "lr": wm.lr})
+        self._ac_params: list[Tensor] = [*critic_params, *actor_params, self.log_alpha]
+        self._wm_params: list[Tensor] = list(self.world_model.parameters())
+        # two optimisers (Adam is per parameter, so this is the same rule): the world model's step may then run on
+        # its own thread (`update`)
         self.optimizer = torch.optim.Adam(groups, fused=True)
+        self.wm_optimizer = torch.optim.Adam(self._wm_params, lr=wm.lr, fused=True)
         self._online: list[Tensor] = [*self.encoder.parameters(), *self.critic.parameters()]
         self._target: list[Tensor] = [*self.target_encoder.parameters(), *self.target_critic.parameters()]
+        self._pool: ThreadPoolExecutor | None = None  # the world model's worker thread (made on first use)
         self.updates = 0
-        self.skipped_updates = 0  # steps dropped for a non-finite loss or gradient
+        self.skipped_updates = 0  # actor-critic steps dropped for a non-finite loss or gradient
+        self.skipped_wm_updates = 0  # world-model steps dropped likewise
 
     # --- pieces -------------------------------------------------------------------------------------------
     @property
@@ -147,14 +184,104 @@ class WhirlAgent:
         n = self.config.residual.penalty_anneal_updates
         return 1.0 if n <= 0 else max(0.0, 1.0 - self.updates / n)
 
-    def _low_precision(self) -> contextlib.AbstractContextManager[None]:
+    def _low_precision(self, world_model: bool = True) -> contextlib.AbstractContextManager[None]:
+        """The bf16 compute copies (if `bf16`) of the critics and, with `world_model`, of the world model."""
         dtype = torch.bfloat16 if self.config.bf16 else None
         mods: list[torch.nn.Module] = [self.critic, self.target_critic]
-        if self.config.method.use_world_model:  # (no cast of a model that the update does not use)
+        if world_model and self.config.method.use_world_model:  # (no cast of a model the update does not use)
             mods.append(self.world_model)
         return low_precision(mods, dtype)
 
     # --- the losses of one update ---------------------------------------------------------------------------
+    def _inputs(self, b: Batch) -> _UpdateInputs:
+        """The latents, next-step targets and the actor's proposal that every loss of the update shares."""
+        c, wmc = self.config.ac, self.config.world_model
+        z = self.encode(b.obs)  # (B, d_z), gradient to the encoder (critic losses only)
+        zd = z.detach()
+        with torch.no_grad():
+            z_next = self.encode(b.next_obs)
+            z_next_tgt = self.encode(b.next_obs, target=True)
+            nxt = self.actor(z_next, b.next_prior_action, generator=self.generator)
+            feat_next = self.features(nxt.action, b.next_prior_action)
+            r = L.calibrate_real_reward(b.reward, wmc.r_succ, wmc.r_step) if c.calibrate_td_reward else b.reward
+        pi = self.actor(zd, b.prior_action, generator=self.generator)
+        feat_pi = self.features(pi.action, b.prior_action)  # gradient to the actor
+        return _UpdateInputs(
+            z, zd, z_next, z_next_tgt, nxt.log_prob, feat_next, r, pi, self.features(b.action, b.prior_action), feat_pi
+        )
+
+    def _world_model_loss(self, x: _UpdateInputs, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        """L_WM on the data (the only loss that trains the world model), and its parts."""
+        out = self.world_model(x.zd, x.feat_real)
+        return L.world_model_loss(
+            out.z_next, x.z_next, out.reward_logit, b.reward, out.done_logit, b.done,
+            out.intervention_logit, b.next_label, b.mask,
+        )  # fmt: skip
+
+    def _actor_critic_terms(self, x: _UpdateInputs, b: Batch) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """The critic, actor and temperature losses (with the world model, where used, as a constant)."""
+        c, res = self.config.ac, self.config.residual
+        alpha = self.alpha.detach()
+        B = len(b)
+        feat_pi_d = x.feat_pi.detach()
+        extra: dict[str, Tensor] = {}
+        l_wmc: Tensor | None = None
+        l_wma: Tensor | None = None
+        if self.config.method.use_world_model:
+            out = self.world_model(x.zd, x.feat_pi, detach=True)  # gradient to the action only
+            t = self.wm_terms(out)
+            with torch.no_grad():  # ONE target-critic call: the real next state and the imagined one
+                q_tgt = self.target_critic(
+                    torch.cat([x.z_next_tgt, out.z_next_mean]), torch.cat([x.feat_next, feat_pi_d])
+                )
+                q_next, q_imag = q_tgt.split(B, dim=1)
+                y_imag = L.imagined_target(t.r_hat.detach(), t.d_hat.detach(), q_imag, c.gamma)
+            # ONE critic call: rows [0, 2B) train the critic and encoder (data, detached proposal), rows [2B, 3B)
+            # the actor's Q (critic as a constant on the detached latent, gradient to the action)
+            q_all = self.critic(
+                torch.cat([x.z, x.z, x.zd]), torch.cat([x.feat_real, feat_pi_d, x.feat_pi]), param_rows=2 * B
+            )
+            q_data, q_prop, q_pi = q_all.split(B, dim=1)
+            l_wmc = L.critic_wm_loss(q_prop, y_imag, t.gate.detach())
+            J = L.wm_utility(t.r_hat, t.d_hat, t.p_intv, t.u, c.alpha_d, self.config.alpha_i, c.alpha_u)
+            l_wma = L.actor_wm_loss(t.gate, J)
+            extra = {
+                "critic_imag": l_wmc, "actor_wm": l_wma, "y_imag": y_imag,
+                "gate": t.gate.mean(), "u": t.u.mean(), "p_intv": t.p_intv.mean(),
+            }  # fmt: skip
+        else:
+            with torch.no_grad():
+                q_next = self.target_critic(x.z_next_tgt, x.feat_next)
+            q_data, q_pi = self.critic(torch.cat([x.z, x.zd]), torch.cat([x.feat_real, x.feat_pi]), param_rows=B).split(
+                B, dim=1
+            )
+        with torch.no_grad():
+            y_td = L.td_target(x.r, b.done, q_next, x.next_log_prob, alpha, c.gamma)
+        l_td = L.critic_td_loss(q_data, y_td)
+        l_critic = L.critic_loss(l_td, l_wmc, c.lambda_c)
+        k = self._penalty_scale()
+        pi = x.pi
+        l_actor = L.actor_loss(q_pi, pi.log_prob, alpha, pi.delta_arm, pi.z_hand, k * res.alpha_arm, k * res.alpha_hand)
+        l_actor_total = L.actor_total_loss(l_actor, l_wma, c.lambda_a)
+        l_alpha = L.temperature_loss(self.log_alpha, pi.log_prob, self.target_entropy)
+        terms = {"critic": l_critic, "actor": l_actor_total, "temperature": l_alpha, "y_td": y_td}
+        metrics = {
+            "critic": l_critic.detach(),
+            "critic_td": l_td.detach(),
+            "actor": l_actor_total.detach(),
+            "alpha": alpha,
+            "q": q_data.mean().detach(),
+            "entropy": -pi.log_prob.mean().detach(),
+        }
+        if extra:
+            terms |= {k2: extra[k2] for k2 in ("critic_imag", "actor_wm", "y_imag")}
+            metrics |= {
+                "critic_imag": extra["critic_imag"].detach(),
+                "actor_wm": extra["actor_wm"].detach(),
+                **{k2: extra[k2].detach() for k2 in ("gate", "u", "p_intv")},
+            }
+        return terms, metrics
+
     def losses(self, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """(the summed loss of one update, detached metrics); see the module docstring for the gradient rules."""
         terms, metrics = self.loss_terms(b)
@@ -165,120 +292,130 @@ class WhirlAgent:
 
     def loss_terms(self, b: Batch) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """(the undetached losses "critic", "actor", "temperature" [, "world_model", "critic_imag", "actor_wm"]
-        and the targets "y_td" [, "y_imag"], detached metrics)."""
-        c, wmc, res = self.config.ac, self.config.world_model, self.config.residual
-        use_wm = self.config.method.use_world_model
-        alpha = self.alpha.detach()
-        B = len(b)
+        and the targets "y_td" [, "y_imag"], detached metrics) of one update, all from the pre-update weights."""
         with self._low_precision():
-            z = self.encode(b.obs)  # (B, d_z), gradient to the encoder (critic losses only)
-            zd = z.detach()
-            with torch.no_grad():
-                z_next = self.encode(b.next_obs)
-                z_next_tgt = self.encode(b.next_obs, target=True)
-                nxt = self.actor(z_next, b.next_prior_action, generator=self.generator)
-                feat_next = self.features(nxt.action, b.next_prior_action)
-                r = L.calibrate_real_reward(b.reward, wmc.r_succ, wmc.r_step) if c.calibrate_td_reward else b.reward
-            pi: ActorSample = self.actor(zd, b.prior_action, generator=self.generator)
-            feat_real = self.features(b.action, b.prior_action)
-            feat_pi = self.features(pi.action, b.prior_action)  # gradient to the actor
-            feat_pi_d = feat_pi.detach()
-            parts: dict[str, Tensor] = {}
-            l_wm: Tensor | None = None
-            l_wmc: Tensor | None = None
-            l_wma: Tensor | None = None
-            if use_wm:
-                # ONE world-model call: rows [0, B) the data (trains the model), rows [B, 2B) the actor's
-                # proposal (the model as a constant, gradient to the action only)
-                out = self.world_model(
-                    torch.cat([zd, zd]), torch.cat([feat_real, feat_pi]), param_rows=B, input_rows_from=B
-                )
-                out_real, out_pi = out.split(B)
-                l_wm, parts = L.world_model_loss(
-                    out_real.z_next, z_next, out_real.reward_logit, b.reward, out_real.done_logit, b.done,
-                    out_real.intervention_logit, b.next_label, b.mask,
-                )  # fmt: skip
-                t = self.wm_terms(out_pi)
-                with torch.no_grad():  # ONE target-critic call: the real next state and the imagined one
-                    q_tgt = self.target_critic(
-                        torch.cat([z_next_tgt, out_pi.z_next_mean.detach()]), torch.cat([feat_next, feat_pi_d])
-                    )
-                    q_next, q_imag = q_tgt.split(B, dim=1)
-                    y_imag = L.imagined_target(t.r_hat.detach(), t.d_hat.detach(), q_imag, c.gamma)
-                # ONE critic call: rows [0, 2B) train the critic and encoder (data, detached proposal), rows
-                # [2B, 3B) the actor's Q (critic as a constant on the detached latent, gradient to the action)
-                q_all = self.critic(torch.cat([z, z, zd]), torch.cat([feat_real, feat_pi_d, feat_pi]), param_rows=2 * B)
-                q_data, q_prop, q_pi = q_all.split(B, dim=1)
-                l_wmc = L.critic_wm_loss(q_prop, y_imag, t.gate.detach())
-                alpha_i = self.config.alpha_i
-                J = L.wm_utility(t.r_hat, t.d_hat, t.p_intv, t.u, c.alpha_d, alpha_i, c.alpha_u)
-                l_wma = L.actor_wm_loss(t.gate, J)
-            else:
-                with torch.no_grad():
-                    q_next = self.target_critic(z_next_tgt, feat_next)
-                q_all = self.critic(torch.cat([z, zd]), torch.cat([feat_real, feat_pi]), param_rows=B)
-                q_data, q_pi = q_all.split(B, dim=1)
-            with torch.no_grad():
-                y_td = L.td_target(r, b.done, q_next, nxt.log_prob, alpha, c.gamma)
-            l_td = L.critic_td_loss(q_data, y_td)
-            l_critic = L.critic_loss(l_td, l_wmc, c.lambda_c)
-            k = self._penalty_scale()
-            l_actor = L.actor_loss(
-                q_pi, pi.log_prob, alpha, pi.delta_arm, pi.z_hand, k * res.alpha_arm, k * res.alpha_hand
-            )
-            l_actor_total = L.actor_total_loss(l_actor, l_wma, c.lambda_a)
-            l_alpha = L.temperature_loss(self.log_alpha, pi.log_prob, self.target_entropy)
-        terms = {"critic": l_critic, "actor": l_actor_total, "temperature": l_alpha, "y_td": y_td}
-        metrics = {
-            "critic": l_critic.detach(),
-            "critic_td": l_td.detach(),
-            "actor": l_actor_total.detach(),
-            "alpha": alpha,
-            "q": q_data.mean().detach(),
-            "entropy": -pi.log_prob.mean().detach(),
-        }
-        if use_wm:
-            assert l_wm is not None and l_wmc is not None and l_wma is not None
-            metrics |= {
-                "wm": l_wm.detach(),
-                "critic_imag": l_wmc.detach(),
-                "actor_wm": l_wma.detach(),
-                "gate": t.gate.mean().detach(),
-                "u": t.u.mean().detach(),
-                "p_intv": t.p_intv.mean().detach(),
-            }
-            metrics |= {k2: v.detach() for k2, v in parts.items()}
-            terms |= {"world_model": l_wm, "critic_imag": l_wmc, "actor_wm": l_wma, "y_imag": y_imag}
+            x = self._inputs(b)
+            terms, metrics = self._actor_critic_terms(x, b)
+            if self.config.method.use_world_model:
+                l_wm, parts = self._world_model_loss(x, b)
+                terms["world_model"] = l_wm
+                metrics |= {"wm": l_wm.detach()} | {k: v.detach() for k, v in parts.items()}
         return terms, metrics
 
     # --- the update -----------------------------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, float]:
-        """One gradient step of every learned part (nothing for `bc`); -> the losses as floats."""
+        """One gradient step of every learned part (nothing for `bc`); -> the losses as floats.
+
+        Two independent steps, each from the pre-update weights: the world model's (L_WM alone) and the actor-
+        critic's (critic, actor, temperature; the world model a constant). With `parallel_world_model` (and one
+        torch thread, two CPUs) the first runs on a worker thread while the second runs here; the results are
+        bit-identical to running them one after the other. A step whose loss or gradient is not finite is dropped
+        and counted (`skipped_updates`, `skipped_wm_updates`); the other step still goes ahead."""
         if not self.config.method.learn_residual:
             return {}
-        total, metrics = self.losses(batch)
-        self.optimizer.zero_grad(set_to_none=True)
-        if torch.isfinite(total):
-            self.backward(total)
-            grads = [p.grad for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
-            finite = bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
+        use_wm = self.config.method.use_world_model
+        threaded = use_wm and self.config.parallel_world_model and _spare_core()
+        wm_ok, wm_metrics = True, dict[str, Tensor]()
+        if not threaded:
+            with self._low_precision():
+                x = self._inputs(batch)
+                if use_wm:
+                    wm_ok, wm_metrics = self._world_model_backward(x, batch)
+                metrics = self._actor_critic_step(batch, x)
+                if use_wm:  # (after the actor-critic backward, which read the pre-update world model)
+                    self._world_model_apply(wm_ok)
         else:
-            finite = False
-        if finite:
+            inputs: Future[_UpdateInputs] = Future()
+            cast_ready, ac_done = threading.Event(), threading.Event()
+            job = self._worker().submit(self._world_model_job, batch, inputs, cast_ready, ac_done)
+            try:
+                with self._low_precision(world_model=False):  # (the worker casts the world model meanwhile)
+                    try:
+                        x = self._inputs(batch)
+                    except BaseException as e:
+                        inputs.set_exception(e)
+                        raise
+                    inputs.set_result(x)
+                    cast_ready.wait()
+                    metrics = self._actor_critic_step(batch, x, ac_done)
+            finally:
+                ac_done.set()
+                wm_ok, wm_metrics = job.result()  # (re-raises the worker's error)
+        self.updates += 1
+        metrics |= wm_metrics
+        metrics["skipped_updates"] = torch.tensor(float(self.skipped_updates))
+        if use_wm:
+            metrics["skipped_wm_updates"] = torch.tensor(float(self.skipped_wm_updates))
+        names = list(metrics)
+        values = torch.stack([metrics[n].float() for n in names]).tolist()
+        return dict(zip(names, values, strict=True))
+
+    def _actor_critic_step(
+        self, b: Batch, x: _UpdateInputs, backward_done: threading.Event | None = None
+    ) -> dict[str, Tensor]:
+        """The critic, actor and temperature step (dropped and counted if not finite); -> its metrics."""
+        try:
+            terms, metrics = self._actor_critic_terms(x, b)
+            self.optimizer.zero_grad(set_to_none=True)
+            ok = self._backward_finite(terms["critic"] + terms["actor"] + terms["temperature"], self._ac_params)
+        finally:
+            if backward_done is not None:
+                backward_done.set()
+        if ok:
             self.optimizer.step()
             self.target_update()
         else:  # a non-finite loss or gradient: drop the step (counted), the networks stay as they were
             self.optimizer.zero_grad(set_to_none=True)
             self.skipped_updates += 1
-        self.updates += 1
-        metrics["skipped_updates"] = torch.tensor(float(self.skipped_updates))
-        names = list(metrics)
-        values = torch.stack([metrics[n].float() for n in names]).tolist()
-        return dict(zip(names, values, strict=True))
+        return metrics
 
-    def backward(self, total: Tensor) -> None:
-        """total.backward() (the low-precision layers deliver their gradients to the fp32 parameters)."""
-        total.backward()
+    def _world_model_job(
+        self, b: Batch, inputs: Future[_UpdateInputs], cast_ready: threading.Event, ac_done: threading.Event
+    ) -> tuple[bool, dict[str, Tensor]]:
+        """The worker thread's part of an update: the world model's compute copies, its backward and its step.
+
+        The actor-critic step (main thread) reads the world model as a constant: in bf16 through the compute copies,
+        so the parameters may step as soon as their gradient is in; in fp32 the parameters themselves, so the step
+        waits for that backward (`ac_done`). The copies stay until then in either case."""
+        try:
+            with low_precision([self.world_model], torch.bfloat16 if self.config.bf16 else None):
+                cast_ready.set()
+                ok, metrics = self._world_model_backward(inputs.result(), b)
+                if not self.config.bf16:
+                    ac_done.wait()
+                self._world_model_apply(ok)
+                ac_done.wait()
+        finally:
+            cast_ready.set()
+        return ok, metrics
+
+    def _world_model_backward(self, x: _UpdateInputs, b: Batch) -> tuple[bool, dict[str, Tensor]]:
+        """L_WM's gradient into the world model's parameters: (finite, metrics)."""
+        l_wm, parts = self._world_model_loss(x, b)
+        self.wm_optimizer.zero_grad(set_to_none=True)
+        ok = self._backward_finite(l_wm, self._wm_params)
+        return ok, {"wm": l_wm.detach()} | {k: v.detach() for k, v in parts.items()}
+
+    def _world_model_apply(self, ok: bool) -> None:
+        if ok:
+            self.wm_optimizer.step()
+        else:
+            self.wm_optimizer.zero_grad(set_to_none=True)
+            self.skipped_wm_updates += 1
+
+    def _worker(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="whirl-world-model")
+        return self._pool
+
+    @staticmethod
+    def _backward_finite(loss: Tensor, params: list[Tensor]) -> bool:
+        """loss.backward() if the loss is finite; -> whether loss and gradients are finite."""
+        if not bool(torch.isfinite(loss)):
+            return False
+        loss.backward()
+        grads = [p.grad for p in params if p.grad is not None]
+        return not grads or bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
 
     def target_update(self) -> None:
         """Polyak: target <- target + tau (online - target), critic and encoder."""
@@ -324,6 +461,7 @@ class WhirlAgent:
             "bc_norm": self.bc_norm.state_dict(),
             "log_alpha": self.log_alpha.detach().clone(),
             "optimizer": self.optimizer.state_dict(),
+            "wm_optimizer": self.wm_optimizer.state_dict(),
             "updates": self.updates,
         }
 
@@ -334,8 +472,28 @@ class WhirlAgent:
         self.bc_norm.load_state_dict(state["bc_norm"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        if "wm_optimizer" in state:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.wm_optimizer.load_state_dict(state["wm_optimizer"])
+        else:  # a checkpoint of one optimiser for everything (the world model, when trained, its 4th group)
+            self._load_single_optimizer(state["optimizer"])
         self.updates = int(state["updates"])
+
+    def _load_single_optimizer(self, opt: dict) -> None:
+        groups = opt["param_groups"]
+        ac, wm = groups[:3], groups[3:]
+        ac_ids = {i for g in ac for i in g["params"]}
+        self.optimizer.load_state_dict(
+            {"state": {i: v for i, v in opt["state"].items() if i in ac_ids}, "param_groups": ac}
+        )
+        if wm:  # renumber the world model's parameters from 0
+            ids = wm[0]["params"]
+            self.wm_optimizer.load_state_dict(
+                {
+                    "state": {k: opt["state"][i] for k, i in enumerate(ids) if i in opt["state"]},
+                    "param_groups": [wm[0] | {"params": list(range(len(ids)))}],
+                }
+            )
 
     def save(self, path: str | Path) -> None:
         torch.save(self.state_dict(), path)

@@ -2,12 +2,14 @@
 
 `run_bench(steps)` times `WhirlAgent.update` on replay batches of 128 from a synthetic `TransitionBatch`, for
 `whirl` and the model-free `residual_rl`, per thread count and precision (bf16 compute copies or fp32). Per method
-it reports updates/s (from the median), p50 / p99 per-update wall times [ms] (and the rates they mean), the
-process-CPU-time rate (less sensitive to other load on the machine), the shares of one update -- forward (all
-losses), backward, optimiser step + target update -- and, from a second, instrumented pass, each part's share of
-the update: the low-precision weight casts, encoder (3 calls), actor (2), world model, critic, target critic, the
-loss arithmetic ("losses"), backward and optimiser. The world model's share of a whirl update is also given as
-`1 - t(residual_rl) / t(whirl)` (the two differ only by the world model pathway).
+it reports updates/s (from the median), p50 / p99 per-update wall times [ms] (and the rates they mean) and the
+process-CPU-time rate of the update as training runs it (whirl: the world model's step on its worker thread,
+concurrent with the actor-critic step). A second pass runs the same gradients serially on one Python thread
+(`serial_p50_ms`) and times the shares of one update -- forward (all losses), backward, optimiser step + target
+update -- and a third, instrumented serial pass each part's share: the low-precision weight casts, encoder
+(3 calls), actor (2), world model, critic, target critic, the loss arithmetic ("losses"), backward and optimiser.
+The world model's share of a serial whirl update is also given as `1 - t(residual_rl) / t(whirl)` (the two
+differ only by the world model pathway).
 """
 
 from __future__ import annotations
@@ -29,14 +31,17 @@ from learning.synthetic import OBS_DIM, synthetic_batch
 
 
 def _step(agent: WhirlAgent, b: Batch) -> tuple[float, float, float]:
-    """One update as `WhirlAgent.update` does it, timed: (forward, backward, optimiser) [s]."""
+    """One update, serially (the same gradients as `WhirlAgent.update`), timed: (forward, backward, optimiser) [s]."""
     t0 = time.perf_counter()
     total, metrics = agent.losses(b)
     t1 = time.perf_counter()
     agent.optimizer.zero_grad(set_to_none=True)
-    agent.backward(total)
+    agent.wm_optimizer.zero_grad(set_to_none=True)
+    total.backward()
     t2 = time.perf_counter()
     agent.optimizer.step()
+    if agent.config.method.use_world_model:
+        agent.wm_optimizer.step()
     agent.target_update()
     agent.updates += 1
     _ = float(metrics["critic"])
@@ -68,9 +73,9 @@ def _timed_parts(agent: WhirlAgent, acc: dict[str, float]) -> Iterator[None]:
     original_lp = agent._low_precision
 
     @contextlib.contextmanager
-    def lp() -> Iterator[None]:
+    def lp(world_model: bool = True) -> Iterator[None]:
         t0 = time.perf_counter()
-        with original_lp():
+        with original_lp(world_model):
             acc["cast"] = acc.get("cast", 0.0) + time.perf_counter() - t0
             yield
 
@@ -97,15 +102,22 @@ def _time_method(name: str, steps: int, warmup: int, bf16: bool, seed: int) -> d
     batches = [replay.sample(generator=gen) for _ in range(8)]
     for i in range(warmup):
         agent.update(batches[i % len(batches)])
-    wall, fwd, bwd, opt = [], [], [], []
+    # the update as training runs it (`WhirlAgent.update`: the world model's step on its worker thread)
+    wall = []
     c0 = time.process_time()
     for i in range(steps):
+        t0 = time.perf_counter()
+        agent.update(batches[i % len(batches)])
+        wall.append(time.perf_counter() - t0)
+    cpu = (time.process_time() - c0) / steps  # CPU time of all threads
+    # the same gradients one after the other, timed in parts: forward, backward, optimiser
+    serial, fwd, bwd, opt = [], [], [], []
+    for i in range(steps):
         f, b, o = _step(agent, batches[i % len(batches)])
-        wall.append(f + b + o)
+        serial.append(f + b + o)
         fwd.append(f)
         bwd.append(b)
         opt.append(o)
-    cpu = (time.process_time() - c0) / steps
     # the instrumented pass (its timers cost a little): each part's share of the update
     acc: dict[str, float] = {}
     n_parts = max(1, min(steps, 20))
@@ -123,19 +135,22 @@ def _time_method(name: str, steps: int, warmup: int, bf16: bool, seed: int) -> d
     parts["backward"] = acc["backward"] / t_all
     parts["optimizer"] = acc["optimizer"] / t_all
     w = np.asarray(wall)
-    total_t = float(np.sum(w))
     p50, p99 = float(np.percentile(w, 50)), float(np.percentile(w, 99))
+    serial_t = float(np.sum(serial))
     return {
-        "updates_per_s": 1.0 / float(np.median(w)),
-        "updates_per_s_mean": steps / total_t,
+        "parallel_world_model": cfg.parallel_world_model and cfg.method.use_world_model,
+        "updates_per_s": 1.0 / p50,
+        "updates_per_s_mean": steps / float(np.sum(w)),
         "updates_per_s_p99": 1.0 / p99,  # the rate of the slowest 1 % of updates
-        "updates_per_s_cpu": 1.0 / cpu if cpu > 0 else float("inf"),
+        "updates_per_s_cpu": 1.0 / cpu if cpu > 0 else float("inf"),  # per second of CPU, all threads
         "p50_ms": 1e3 * p50,
         "p99_ms": 1e3 * p99,
-        "share": {
-            "forward": float(np.sum(fwd)) / total_t,
-            "backward": float(np.sum(bwd)) / total_t,
-            "optimizer": float(np.sum(opt)) / total_t,
+        "serial_p50_ms": 1e3 * float(np.median(serial)),  # the same update on one thread of Python
+        "serial_p99_ms": 1e3 * float(np.percentile(serial, 99)),
+        "share": {  # of the serial update
+            "forward": float(np.sum(fwd)) / serial_t,
+            "backward": float(np.sum(bwd)) / serial_t,
+            "optimizer": float(np.sum(opt)) / serial_t,
         },
         "parts": parts,
     }
@@ -160,7 +175,7 @@ def run_bench(
                 for m in methods:
                     run[m] = _time_method(m, steps, warmup, bf16, seed)
                 if "whirl" in run and "residual_rl" in run:
-                    run["wm_share"] = 1.0 - run["residual_rl"]["p50_ms"] / run["whirl"]["p50_ms"]
+                    run["wm_share"] = 1.0 - run["residual_rl"]["serial_p50_ms"] / run["whirl"]["serial_p50_ms"]
                 runs.append(run)
     finally:
         torch.set_num_threads(before)

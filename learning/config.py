@@ -138,6 +138,10 @@ class LearnerConfig:
     # glibc malloc: keep freed memory for reuse (no mmap / page-fault churn of the ~MB tensors of each update;
     # ~3 ms of kernel time an update on a VM); process-wide, set when an agent is built, no numeric effect [ours]
     retain_memory: bool = True
+    # the world model's step (its casts, L_WM backward, Adam: about 40% of a whirl update) on a worker thread,
+    # concurrent with the actor-critic step; bit-identical to running them in turn; used when torch has one
+    # intra-op thread and the process two CPUs (else the update runs serially) [ours]
+    parallel_world_model: bool = True
 
     @property
     def alpha_i(self) -> float:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from learning import losses as L
-from learning.agent import WhirlAgent
+from learning.agent import WhirlAgent, _spare_core
 from learning.config import (
     METHODS,
     ActorCriticConfig,
@@ -522,3 +522,67 @@ def test_bf16_update_reaches_the_fp32_parameters(data, synergy):
     assert all(not torch.equal(a, p) for a, p in zip(before, agent.world_model.parameters(), strict=True))
     assert all(not torch.equal(a, p) for a, p in zip(critic_before, agent.critic.parameters(), strict=True))
     assert all(p.dtype == torch.float32 for p in agent.world_model.parameters())
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_threaded_world_model_step_is_bit_identical_to_serial(data, synergy, bf16):
+    """The world model's step on its worker thread changes nothing: the same parameters after several updates."""
+
+    def run(parallel: bool) -> tuple[list[dict[str, float]], WhirlAgent]:
+        agent, replay = make_agent(data, synergy, bf16=bf16, parallel_world_model=parallel)
+        gen = torch.Generator().manual_seed(2)
+        return [agent.update(replay.sample(64, generator=gen)) for _ in range(6)], agent
+
+    (h_ser, a_ser), (h_par, a_par) = run(False), run(True)
+    assert h_ser == h_par
+    for name in ("encoder", "critic", "actor", "world_model", "target_critic"):
+        for p, q in zip(getattr(a_ser, name).parameters(), getattr(a_par, name).parameters(), strict=True):
+            assert torch.equal(p, q), name
+    assert h_par[-1]["skipped_wm_updates"] == 0.0
+    assert a_ser._pool is None and (a_par._pool is not None) == _spare_core()  # (the worker did run, given 2 CPUs)
+
+
+def test_update_steps_from_pre_update_weights(data, synergy):
+    """Both steps of an update read the weights from before it: the actor-critic losses of `update` equal the
+    serial `loss_terms` of the same batch, and the world model's too."""
+    agent, replay = make_agent(data, synergy)
+    b = replay.sample(64, generator=torch.Generator().manual_seed(0))
+    agent.generator.manual_seed(9)
+    _, metrics = agent.loss_terms(b)
+    agent.generator.manual_seed(9)
+    m = agent.update(b)
+    for k in ("critic", "actor", "wm"):
+        assert m[k] == pytest.approx(float(metrics[k]), rel=1e-6), k
+
+
+def test_non_finite_world_model_step_is_dropped_alone(data, synergy):
+    agent, replay = make_agent(data, synergy)
+    gen = torch.Generator().manual_seed(0)
+    b = replay.sample(64, generator=gen)
+    b.next_obs[0, 0] = float("inf")  # the dynamics target (and the TD target) go non-finite
+    wm_before = [p.detach().clone() for p in agent.world_model.parameters()]
+    m = agent.update(b)
+    assert m["skipped_wm_updates"] == 1.0 and agent.skipped_wm_updates == 1
+    assert all(torch.equal(a, p) for a, p in zip(wm_before, agent.world_model.parameters(), strict=True))
+
+
+def test_loads_a_checkpoint_of_one_optimiser(data, synergy, tmp_path):
+    """Checkpoints written before the world model had its own optimiser (its parameters the 4th group) load."""
+    agent, replay = make_agent(data, synergy)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(2):
+        agent.update(replay.sample(64, generator=gen))
+    old_groups = [g["params"] for g in agent.optimizer.param_groups] + [agent._wm_params]
+    single = torch.optim.Adam([{"params": ps} for ps in old_groups])  # the old layout: one optimiser, 4 groups
+    for opt in (agent.optimizer, agent.wm_optimizer):
+        for p, st in opt.state.items():
+            single.state[p] = st
+    state = agent.state_dict()
+    state.pop("wm_optimizer")
+    state["optimizer"] = single.state_dict()
+    other = WhirlAgent(agent.config, OBS_DIM, synergy)
+    other.load_state_dict(state)
+    for p, q in zip(agent._wm_params, other._wm_params, strict=True):
+        assert torch.equal(agent.wm_optimizer.state[p]["exp_avg"], other.wm_optimizer.state[q]["exp_avg"])
+    for p, q in zip(agent._ac_params, other._ac_params, strict=True):
+        assert torch.equal(agent.optimizer.state[p]["exp_avg_sq"], other.optimizer.state[q]["exp_avg_sq"])
