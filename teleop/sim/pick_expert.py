@@ -1,4 +1,5 @@
-"""A scripted expert for `pick_cube`: what a skilled operator does with the SpaceMouse and the glove.
+"""A scripted expert for `pick_cube` and `pick_lego`: what a skilled operator does with the SpaceMouse and the
+glove (`expert_config` gives each task's plan).
 
 Decisions come from the simulator state only (the cube pose of `PickCube.state()`, the measured flange
 `ArmState.T_base_ee`, the measured `HandState`); the output is what the operator commands through the
@@ -21,7 +22,8 @@ Phases (`ExpertCommand.phase`):
 - ``approach``: hand in the pre-grasp posture (fingers raised forward, thumb pulled back), flange to
   the hover height over the grasp pose (fingertips > `hover_clearance_m` above the cube top);
 - ``descend``: straight down to `grasp_height_m`, correcting x/y for the measured cube;
-- ``close``: blend pre-grasp -> grasp over `close_steps` steps, then `settle_steps` steps still;
+- ``close``: blend pre-grasp -> grasp over `close_steps` steps (the thumb `thumb_lead` times faster), then
+  `settle_steps` steps still, while the plan finishes its descent to `grasp_height_m`;
 - ``lift``: straight up by `lift_height_m`; ``done`` once the cube is up (then holds).
 
 The arm's target moves at most ``speed_scale * 0.005 m`` per axis per 20 Hz step (the SpaceMouse's
@@ -40,7 +42,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import mujoco
@@ -53,11 +55,19 @@ from teleop.interfaces import ArmState, HandState
 from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene, build_scene
-from teleop.sim.tasks import GRASP_OFFSET_M, PickCube
+from teleop.sim.tasks import BRICK_GRASP_OFFSET_M, GRASP_OFFSET_M, PickCube, PickCubeConfig
 from teleop.workspace import TASKS, TaskSpec
 
 #: Flange height at the grasp [m]: the cube's centre (0.025 m) is then 0.18 m below the flange.
 GRASP_HEIGHT_M = 0.205
+#: For `pick_lego`: the brick's walls are 24 mm tall, so the flange goes as low as the workspace box lets the
+#: expert (its floor 0.19 m + `box_margin_m`): the pads close on the upper half of the walls, the stud tops
+#: 17 mm above the brick's centre.
+BRICK_GRASP_HEIGHT_M = 0.201
+BRICK_TOP_M = 0.017
+#: The brick is light (28 g): fingers that reach its wall before the thumb reaches the other push it away
+#: (3 cm, yawing it, in a failed grasp), so for it the thumb closes in half the blend.
+BRICK_THUMB_LEAD = 2.0
 
 
 def _ergo(thumb: tuple[float, ...], finger: tuple[float, ...], spread: tuple[float, ...] = (0.0,) * 4) -> NDArray:
@@ -91,9 +101,11 @@ class PickExpertConfig:
 
     grasp_offset_m: tuple[float, float] = GRASP_OFFSET_M  # cube centre - flange (x, y) at the grasp [m]
     grasp_height_m: float = GRASP_HEIGHT_M  # flange z at the grasp [m]
+    object_top_m: float = 0.025  # the object's top above its centre [m] (the cube's half edge)
     hover_clearance_m: float = 0.03  # pre-grasp fingertips above the cube top while approaching [m]
     lift_height_m: float = 0.10  # flange rise after the grasp [m]
     close_steps: int = 8  # 20 Hz steps blending pre-grasp -> grasp
+    thumb_lead: float = 1.0  # the thumb closes this many times faster than the fingers (> 1: it arrives first)
     settle_steps: int = 6  # 20 Hz steps holding still after the blend, before lifting
     xy_tolerance_m: float = 0.004  # approach done when the flange is this close (x, y) [m]
     box_margin_m: float = 0.011  # the target stays this far inside the workspace box [m] (the
@@ -114,8 +126,12 @@ class PickExpertConfig:
             raise ConfigError(f"approach_noise_m must be in [0, 0.02] m, got {self.approach_noise_m}")
         if not 0.0 <= self.grasp_blend <= 1.0:
             raise ConfigError(f"grasp_blend must be in [0, 1], got {self.grasp_blend}")
+        if not 1.0 <= self.thumb_lead <= 10.0:
+            raise ConfigError(f"thumb_lead must be in [1, 10], got {self.thumb_lead}")
         if self.close_steps < 1 or self.settle_steps < 0:
             raise ConfigError("close_steps must be >= 1 and settle_steps >= 0")
+        if not 0.0 < self.object_top_m <= 0.1:
+            raise ConfigError(f"object_top_m must be in (0, 0.1] m, got {self.object_top_m}")
         if not (0.0 <= self.hover_clearance_m <= 0.2 and 0.0 < self.lift_height_m <= 0.25):
             raise ConfigError("hover_clearance_m must be in [0, 0.2] m and lift_height_m in (0, 0.25] m")
         if not (0.0 < self.xy_tolerance_m <= 0.05 and 0.0 <= self.box_margin_m <= 0.05):
@@ -124,9 +140,19 @@ class PickExpertConfig:
             raise ConfigError(f"grasp_offset_m must be 2 finite values [m], got {self.grasp_offset_m}")
 
 
+def expert_config(task_name: str, noisy: bool) -> PickExpertConfig:
+    """The expert's plan for a pick-family task; `noisy`: the demonstrations' per-episode variation."""
+    c = PickExpertConfig()
+    if task_name == "pick_lego":
+        c = replace(
+            c, grasp_offset_m=BRICK_GRASP_OFFSET_M, grasp_height_m=BRICK_GRASP_HEIGHT_M, object_top_m=BRICK_TOP_M,
+            thumb_lead=BRICK_THUMB_LEAD,
+        )  # fmt: skip
+    return replace(c, speed_noise=0.3, approach_noise_m=0.004, grasp_blend=0.5) if noisy else c
+
+
 #: Fingertips of the pre-grasp posture below the flange [m] (the lowest: the thumb).
 _PREGRASP_DEPTH_M = 0.17
-CUBE_HALF_M = 0.025
 
 
 class PickCubeExpert:
@@ -163,7 +189,7 @@ class PickCubeExpert:
         # Where the flange grasps (kept inside the margin box: a cube at the region's edge is grasped a
         # little off-centre rather than the box left).
         grasp_xy = np.clip(cube[:2] - self._offset, self._lo[:2], self._hi[:2])
-        hover_z = cube[2] + CUBE_HALF_M + _PREGRASP_DEPTH_M + c.hover_clearance_m
+        hover_z = cube[2] + c.object_top_m + _PREGRASP_DEPTH_M + c.hover_clearance_m
         ergo = ERGO_PREGRASP
         if self.phase == "approach":
             goal = np.array([grasp_xy[0], grasp_xy[1], hover_z])
@@ -174,9 +200,13 @@ class PickCubeExpert:
             if p_meas[2] < c.grasp_height_m + 0.004:
                 self._set("close")
         if self.phase == "close":
-            goal = self._p_cmd.copy()
+            # (the plan itself goes on to the grasp height: through the devices the flange can run a few mm ahead
+            # of the plan, and closing where the plan was then would grasp ~1 cm high)
+            goal = np.array([self._p_cmd[0], self._p_cmd[1], c.grasp_height_m])
             s = min(1.0, (self._k + 1) / c.close_steps)
             ergo = (1.0 - s) * ERGO_PREGRASP + s * self._grasp
+            s_th = min(1.0, s * c.thumb_lead)  # the thumb's part of the blend (ergonomics [0:4])
+            ergo[:4] = (1.0 - s_th) * ERGO_PREGRASP[:4] + s_th * self._grasp[:4]
             if self._k >= c.close_steps + c.settle_steps:
                 self._lift_z = p_meas[2] + c.lift_height_m
                 self._set("lift")
@@ -238,9 +268,12 @@ def cube_hand_contacts(rig: SimRig, body: str = "cube") -> list[str]:
 class PickHarness(ExpertHarness):
     """`ExpertHarness` on a fresh `SimRig` + `PickCube`."""
 
-    def __init__(self, task: TaskSpec, seed: int = 0, glove_tau_s: float = 0.12, scene: Scene | None = None) -> None:
+    def __init__(
+        self, task: TaskSpec, seed: int = 0, glove_tau_s: float = 0.12, scene: Scene | None = None,
+        pick: PickCubeConfig | None = None,
+    ) -> None:  # fmt: skip
         rig = SimRig(scene if scene is not None else build_scene())
-        self.pick = PickCube(rig, task, seed=seed)
+        self.pick = PickCube(rig, task, pick, seed=seed)
         super().__init__(task, rig, self.pick, ERGO_OPEN, glove_tau_s)
 
 
@@ -262,13 +295,14 @@ def run_episode(h: PickHarness, expert: PickCubeExpert, horizon: int | None = No
         margin = min(margin, box_margin(T[:3, 3], task))
         tilt = max(tilt, _tilt_deg(T, task.R_reset))
         if cmd.phase in ("lift", "done"):
-            pen = max(pen, cube_penetration(h.rig))
+            pen = max(pen, cube_penetration(h.rig, h.pick.config.body))
         fb = h.pick(h.rig.arm.state(), h.rig.hand.state())
         if fb.done:
             ok = fb.outcome is Outcome.SUCCESS
             return _Episode(ok, k, "" if ok else "cube fell off the table", margin, pen, tilt, phases)
     z = h.pick.state()[2]
-    reason = f"timeout in phase {expert.phase} (cube z {z:.3f} m, hand contacts {cube_hand_contacts(h.rig)})"
+    touching = cube_hand_contacts(h.rig, h.pick.config.body)
+    reason = f"timeout in phase {expert.phase} (object z {z:.3f} m, hand contacts {touching})"
     return _Episode(False, horizon, reason, margin, pen, tilt, phases)
 
 
@@ -279,6 +313,7 @@ def evaluate_expert(
     task: TaskSpec | None = None,
     horizon: int | None = None,
     scene_overrides: dict[str, Any] | None = None,
+    pick: PickCubeConfig | None = None,
 ) -> dict[str, Any]:
     """Run `n` episodes (placement seeds `seed .. seed + n - 1`, one fresh rig each) ->
     ``{"n", "successes", "success_rate", "steps", "failures": [(seed, reason)], "min_margin_m",
@@ -293,7 +328,7 @@ def evaluate_expert(
     margin, pen, tilt = math.inf, 0.0, 0.0
     t0 = time.perf_counter()
     for s in range(seed, seed + n):
-        h = PickHarness(task, seed=s, scene=build_scene(**(scene_overrides or {})))
+        h = PickHarness(task, seed=s, scene=build_scene(**(scene_overrides or {})), pick=pick)
         ep = run_episode(h, PickCubeExpert(task, config, seed=s), horizon)
         steps.append(ep.steps)
         margin, pen, tilt = min(margin, ep.min_margin_m), max(pen, ep.max_penetration_m), max(tilt, ep.max_tilt_deg)

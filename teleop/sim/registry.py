@@ -1,11 +1,11 @@
 """Which simulated scene and task belong to a task name, and the simulator's episode reset.
 
-`sim_scene(task)` builds the workcell with that task's objects (the cube for the pick family, the drawer
-cabinet for the drawer family); `sim_task(rig, spec)` returns the task object that observes the object's
-state and judges success from the simulator (`PickCube`, `PullDrawer`), or None when the task has no
-simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose (`tab:workspace`; the
-joint posture is solved once by IK), opens the hand (the calibration's open posture) and re-randomises
-the objects: what an operator does between real episodes, done here by teleporting.
+`sim_scene(task)` builds the workcell with that task's objects (the cube for the pick family, the brick
+for `pick_lego`, the drawer cabinet for the drawer family); `sim_task(rig, spec)` returns the task object
+that observes the object's state and judges success from the simulator (`PickCube`, `PullDrawer`), or
+None when the task has no simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose
+(`tab:workspace`; the joint posture is solved once by IK), opens the hand (the calibration's open posture)
+and re-randomises the objects: what an operator does between real episodes, done here by teleporting.
 """
 
 from __future__ import annotations
@@ -47,6 +47,10 @@ def sim_scene(task: str | None, meshes: str = "primitive") -> Scene:
         from teleop.sim.drawer import drawer_scene
 
         return drawer_scene(meshes=meshes)
+    if task == "pick_lego":
+        from teleop.sim.brick import Brick
+
+        return build_scene(meshes=meshes, objects=(Brick(),))
     return build_scene(meshes=meshes)
 
 
@@ -54,10 +58,10 @@ def sim_task(rig: object, spec: TaskSpec, seed: int = 0) -> SimTask | None:
     """The simulated task for `spec` on `rig` (a `SimRig`), or None (a real robot, or no such task yet)."""
     if not isinstance(rig, SimRig):
         return None
-    if spec.name == "pick_cube":
-        from teleop.sim.tasks import PickCube
+    if spec.name in ("pick_cube", "pick_lego"):
+        from teleop.sim.tasks import PickCube, pick_config
 
-        return PickCube(rig, spec, seed=seed)
+        return PickCube(rig, spec, pick_config(spec.name), seed=seed)
     if spec.name == "pull_drawer":
         from teleop.sim.drawer import PullDrawer
 
@@ -118,11 +122,10 @@ class OperatorHooks:
 
 def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
     """The scripted expert of a simulated task; `noisy` varies each episode (demonstrations differ)."""
-    if spec.name == "pick_cube":
-        from teleop.sim.pick_expert import PickCubeExpert, PickExpertConfig
+    if spec.name in ("pick_cube", "pick_lego"):
+        from teleop.sim.pick_expert import PickCubeExpert, expert_config
 
-        cfg = PickExpertConfig(speed_noise=0.3, approach_noise_m=0.004, grasp_blend=0.5) if noisy else None
-        return PickCubeExpert(spec, cfg, seed=seed)
+        return PickCubeExpert(spec, expert_config(spec.name, noisy), seed=seed)
     if spec.name == "pull_drawer":
         from teleop.sim.drawer_expert import PullDrawerExpert, noisy_config
 
@@ -133,7 +136,7 @@ def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
 def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
     from teleop.sim.operator import GraspWatch
 
-    if spec.name == "pick_cube":
+    if spec.name in ("pick_cube", "pick_lego"):
         from teleop.sim import pick_expert as pe
         from teleop.sim.tasks import PickCube
 
@@ -149,7 +152,7 @@ def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
             return bool(p[2] > rest_z - 0.01 and np.all(p[:2] >= lo - 0.02) and np.all(p[:2] <= hi + 0.02))
 
         return OperatorHooks(
-            GraspWatch(rig, ("cube",)), (pe.ERGO_OPEN, pe.ERGO_PREGRASP, pe.ERGO_GRASP), lifted, graspable
+            GraspWatch(rig, (task.config.body,)), (pe.ERGO_OPEN, pe.ERGO_PREGRASP, pe.ERGO_GRASP), lifted, graspable
         )
     if spec.name == "pull_drawer":
         from teleop.sim import drawer_expert as de

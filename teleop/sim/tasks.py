@@ -2,7 +2,8 @@
 reward/termination the recorder logs (paper `tab:workspace`; success is judged from the simulator
 state, never from the policy's internals).
 
-`PickCube`: success when the cube's centre is `lift_m` above where it rests (reward 1, terminal);
+`PickCube`: success when the object's (the cube's; for `pick_lego` the brick's, `pick_config`) centre is
+`lift_m` above where it rests (reward 1, terminal);
 failure when it leaves the table (falls off) (terminal, reward 0); reward 0 otherwise (sparse).
 
 Placement (`PickCube.reset`): the cube is put back at rest at a random spot, uniform over the part of the
@@ -114,8 +115,16 @@ class PickCube:
         return xy
 
 
-def sim_task_hooks(robot: object, task: TaskSpec) -> PickCube | None:
-    """The simulated task for `task` on `robot` (a `SimRig`), or None (real robot, or no object task yet)."""
-    if isinstance(robot, SimRig) and task.name.startswith("pick"):
-        return PickCube(robot, task)
-    return None
+#: Brick centre minus flange (x, y) [m] at the grasp (`pick_lego`): 5 mm further to -x than the cube's centre,
+#: which keeps the middle finger (at flange x +0.003 m) 1 cm inside the brick's end, and 2 mm nearer the palm,
+#: so the thumb presses its wall as deep as the fingers press theirs. Chosen on the expert's success with the
+#: demonstrations' noise, 40 placements: (-0.025, 0.037) 38/40, (-0.019, 0.037) 19/20, (-0.025, 0.032) 16/20,
+#: (-0.030, 0.035) 40/40 (also 40/40 at friction 1.0).
+BRICK_GRASP_OFFSET_M: tuple[float, float] = (-0.030, 0.035)
+
+
+def pick_config(task_name: str) -> PickCubeConfig:
+    """The object of a pick-family task: the cube, or for ``pick_lego`` the brick (`teleop.sim.brick`)."""
+    if task_name == "pick_lego":
+        return PickCubeConfig(body="brick", grasp_offset_m=BRICK_GRASP_OFFSET_M)
+    return PickCubeConfig()
