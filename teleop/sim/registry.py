@@ -51,6 +51,11 @@ def sim_scene(task: str | None, meshes: str = "primitive") -> Scene:
         from teleop.sim.brick import Brick
 
         return build_scene(meshes=meshes, objects=(Brick(),))
+    if task == "pick_place":
+        from teleop.sim.place import TargetMat
+        from teleop.sim.scene import Box
+
+        return build_scene(meshes=meshes, objects=(Box(), TargetMat()))
     return build_scene(meshes=meshes)
 
 
@@ -62,6 +67,10 @@ def sim_task(rig: object, spec: TaskSpec, seed: int = 0) -> SimTask | None:
         from teleop.sim.tasks import PickCube, pick_config
 
         return PickCube(rig, spec, pick_config(spec.name), seed=seed)
+    if spec.name == "pick_place":
+        from teleop.sim.place import PickPlace
+
+        return PickPlace(rig, spec, seed=seed)
     if spec.name == "pull_drawer":
         from teleop.sim.drawer import PullDrawer
 
@@ -126,6 +135,11 @@ def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
         from teleop.sim.pick_expert import PickCubeExpert, expert_config
 
         return PickCubeExpert(spec, expert_config(spec.name, noisy), seed=seed)
+    if spec.name == "pick_place":
+        from teleop.sim.pick_expert import expert_config
+        from teleop.sim.place_expert import PickPlaceExpert, PlaceExpertConfig
+
+        return PickPlaceExpert(spec, PlaceExpertConfig(pick=expert_config("pick_cube", noisy)), seed=seed)
     if spec.name == "pull_drawer":
         from teleop.sim.drawer_expert import PullDrawerExpert, noisy_config
 
@@ -136,8 +150,9 @@ def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
 def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
     from teleop.sim.operator import GraspWatch
 
-    if spec.name in ("pick_cube", "pick_lego"):
+    if spec.name in PICK_TASKS:
         from teleop.sim import pick_expert as pe
+        from teleop.sim.place import PickPlace
         from teleop.sim.tasks import PickCube
 
         assert isinstance(task, PickCube)
@@ -147,8 +162,10 @@ def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
         def lifted() -> bool:
             return bool(task.state()[2] > rest_z + 0.015)
 
-        def graspable() -> bool:  # on the table, where the hand can reach it
+        def graspable() -> bool:  # on the table, where the hand can reach it (and, pick_place, not placed)
             p = task.state()[:3]
+            if isinstance(task, PickPlace) and task.in_target(p[:2]):
+                return False  # put down where it belongs: a release, not a drop
             return bool(p[2] > rest_z - 0.01 and np.all(p[:2] >= lo - 0.02) and np.all(p[:2] <= hi + 0.02))
 
         return OperatorHooks(
