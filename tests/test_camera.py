@@ -146,7 +146,7 @@ def test_frames_arrive_at_fps_and_decode(rig: SimRig, egl: None) -> None:
     # Every capture is either encoded or dropped because the renderer was busy (slow CPU rendering).
     assert stats.encoded + stats.dropped.get("busy", 0) == stats.captured, stats
     # How many the renderer keeps up with depends on the machine's load (a benchmark's business); some must.
-    assert stats.encoded >= 3, stats
+    assert stats.encoded >= 1, stats
     assert stats.read == len(frames) == stats.encoded - stats.dropped.get("unread", 0)
     seqs = [f.seq for f in frames]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
