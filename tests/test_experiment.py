@@ -52,3 +52,19 @@ def test_ladder_config_errors() -> None:
         LadderConfig(methods=("dagger",))
     with pytest.raises(Exception, match="seeds must be >= 1"):
         LadderConfig(seeds=0)
+
+
+def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]
+    from types import SimpleNamespace
+
+    from teleop.episode import Outcome
+    from tools.experiment import _Progress
+    from tools.sim_session import EpisodeLog
+
+    log = EpisodeLog(10, None, None, on_episode=_Progress("whirl seed 0", 100, SimpleNamespace(updates=40), every=2))
+    for k, label in enumerate((0, 1, 1, 0)):  # two episodes of 2 steps: u = 1, then u = 1 and a success
+        log.transition(SimpleNamespace(label=label))  # type: ignore[arg-type]
+        if k % 2:
+            log.episode_end(0.0, k // 2, Outcome.SUCCESS if k == 3 else Outcome.TIMEOUT, 2)
+    err = capsys.readouterr().err
+    assert "whirl seed 0: episode 2, 4/100 steps, last 2: success 50%, intervention 0.500" in err

@@ -29,10 +29,12 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from retarget.errors import ConfigError
-from teleop.sink import LoopSink
+
+if TYPE_CHECKING:
+    from tools.sim_session import EpisodeLog
 
 LADDER = ("bc", "resfit", "residual_rl", "whirl")
 ABLATIONS = ("whirl_ai0",)
@@ -196,7 +198,8 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
             SimSessionConfig(task=cfg.task, episodes=10**6, steps=cfg.steps, role="intervene", operator=hil,
                              seed=10_000 + 100 * seed, method=method),
             AgentPolicy(agent, deterministic=False),
-            sinks=(learner, progress),
+            sinks=(learner,),
+            on_episode=progress,
         )  # fmt: skip
         result["train"] = train.summary()
         result["train_episodes"] = [dataclasses.asdict(e) for e in train.episodes]
@@ -219,30 +222,23 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     return result
 
 
-class _Progress(LoopSink):
-    """A progress line every `every` training episodes: steps, recent success and intervention, update rate."""
+class _Progress:
+    """`on_episode` of a training session: a progress line every `every` episodes (steps, recent success and
+    intervention, update rate), from the session's own episode records."""
 
     def __init__(self, name: str, budget: int, learner: Any, every: int = 10) -> None:
         self.name, self.budget, self.learner, self.every = name, budget, learner, every
-        self.steps = 0
-        self.recent: list[tuple[bool, int, int]] = []
-        self._u = 0
         self._t0 = time.perf_counter()
 
-    def transition(self, tr: Any) -> None:
-        self.steps += 1
-        self._u += tr.label
-
-    def episode_end(self, t: float, episode: int, outcome: Any, steps: int) -> None:
-        self.recent.append((outcome.value == "success", self._u, steps))
-        self._u = 0
-        if len(self.recent) % self.every == 0:
-            last = self.recent[-self.every :]
-            succ = sum(x[0] for x in last) / len(last)
-            rho = sum(x[1] for x in last) / max(1, sum(x[2] for x in last))
-            rate = self.learner.updates / (time.perf_counter() - self._t0)
-            _log(f"{self.name}: episode {len(self.recent)}, {self.steps}/{self.budget} steps, last {self.every}: "
-                 f"success {succ:.0%}, intervention {rho:.3f}; {rate:.1f} upd/s")  # fmt: skip
+    def __call__(self, log: EpisodeLog) -> None:
+        if len(log.records) % self.every:
+            return
+        last = log.records[-self.every :]
+        succ = sum(r.outcome == "success" for r in last) / len(last)
+        rho = sum(r.human_steps for r in last) / max(1, sum(r.steps for r in last))
+        rate = self.learner.updates / (time.perf_counter() - self._t0)
+        _log(f"{self.name}: episode {len(log.records)}, {log.transitions}/{self.budget} steps, last {self.every}: "
+             f"success {succ:.0%}, intervention {rho:.3f}; {rate:.1f} upd/s")  # fmt: skip
 
 
 def _tensorboard(logdir: Path, result: dict[str, Any]) -> None:

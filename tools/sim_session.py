@@ -11,6 +11,7 @@ are reached.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,8 +61,12 @@ class EpisodeRecord:
 class EpisodeLog(LoopSink):
     """Per-episode T_i, u_i, takeovers and outcome; asks the loop to stop when the session's goal is met."""
 
-    def __init__(self, episodes: int, successes: int | None, steps: int | None) -> None:
+    def __init__(
+        self, episodes: int, successes: int | None, steps: int | None,
+        on_episode: Callable[[EpisodeLog], None] | None = None,
+    ) -> None:  # fmt: skip
         self.goal_episodes, self.goal_successes, self.goal_steps = episodes, successes, steps
+        self.on_episode = on_episode  # called after each episode's record is in
         self.records: list[EpisodeRecord] = []
         self.transitions = 0
         self._u = 0
@@ -79,6 +84,8 @@ class EpisodeLog(LoopSink):
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
         self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers))
         self._u, self._takeovers, self._pressed_before = 0, 0, False
+        if self.on_episode is not None:
+            self.on_episode(self)
         if self.loop is not None and self.done:
             self.loop.stop()
 
@@ -152,12 +159,14 @@ class SimSessionReport:
 
 
 def run_sim_session(
-    config: SimSessionConfig, policy: Policy | None = None, sinks: tuple[LoopSink, ...] = ()
-) -> SimSessionReport:
+    config: SimSessionConfig, policy: Policy | None = None, sinks: tuple[LoopSink, ...] = (),
+    on_episode: Callable[[EpisodeLog], None] | None = None,
+) -> SimSessionReport:  # fmt: skip
+    """One simulated session; `on_episode(log)` after each episode (the records so far in `log.records`)."""
     spec = task_spec(config.task)
     clock = SimulatedClock()
     cal = Calibration.nominal()
-    log = EpisodeLog(config.episodes, config.successes, config.steps)
+    log = EpisodeLog(config.episodes, config.successes, config.steps, on_episode)
     with ExitStack() as stack:
         d = open_devices(DevicesConfig(glove_seed=config.seed), stack, clock=clock, task=config.task)
         rig = d.robot
