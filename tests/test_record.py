@@ -4,11 +4,6 @@ and the reader's transitions against a hand-built session."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +20,6 @@ from teleop.scripted_operator import OperatorSchedule
 from teleop.sink import ListSink
 from tools.cli import main
 from tools.teleop_run import TeleopRunConfig, run_teleop
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -199,29 +192,10 @@ def test_queue_overflow_drops_and_counts(tmp_path) -> None:
 
 
 def test_sigkill_mid_recording_loses_under_half_a_second(tmp_path) -> None:
+    from tools.bench_record import record_and_kill
+
     d = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "tools.cli", "teleop", "--scripted", "--duration", "60", "--record", str(d)]
-    env = os.environ | {"PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            files = list(d.glob("*.mcap"))
-            if files and files[0].stat().st_size > 100_000:  # recording for a while
-                break
-            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-            time.sleep(0.1)
-        else:
-            pytest.fail("the recording did not start")
-        time.sleep(1.3)
-        t_kill = time.time()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if proc.stderr is not None:
-            proc.stderr.close()
+    t_kill = record_and_kill(d, after_s=1.3, min_bytes=100_000, duration_s=60.0)  # recording for a while, then kill
     path = next(d.glob("*.mcap"))
     assert verify(path)  # not complete
     fixed = tmp_path / "fixed.mcap"

@@ -39,25 +39,39 @@ def _loop_figures(seconds: float, record: str | None) -> dict[str, Any]:
     return out
 
 
-def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
-    cmd = [sys.executable, "-m", "tools.cli", "teleop", "--scripted", "--duration", "120", "--record", str(directory)]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def record_and_kill(directory: Path, after_s: float, min_bytes: int = 50_000, duration_s: float = 120.0) -> float:
+    """Start `whirl teleop --scripted --record directory` in a subprocess, wait until its file has `min_bytes`,
+    let it record `after_s` more seconds, SIGKILL it; -> the kill's wall time [s since the epoch]."""
+    cmd = [sys.executable, "-m", "tools.cli", "teleop", "--scripted", "--duration", str(duration_s),
+           "--record", str(directory)]  # fmt: skip
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120.0
         while time.monotonic() < deadline:
             files = list(directory.glob("*.mcap"))
-            if files and files[0].stat().st_size > 50_000:
+            if files and files[0].stat().st_size > min_bytes:
                 break
             if proc.poll() is not None:
-                raise RuntimeError(f"teleop exited early with {proc.returncode}")
+                err = proc.stderr.read().decode() if proc.stderr else ""
+                raise RuntimeError(f"teleop exited early with {proc.returncode}: {err[-2000:]}")
             time.sleep(0.05)
-        time.sleep(rng.uniform(0.5, 4.0))
+        else:
+            raise RuntimeError("the recording did not start within 120 s")
+        time.sleep(after_s)
         t_kill = time.time()
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
         if proc.poll() is None:
             proc.kill()
+        if proc.stderr is not None:
+            proc.stderr.close()
+    return t_kill
+
+
+def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
+    t_kill = record_and_kill(directory, rng.uniform(0.5, 4.0))
     path = next(directory.glob("*.mcap"))
     fixed = directory / "recovered.mcap"
     rep = recover(path, fixed)
