@@ -11,7 +11,6 @@ import json
 import math
 import os
 import shutil
-import threading
 import time
 from pathlib import Path
 
@@ -309,16 +308,6 @@ def test_menagerie_meshes_are_decimated() -> None:
 
 
 # -- end to end in a headless browser ------------------------------------------------------------------
-def _window(stats: TimingStats, start: int) -> dict[str, float]:
-    e = stats.period_err.values[start:] * 1e3
-    return {
-        "ticks": len(e),
-        "period_error_ms_p50": float(np.percentile(e, 50)),
-        "period_error_ms_p99": float(np.percentile(e, 99)),
-        "period_error_ms_max": float(e.max()),
-    }
-
-
 def _variance(png: bytes) -> float:
     from PIL import Image
 
@@ -344,30 +333,13 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
         pytest.skip(f"no Chromium at {CHROMIUM}")
     pytest.importorskip("PIL", reason="Pillow decodes the screenshot")
     from teleop.ui.mirror import MirrorConfig
-    from teleop.ui.run import UIRunConfig, UISession, run_with_ui
+    from teleop.ui.run import BackgroundUI, UIRunConfig
+    from tools.bench_ui import timing_window
     from tools.teleop_run import TeleopRunConfig
 
-    ready = threading.Event()
-    box: dict[str, object] = {}
-
-    def on_ready(s: UISession) -> None:
-        box["s"] = s
-        ready.set()
-
-    def run() -> None:
-        try:
-            cfg = TeleopRunConfig(duration_s=None, record=str(tmp_path))
-            box["report"] = run_with_ui(cfg, UIRunConfig(mirror=MirrorConfig(port=0)), on_ready=on_ready)
-        except BaseException as exc:  # surfaced below
-            box["error"] = exc
-            ready.set()
-
-    th = threading.Thread(target=run, name="loop-under-test", daemon=True)
-    th.start()
-    assert ready.wait(30), "the UI did not come up"
-    assert "error" not in box, box.get("error")
-    s = box["s"]
-    assert isinstance(s, UISession)
+    ui = BackgroundUI(TeleopRunConfig(duration_s=None, record=str(tmp_path)), UIRunConfig(mirror=MirrorConfig(port=0)))
+    running = contextlib.ExitStack()  # (closed in the finally below, around the whole browser session)
+    s = running.enter_context(ui)
     loop, app, state = s.loop, s.app, s.state
     figures: dict[str, object] = {"url": app.url}
     stages: dict[str, float] = {}
@@ -390,7 +362,7 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
         time.sleep(0.5)
         n0, o0 = loop.stats.period_err.n, loop.stats.overruns
         time.sleep(2.0)
-        figures["no_browser"] = {**_window(loop.stats, n0), "overruns": loop.stats.overruns - o0}
+        figures["no_browser"] = timing_window(loop.stats, n0, o0)
 
         with sync_api.sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
@@ -459,14 +431,13 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
             status = page.get_by_text("Mode:").first.inner_text()
             figures["status_seen"] = status
             page.wait_for_timeout(1500)  # both tabs open, idle operator: the timing window
-            figures["two_tabs"] = {**_window(loop.stats, n1), "overruns": loop.stats.overruns - o1}
+            figures["two_tabs"] = timing_window(loop.stats, n1, o1)
             browser.close()
             stage("closed")
     finally:
-        loop.stop()
-        th.join(20)
-    assert "error" not in box, box.get("error")
-    report = box["report"]
+        running.close()
+    report = ui.report
+    assert report is not None
     figures["session"] = {k: report.timing[k] for k in ("ticks", "period_error_ms_p99", "overruns")}  # type: ignore[attr-defined]
     figures["stages_s"] = stages
     figures["mirror_frames"] = app.frames

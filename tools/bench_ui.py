@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,8 @@ CHROMIUM_ARGS = [
 ]  # fmt: skip
 
 
-def _window(stats: TimingStats, start: int, overruns0: int) -> dict[str, Any]:
+def timing_window(stats: TimingStats, start: int, overruns0: int) -> dict[str, Any]:
+    """Period error p50/p99/max [ms] and overruns of the loop ticks since tick `start`."""
     e = stats.period_err.values[start:] * 1e3
     return {
         "ticks": len(e),
@@ -56,29 +56,15 @@ def run(seconds: float = 10.0, tabs: int = 2, pinned: bool = True) -> dict[str, 
     if not Path(CHROMIUM).exists():
         raise WhirlError(f"bench ui needs Chromium at {CHROMIUM} (apt-get install chromium)")
     from teleop.ui.mirror import MirrorConfig
-    from teleop.ui.run import UIRunConfig, UISession, run_with_ui
+    from teleop.ui.run import BackgroundUI, UIRunConfig
     from tools.teleop_run import TeleopRunConfig
 
     cpus = sorted(os.sched_getaffinity(0))
     pin = pinned and len(cpus) >= 2 and shutil.which("taskset") is not None
     fifo = pin and _fifo_allowed()
-    ready = threading.Event()
-    box: dict[str, Any] = {}
-
-    def on_ready(s: UISession) -> None:
-        box["s"] = s
-        ready.set()
-
-    def loop_thread() -> None:
-        try:
-            cfg = TeleopRunConfig(
-                duration_s=None, cpu_affinity=(cpus[0],) if pin else None, realtime_priority=50 if fifo else None
-            )
-            box["report"] = run_with_ui(cfg, UIRunConfig(mirror=MirrorConfig(port=0)), on_ready=on_ready)
-        except BaseException as exc:
-            box["error"] = exc
-            ready.set()
-
+    cfg = TeleopRunConfig(
+        duration_s=None, cpu_affinity=(cpus[0],) if pin else None, realtime_priority=50 if fifo else None
+    )
     with tempfile.TemporaryDirectory() as tmp:
         exe = CHROMIUM
         if pin:
@@ -87,17 +73,12 @@ def run(seconds: float = 10.0, tabs: int = 2, pinned: bool = True) -> dict[str, 
             wrapper.write_text(f'#!/bin/sh\nexec taskset -c {others} {CHROMIUM} "$@"\n')
             wrapper.chmod(0o755)
             exe = str(wrapper)
-        th = threading.Thread(target=loop_thread, name="bench-ui-loop", daemon=True)
-        th.start()
-        if not ready.wait(60) or "error" in box:
-            raise WhirlError(f"the UI did not come up: {box.get('error')}")
-        s: UISession = box["s"]
-        loop, app = s.loop, s.app
-        try:
+        with BackgroundUI(cfg, UIRunConfig(mirror=MirrorConfig(port=0))) as s:
+            loop, app = s.loop, s.app
             time.sleep(1.0)
             n0, o0 = loop.stats.period_err.n, loop.stats.overruns
             time.sleep(min(seconds, 5.0))
-            without = _window(loop.stats, n0, o0)
+            without = timing_window(loop.stats, n0, o0)
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
                 t0 = time.monotonic()
@@ -112,11 +93,8 @@ def run(seconds: float = 10.0, tabs: int = 2, pinned: bool = True) -> dict[str, 
                 time.sleep(1.0)
                 n1, o1 = loop.stats.period_err.n, loop.stats.overruns
                 time.sleep(seconds)
-                with_tabs = _window(loop.stats, n1, o1)
+                with_tabs = timing_window(loop.stats, n1, o1)
                 browser.close()
-        finally:
-            loop.stop()
-            th.join(30)
     return {
         "seconds": seconds,
         "tabs": tabs,

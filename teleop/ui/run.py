@@ -13,6 +13,7 @@ are opened as in `teleop.devices`. With `run_config.record` the session is recor
 from __future__ import annotations
 
 import platform
+import threading
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
@@ -23,7 +24,7 @@ from numpy.typing import NDArray
 
 from calibration.calibration import Calibration
 from retarget import make_retargeter
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, WhirlError
 from teleop.camera import Camera
 from teleop.glove.live_standin import GlovePostureState, LiveGlovePublisher
 from teleop.glove.manus_zmq import ManusZmqConfig, ManusZmqGlove
@@ -231,4 +232,46 @@ def run_with_ui(
     return report
 
 
-__all__ = ["UIRunConfig", "UISession", "run_with_ui"]
+class BackgroundUI:
+    """`run_with_ui` on a thread of its own, for tests and benchmarks: ``with BackgroundUI(cfg, ui) as s:`` gives
+    the `UISession` once the mirror serves; leaving the block stops the loop and joins the thread, and `report`
+    is then the loop's report. An error of the loop thread is raised (at the start or on leaving)."""
+
+    def __init__(
+        self, run_config: TeleopRunConfig, ui_config: UIRunConfig | None = None, ready_timeout_s: float = 60.0
+    ) -> None:
+        self.run_config, self.ui_config, self.ready_timeout_s = run_config, ui_config, ready_timeout_s
+        self._ready = threading.Event()
+        self._session: UISession | None = None
+        self._error: BaseException | None = None
+        self.report: LoopReport | None = None
+        self._thread = threading.Thread(target=self._run, name="ui-loop", daemon=True)
+
+    def _on_ready(self, s: UISession) -> None:
+        self._session = s
+        self._ready.set()
+
+    def _run(self) -> None:
+        try:
+            self.report = run_with_ui(self.run_config, self.ui_config, on_ready=self._on_ready)
+        except BaseException as exc:  # surfaced by __enter__ / __exit__
+            self._error = exc
+            self._ready.set()
+
+    def __enter__(self) -> UISession:
+        self._thread.start()
+        if not self._ready.wait(self.ready_timeout_s):
+            raise WhirlError(f"the UI did not come up within {self.ready_timeout_s} s")
+        if self._error is not None or self._session is None:
+            raise WhirlError(f"the UI did not come up: {self._error!r}") from self._error
+        return self._session
+
+    def __exit__(self, *exc: object) -> None:
+        if self._session is not None:
+            self._session.loop.stop()
+        self._thread.join(30)
+        if self._error is not None and exc[0] is None:
+            raise WhirlError(f"the UI loop failed: {self._error!r}") from self._error
+
+
+__all__ = ["BackgroundUI", "UIRunConfig", "UISession", "run_with_ui"]
