@@ -62,8 +62,7 @@ class _EnsembleMatmul(torch.autograd.Function):
     Row routing (the point of a custom backward): only the first `param_rows` rows of the batch contribute to the
     parameter gradients (None: all rows), while every row gets its input gradient. One call thus evaluates, in one
     matmul per layer, rows that train the layer and rows that see it as a constant (the `detach` of the actor's
-    paths), with exactly the gradients of two separate calls: every other op of the MLPs acts row-wise. Rows before
-    `input_rows_from` get a zero input gradient (the caller guarantees no gradient is needed there)."""
+    paths), with exactly the gradients of two separate calls: every other op of the MLPs acts row-wise."""
 
     @staticmethod
     def forward(
@@ -75,32 +74,25 @@ class _EnsembleMatmul(torch.autograd.Function):
         b_c: Tensor,
         shared: bool,
         param_rows: int | None,
-        input_rows_from: int,
     ) -> Tensor:
         xe = x.unsqueeze(0).expand(w_c.shape[0], *x.shape) if shared else x
         ctx.save_for_backward(x, w_c)
-        ctx.shared, ctx.param_rows, ctx.input_rows_from = shared, param_rows, input_rows_from
+        ctx.shared, ctx.param_rows = shared, param_rows
         ctx.param_dtype = w.dtype
         return torch.baddbmm(b_c, xe, w_c)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:
         x, w_c = ctx.saved_tensors
-        shared, n, k0 = ctx.shared, ctx.param_rows, ctx.input_rows_from
+        shared, n = ctx.shared, ctx.param_rows
         g = g.to(w_c.dtype)
         gx = gw = gb = None
         if ctx.needs_input_grad[0]:
-            gk = g[:, k0:] if k0 else g
             if w_c.shape[-1] == 1:  # a (member-wise) vector-valued output: an outer product, no matmul
-                d = gk * w_c.transpose(1, 2)
+                d = g * w_c.transpose(1, 2)
             else:
-                d = torch.bmm(gk, w_c.transpose(1, 2))
-            d = d.sum(0) if shared else d
-            if k0:
-                gx = d.new_zeros(x.shape)
-                (gx[k0:] if shared else gx[:, k0:]).copy_(d)
-            else:
-                gx = d
+                d = torch.bmm(g, w_c.transpose(1, 2))
+            gx = d.sum(0) if shared else d
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             gp = g if n is None else g[:, :n]
             if ctx.needs_input_grad[1]:
@@ -109,7 +101,7 @@ class _EnsembleMatmul(torch.autograd.Function):
                 gw = torch.bmm(xt, gp).to(ctx.param_dtype)
             if ctx.needs_input_grad[2]:
                 gb = gp.sum(1, keepdim=True, dtype=ctx.param_dtype)
-        return gx, gw, gb, None, None, None, None, None
+        return gx, gw, gb, None, None, None, None
 
 
 class EnsembleLinear(nn.Module):
@@ -125,12 +117,9 @@ class EnsembleLinear(nn.Module):
         self.cast: tuple[Tensor, Tensor] | None = None  # the compute copies within `low_precision`
         self._buffers_lp: tuple[Tensor, Tensor] | None = None  # their persistent storage
 
-    def forward(
-        self, x: Tensor, detach: bool = False, param_rows: int | None = None, input_rows_from: int = 0
-    ) -> Tensor:
+    def forward(self, x: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
         """`detach`: the parameters as constants (no gradient reaches them; inputs still get one); `param_rows` n:
-        only rows [0, n) train the parameters (see `_EnsembleMatmul`); `input_rows_from` k: rows [0, k) need no
-        input gradient."""
+        only rows [0, n) train the parameters (see `_EnsembleMatmul`)."""
         w: Tensor = self.weight
         b: Tensor = self.bias
         w_c, b_c = self.cast if self.cast is not None else (w, b)
@@ -140,9 +129,7 @@ class EnsembleLinear(nn.Module):
         if not torch.is_grad_enabled() or not (x.requires_grad or w.requires_grad):
             xe = x.unsqueeze(0).expand(self.members, *x.shape) if self.shared_input else x
             return torch.baddbmm(b_c.detach(), xe, w_c.detach())
-        return _EnsembleMatmul.apply(
-            x, w, b, w_c.detach(), b_c.detach(), self.shared_input, param_rows, input_rows_from
-        )
+        return _EnsembleMatmul.apply(x, w, b, w_c.detach(), b_c.detach(), self.shared_input, param_rows)
 
 
 @contextlib.contextmanager
@@ -260,13 +247,11 @@ class WorldModel(nn.Module):
         feat: Tensor,
         detach: bool = False,
         param_rows: int | None = None,
-        input_rows_from: int = 0,
     ) -> WorldModelOutput:
         """z (B, d_z) (already detached by the caller), feat (B, 44). `detach`: parameters as constants;
-        `param_rows` n: only rows [0, n) train the parameters, the others see them as constants; `input_rows_from`
-        k: the caller needs no input gradient for rows [0, k) (their inputs are constants)."""
+        `param_rows` n: only rows [0, n) train the parameters, the others see them as constants."""
         r = dict(param_rows=param_rows)
-        h = F.relu(self.first(torch.cat([z, feat], dim=-1), detach, input_rows_from=input_rows_from, **r), inplace=True)
+        h = F.relu(self.first(torch.cat([z, feat], dim=-1), detach, **r), inplace=True)
         for layer in self.hidden_layers:
             h = F.relu(layer(h, detach, **r), inplace=True)
         h_dyn, h_heads = h.split([self.M, self.HEADS])  # (split: its backward is one cat, no zero-filled adds)

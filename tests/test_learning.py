@@ -256,7 +256,7 @@ def test_row_routed_ensembles_match_separate_calls():
 
     def wm_losses(routed: bool):
         if routed:
-            o_a, o_b = wm(torch.cat([zd, zd]), torch.cat([fa.detach(), fb]), param_rows=n, input_rows_from=n).split(n)
+            o_a, o_b = wm(torch.cat([zd, zd]), torch.cat([fa.detach(), fb]), param_rows=n).split(n)
         else:
             o_a, o_b = wm(zd, fa.detach()), wm(zd, fb, detach=True)
         return sum(
