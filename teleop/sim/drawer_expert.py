@@ -48,7 +48,7 @@ from retarget.synthetic_glove import posture
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
 from teleop.sim.drawer import Drawer, PullDrawer, PullDrawerConfig, drawer_scene
-from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin
+from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin, step_toward
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene
 from teleop.workspace import TASKS, TaskSpec
@@ -221,8 +221,7 @@ class PullDrawerExpert:
             if self._k >= self._grip_steps and p[2] > grasp[2] + self._hover - c.tolerance_m:
                 self._set("approach")
         self._k += 1
-        goal = np.clip(goal, self._lo, self._hi)
-        self._p_cmd = np.clip(self._p_cmd + np.clip(goal - self._p_cmd, -self._step, self._step), self._lo, self._hi)
+        self._p_cmd = step_toward(self._p_cmd, goal, self._step, self._lo, self._hi)
         return ExpertCommand(self._p_cmd.copy(), np.array(ergo, dtype=np.float64), self.phase)
 
 

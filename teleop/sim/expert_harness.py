@@ -41,6 +41,16 @@ class ExpertCommand:
     phase: str
 
 
+def step_toward(
+    p_cmd: NDArray[np.float64], goal: NDArray[np.float64], step_m: float,
+    lo: NDArray[np.float64], hi: NDArray[np.float64],
+) -> NDArray[np.float64]:  # fmt: skip
+    """An expert's flange target one 20 Hz step on: toward `goal` (kept in [lo, hi]) by at most `step_m` per axis,
+    as the operator's SpaceMouse push moves it; -> the new target (3,) [m], inside [lo, hi]."""
+    goal = np.clip(goal, lo, hi)
+    return np.clip(p_cmd + np.clip(goal - p_cmd, -step_m, step_m), lo, hi)
+
+
 def box_margin(p: NDArray[np.float64], task: TaskSpec) -> float:
     """Signed distance of `p` to the workspace box's faces [m] (> 0 inside)."""
     lo, hi = np.asarray(task.workspace.lo), np.asarray(task.workspace.hi)

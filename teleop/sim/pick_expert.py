@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 from retarget.errors import ConfigError
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
-from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin
+from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin, step_toward
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene, build_scene
 from teleop.sim.tasks import BRICK_GRASP_OFFSET_M, GRASP_OFFSET_M, PickCube, PickCubeConfig
@@ -177,6 +177,21 @@ class PickCubeExpert:
         blend = self._rng.uniform(0.0, c.grasp_blend)
         self._grasp = (1.0 - blend) * ERGO_GRASP + blend * ERGO_GRASP_ALT
 
+    @property
+    def grasp_posture(self) -> NDArray[np.float64]:
+        """This episode's grasp ergonomics (20,) [deg] (a copy)."""
+        return self._grasp.copy()
+
+    @property
+    def grasp_offset(self) -> NDArray[np.float64]:
+        """This episode's object centre - flange (x, y) at the grasp [m] (a copy)."""
+        return self._offset.copy()
+
+    @property
+    def step_m(self) -> float:
+        """This episode's flange target speed [m per 20 Hz step, per axis]."""
+        return float(self._step)
+
     def _set(self, phase: str) -> None:
         self.phase, self._k = phase, 0
 
@@ -216,8 +231,7 @@ class PickCubeExpert:
             if self.phase == "lift" and p_meas[2] > self._lift_z - 0.01:
                 self._set("done")
         self._k += 1
-        goal = np.clip(goal, self._lo, self._hi)
-        self._p_cmd = np.clip(self._p_cmd + np.clip(goal - self._p_cmd, -self._step, self._step), self._lo, self._hi)
+        self._p_cmd = step_toward(self._p_cmd, goal, self._step, self._lo, self._hi)
         return ExpertCommand(self._p_cmd.copy(), np.array(ergo, dtype=np.float64), self.phase)
 
 

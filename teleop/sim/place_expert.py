@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from retarget.errors import ConfigError
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
-from teleop.sim.expert_harness import ExpertCommand, ExpertHarness
+from teleop.sim.expert_harness import ExpertCommand, ExpertHarness, step_toward
 from teleop.sim.pick_expert import ERGO_PREGRASP, PickCubeExpert, PickExpertConfig
 from teleop.sim.place import PLACE_TARGET_XY, PickPlace
 from teleop.workspace import TaskSpec
@@ -83,8 +83,8 @@ class PickPlaceExpert:
             self._set("carry")
         assert self._p_cmd is not None
         p_meas = arm.T_base_ee[:3, 3]
-        grasp = self.picker._grasp
-        place_xy = np.clip(np.asarray(c.target_xy) - self.picker._offset, self._lo[:2], self._hi[:2])
+        grasp = self.picker.grasp_posture
+        place_xy = np.clip(np.asarray(c.target_xy) - self.picker.grasp_offset, self._lo[:2], self._hi[:2])
         ergo = grasp
         goal = self._p_cmd.copy()
         if self.phase == "carry":
@@ -108,9 +108,7 @@ class PickPlaceExpert:
             if self.phase == "retreat" and p_meas[2] > self._retreat_z - 0.01:
                 self._set("done")
         self._k += 1
-        goal = np.clip(goal, self._lo, self._hi)
-        step = self.picker._step  # the picker's per-episode speed [m per step]
-        self._p_cmd = np.clip(self._p_cmd + np.clip(goal - self._p_cmd, -step, step), self._lo, self._hi)
+        self._p_cmd = step_toward(self._p_cmd, goal, self.picker.step_m, self._lo, self._hi)  # the pick's speed
         return ExpertCommand(self._p_cmd.copy(), np.array(ergo, dtype=np.float64), self.phase)
 
 
