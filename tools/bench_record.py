@@ -45,28 +45,30 @@ def record_and_kill(directory: Path, after_s: float, min_bytes: int = 50_000, du
     cmd = [sys.executable, "-m", "tools.cli", "teleop", "--scripted", "--duration", str(duration_s),
            "--record", str(directory)]  # fmt: skip
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline:
-            files = list(directory.glob("*.mcap"))
-            if files and files[0].stat().st_size > min_bytes:
-                break
-            if proc.poll() is not None:
-                err = proc.stderr.read().decode() if proc.stderr else ""
-                raise RuntimeError(f"teleop exited early with {proc.returncode}: {err[-2000:]}")
-            time.sleep(0.05)
-        else:
-            raise RuntimeError("the recording did not start within 120 s")
-        time.sleep(after_s)
-        t_kill = time.time()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if proc.stderr is not None:
-            proc.stderr.close()
+    directory.mkdir(parents=True, exist_ok=True)
+    log = directory / "teleop.stderr"  # (a file, not a pipe: an unread pipe that fills would stall the recorder)
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            deadline = time.monotonic() + 120.0
+            while time.monotonic() < deadline:
+                files = list(directory.glob("*.mcap"))
+                if files and files[0].stat().st_size > min_bytes:
+                    break
+                if proc.poll() is not None:
+                    tail = log.read_bytes()[-2000:].decode(errors="replace")
+                    raise RuntimeError(f"teleop exited early with {proc.returncode}: {tail}")
+                time.sleep(0.05)
+            else:
+                raise RuntimeError("the recording did not start within 120 s")
+            time.sleep(after_s)
+            t_kill = time.time()
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
     return t_kill
 
 
