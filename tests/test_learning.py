@@ -586,3 +586,21 @@ def test_loads_a_checkpoint_of_one_optimiser(data, synergy, tmp_path):
         assert torch.equal(agent.wm_optimizer.state[p]["exp_avg"], other.wm_optimizer.state[q]["exp_avg"])
     for p, q in zip(agent._ac_params, other._ac_params, strict=True):
         assert torch.equal(agent.optimizer.state[p]["exp_avg_sq"], other.optimizer.state[q]["exp_avg_sq"])
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_an_error_on_either_thread_of_an_update_is_raised_and_the_next_update_works(data, synergy, bf16):
+    from dataclasses import replace as dc_replace
+
+    agent, replay = make_agent(data, synergy, bf16=bf16)
+    gen = torch.Generator().manual_seed(0)
+    good = replay.sample(64, generator=gen)
+    # the world model's loss fails (on the worker when threaded): labels of the wrong length
+    with pytest.raises(RuntimeError):
+        agent.update(dc_replace(good, next_label=good.next_label[:10]))
+    # the shared inputs fail (on the main thread, before the worker has them): observations of the wrong width
+    with pytest.raises(RuntimeError):
+        agent.update(dc_replace(good, obs=good.obs[:, :5]))
+    m = agent.update(replay.sample(64, generator=gen))  # nothing hangs, and training goes on
+    assert np.isfinite(m["critic"]) and np.isfinite(m["wm"])
+    assert all(p.dtype == torch.float32 for p in agent.world_model.parameters())
