@@ -67,6 +67,10 @@ def test_operator_config_is_validated() -> None:
         OperatorConfig(reaction_delay_s=(0.5, 0.1))
     with pytest.raises(Exception, match="must be >= 0"):
         OperatorConfig(lookahead_s=-1.0)
+    with pytest.raises(Exception, match="miss_near_m must be >= 0"):
+        OperatorConfig(miss_near_m=-0.1)
+    with pytest.raises(Exception, match="miss_closure"):
+        OperatorConfig(miss_closure=0.0)
 
 
 def test_autonomous_session_is_faster_than_real_time_and_deterministic() -> None:
@@ -113,31 +117,29 @@ def test_operator_takes_over_before_the_workspace_box_is_left_and_releases_insid
     assert rep.episodes[0].human_steps == int(labels.sum())
 
 
-class DroppingPolicy:
-    """Picks the cube like the expert (its plan, retargeted), then stops and opens its fingers once the cube is
-    2.5 cm up: it drops the object while it is still graspable, the second situation of the operator's procedure."""
+class ExpertPolicy:
+    """The pick expert's plan, retargeted, as a policy; with `miss_m` its grasp point is that far (+y) beside the
+    cube, so it descends next to it, closes its hand on air and lifts it empty (the seen failure of weak priors)."""
 
-    def __init__(self) -> None:
+    def __init__(self, miss_m: float = 0.0) -> None:
+        from dataclasses import replace
+
         from calibration.calibration import Calibration
         from retarget import make_retargeter
         from retarget.synthetic_glove import HumanHand
-        from teleop.sim.pick_expert import PickCubeExpert
+        from teleop.sim.pick_expert import GRASP_OFFSET_M, PickCubeExpert, PickExpertConfig
 
         self.spec = task_spec("pick_cube")
-        self.expert = PickCubeExpert(self.spec)
+        off = (GRASP_OFFSET_M[0], GRASP_OFFSET_M[1] + miss_m)
+        self.expert = PickCubeExpert(self.spec, replace(PickExpertConfig(), grasp_offset_m=off))
         self.retargeter = make_retargeter("hybrid", Calibration.nominal())
         self.human = HumanHand()
-        self.k = 0
-        self.rest_z: float | None = None
-        self.dropped = False
         self.t = 0.0
 
     def reset(self) -> None:
         self.expert.reset()
-        self.rest_z = None
 
-    def __call__(self, obs: np.ndarray) -> PolicyOutput:
-        from calibration.reference import REFERENCE_Q
+    def plan(self, obs: np.ndarray) -> np.ndarray:
         from retarget.glove import GloveSample
         from teleop.action import rotvec_to_matrix
         from teleop.interfaces import ArmState, HandState
@@ -148,22 +150,47 @@ class DroppingPolicy:
         T[:3, 3] = obs[14:17]
         arm = ArmState(self.t, obs[0:7], obs[7:14], T)
         hand = HandState(self.t, obs[20:36], np.zeros(16), np.zeros(16))
+        cmd = self.expert(obs[36:43], arm, hand)
+        res = self.retargeter.retarget(GloveSample(self.t, cmd.ergonomics, self.human.fingertips(cmd.ergonomics)))
+        a = np.empty(ACTION_DIM)
+        a[ARM_POS] = cmd.p_target
+        a[ARM_ROT] = 0.0
+        a[HAND] = res.q if res.ok else obs[20:36]
+        return a
+
+    def __call__(self, obs: np.ndarray) -> PolicyOutput:
+        a = self.plan(obs)
+        return PolicyOutput(a, prior_action=a.copy())
+
+
+class DroppingPolicy(ExpertPolicy):
+    """Picks the cube like the expert (its plan, retargeted), then stops and opens its fingers once the cube is
+    2.5 cm up: it drops the object while it is still graspable, the second situation of the operator's procedure."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rest_z: float | None = None
+        self.dropped = False
+
+    def reset(self) -> None:
+        super().reset()
+        self.rest_z = None
+
+    def __call__(self, obs: np.ndarray) -> PolicyOutput:
+        from calibration.reference import REFERENCE_Q
+
         cube = obs[36:43]
         if self.rest_z is None:
             self.rest_z = float(cube[2])
-        cmd = self.expert(cube, arm, hand)
-        res = self.retargeter.retarget(GloveSample(self.t, cmd.ergonomics, self.human.fingertips(cmd.ergonomics)))
-        q = res.q if res.ok else obs[20:36]
+        a = self.plan(obs)
         if cube[2] > self.rest_z + 0.025 and not self.dropped:
             self.dropped = True
             self.p_hold = obs[14:17].copy()  # stop and let go
-        a = np.empty(ACTION_DIM)
-        a[ARM_POS] = self.p_hold if self.dropped else cmd.p_target
-        a[ARM_ROT] = 0.0
         if self.dropped:  # the fingers let go (opened), the thumb stays
+            a[ARM_POS] = self.p_hold
             q = obs[20:36].copy()
             q[:12] = REFERENCE_Q["open"][:12]
-        a[HAND] = q
+            a[HAND] = q
         return PolicyOutput(a, prior_action=a.copy())
 
 
@@ -185,6 +212,40 @@ def test_operator_recovers_a_dropped_cube_and_releases_once_it_is_held_again() -
     assert z[human].max() > rest + 0.015
     # ... and let go once it was held again: a human segment followed by the policy's.
     assert np.any((labels[:-1] == 1) & (labels[1:] == 0))
+
+
+def test_operator_rescues_a_grasp_that_closed_on_air_and_releases_once_held() -> None:
+    sink = Transitions()
+    policy = ExpertPolicy(miss_m=0.06)
+    rep = run_sim_session(SimSessionConfig(task="pick_cube", episodes=1, seed=2), policy, sinks=(sink,))
+    assert rep.operator_takeovers["miss"] >= 1 and rep.operator_takeovers["drop"] == 0
+    labels = np.array([t.label for t in sink.items])
+    first = int(np.argmax(labels))
+    z = np.array([t.obs[38] for t in sink.items])
+    rest = z[0]
+    # Not preemptive: the policy's hand had closed on air (past the threshold, on the operator's own measure) for
+    # longer than the dwell before the first press, and the cube was never up.
+    from teleop.sim import pick_expert as pe
+    from teleop.sim.operator import OperatorConfig, SimulatedOperator
+
+    _, q_table = SimulatedOperator._mirror_table([pe.ERGO_OPEN, pe.ERGO_PREGRASP, pe.ERGO_GRASP])
+    q_pre, d = q_table[11], q_table[21] - q_table[11]
+    closure = np.array([(t.obs[20:36] - q_pre) @ d / (d @ d) for t in sink.items[:first]])
+    cfg = OperatorConfig()
+    assert (closure >= cfg.miss_closure).sum() * 0.05 >= cfg.miss_dwell_s + cfg.reaction_delay_s[0] - 0.05
+    assert z[:first].max() < rest + 0.015
+    # The operator grasped it and let go once it was held: the cube went up under the operator and the episode
+    # ended in a success (the operator's lift).
+    human = np.flatnonzero(labels)
+    assert z[human].max() > rest + 0.01  # (it lets go at rest + 0.015: the held rule)
+    assert rep.episodes[0].outcome == "success"
+
+
+def test_a_hand_closed_on_the_cube_is_not_a_miss_and_the_expert_never_triggers_one() -> None:
+    # The expert's plan as the policy (it holds the cube, with its fingers short of the grasp posture): no takeover.
+    rep = run_sim_session(SimSessionConfig(task="pick_cube", episodes=2, seed=4), ExpertPolicy())
+    assert sum(rep.operator_takeovers.values()) == 0
+    assert [e.outcome for e in rep.episodes] == ["success", "success"]
 
 
 def test_whirl_demos_records_sessions_that_train_finds(tmp_path) -> None:  # type: ignore[no-untyped-def]

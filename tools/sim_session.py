@@ -180,7 +180,7 @@ def run_sim_session(
         operator = SimulatedOperator(
             d, rig, spec, task.state, expert, hooks.watch, role=config.role, config=config.operator_config,
             seed=config.seed + 2000, mirror_postures=hooks.mirror_postures,
-            object_graspable=hooks.graspable, object_lifted=hooks.lifted,
+            object_graspable=hooks.graspable, object_lifted=hooks.lifted, watch_misses=hooks.watch_misses,
         )  # fmt: skip
         operator.enabled = config.operator
         sink: LoopSink = TeeSink(log, *sinks) if sinks else log

@@ -11,11 +11,14 @@ Roles:
 - ``intervene``: the paper's operator procedure (`app:protocol`): it presses the pedal only when (i) the
   policy is about to leave the task's workspace box (the flange, extrapolated `lookahead_s` ahead at its
   measured velocity, would be outside) or (ii) the policy has dropped the object or lost grasp while the
-  object is still graspable (it was held, by at least two hand links with the object off its rest, and is
-  no longer), and still so when its reaction time has passed (a grip that came back by itself is left
-  alone). It then recovers: (i) back into the box until `release_margin_m` inside; (ii) the expert's
-  plan from the current state until the object is held again. It releases as soon as the failure mode is
-  averted; no preemptive corrections. `pedal_enabled=False` runs (autonomous evaluation) never press.
+  object is still graspable, and still so when its reaction time has passed (a grip that came back by itself
+  is left alone). (ii) reads two ways: a drop (it was held, by at least two hand links with the object off
+  its rest, and is no longer) and, with `watch_misses` (pick tasks), a grasp closure that failed (the hand
+  closed past `miss_closure` of the way from its pre-grasp to its grasp posture within `miss_near_m` of the
+  object, and has had fewer than `held_links` links on it for `miss_dwell_s`). It then recovers: (i) back
+  into the box until `release_margin_m` inside; (ii) the expert's plan from the current state until the
+  object is held again. It releases as soon as the failure mode is averted; no preemptive corrections.
+  `pedal_enabled=False` runs (autonomous evaluation) never press.
 
 Human imperfections: a reaction delay (uniform in `reaction_delay_s`) between noticing and pressing, a
 per-takeover misjudgement of the SpaceMouse gain on each axis, noise on every cap report, a per-takeover
@@ -86,17 +89,28 @@ class OperatorConfig:
     posture_noise_deg: float = 2.0  # std of the per-takeover offset of the hand posture [deg]
     report_every: int = 2  # SpaceMouse cap reports every this many 120 Hz ticks (60 Hz)
     max_takeover_s: float = 8.0  # give up a recovery after this long (releases; the policy continues)
+    # (ii), a failed closure (`watch_misses`): the hand this far from its pre-grasp to its grasp posture (the
+    # projection of its joints on that path; a closed hand measured 0.93-1.04 on air, 0.8-0.84 on the cube, a
+    # hand left to sag from open 0.33 -> 0.69 in 2.5 s) ...
+    miss_closure: float = 0.85
+    miss_dwell_s: float = 0.5  # ... with the object not in the hand, seen for this long ...
+    # ... having closed with a hand link (body origin) within this of it: a grasp that failed, not a fist elsewhere
+    # (closed 6 / 10 cm beside the cube: 6.7 / 7.2 cm; a hand drifting out of the box: 24 cm)
+    miss_near_m: float = 0.10
     bounces: int = 2  # pedal contact bounce cycles per press
 
     def __post_init__(self) -> None:
         lo, hi = self.reaction_delay_s
         if not 0.0 <= lo <= hi:
             raise ConfigError(f"reaction_delay_s must be (lo, hi) with 0 <= lo <= hi, got {self.reaction_delay_s}")
-        for name in ("lookahead_s", "release_margin_m", "held_lift_m", "gain_error", "deflection_noise"):
+        nonneg = ("lookahead_s", "release_margin_m", "held_lift_m", "gain_error", "deflection_noise", "miss_dwell_s")
+        for name in (*nonneg, "miss_near_m"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not (self.gain > 0 and self.report_every >= 1 and self.held_links >= 1 and self.max_takeover_s > 0):
             raise ConfigError("gain and max_takeover_s must be > 0, report_every and held_links >= 1")
+        if not 0.0 < self.miss_closure <= 1.5:
+            raise ConfigError(f"miss_closure must be in (0, 1.5] (1: the grasp posture), got {self.miss_closure}")
 
 
 #: (glove ergonomics slice, LEAP motors) per finger: thumb, index, middle, ring.
@@ -111,6 +125,7 @@ _FINGER_SLICES: tuple[tuple[slice, slice], ...] = (
 class Why(enum.Enum):
     WORKSPACE = "workspace"
     DROP = "drop"
+    MISS = "miss"  # a grasp closure that failed: the hand closed on no object (still graspable)
     DEMO = "demo"
 
 
@@ -138,6 +153,13 @@ class GraspWatch:
         self.object_ids = frozenset(ids)
         names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(m.nbody)]
         self.hand_ids = frozenset(b for b, n in enumerate(names) if n.startswith(HAND_PREFIX))
+        self._object_idx, self._hand_idx = np.array(sorted(self.object_ids)), np.array(sorted(self.hand_ids))
+
+    def nearest_link_m(self) -> float:
+        """The distance from the object's bodies to the nearest hand link (body origins) [m]."""
+        x = self.rig.data.xpos
+        d = x[self._hand_idx][:, None, :] - x[self._object_idx][None, :, :]
+        return float(np.sqrt((d * d).sum(-1)).min())
 
     def links_touching(self) -> int:
         d, m = self.rig.data, self.rig.model
@@ -170,6 +192,7 @@ class SimulatedOperator:
         mirror_postures: tuple[NDArray[np.float64], ...] | None = None,
         object_graspable: Callable[[], bool] | None = None,
         object_lifted: Callable[[], bool] | None = None,
+        watch_misses: bool = False,
     ) -> None:
         if devices.glove_posture is None or devices.pedal_standin is None or devices.spacemouse_standin is None:
             raise ConfigError(
@@ -191,6 +214,11 @@ class SimulatedOperator:
         self._open = posture("open")
         keys = mirror_postures if mirror_postures is not None else (self._open, posture("closed"))
         self._mirror_ergo, self._mirror_q = self._mirror_table([np.asarray(k, np.float64) for k in keys])
+        # the closure path of a failed-grasp check: the retargeted last two key postures (pre-grasp -> grasp)
+        n_path = 11 * (len(keys) - 1)
+        self._q_pre, self._q_grasp = self._mirror_q[n_path - 11], self._mirror_q[n_path - 1]
+        self.watch_misses = watch_misses
+        self._empty_closed_since: float | None = None
         self._tick = 0
         self._pressed = False
         self._why: Why | None = None
@@ -262,6 +290,7 @@ class SimulatedOperator:
         self._pending = None
         self._noticed_at = None
         self._was_held = False
+        self._empty_closed_since = None
         self._p_prev = None
 
     def on_tick(self, now: float) -> None:
@@ -302,15 +331,34 @@ class SimulatedOperator:
         p_ahead = arm.T_base_ee[:3, 3] + self._v * self.config.lookahead_s
         return bool(np.any(p_ahead < self.box_lo) or np.any(p_ahead > self.box_hi))
 
-    def _failure(self, arm: ArmState) -> Why | None:
+    def closure(self, q_hand: NDArray[np.float64]) -> float:
+        """How far the hand (16,) [rad] is along its pre-grasp -> grasp path: 0 at pre-grasp, 1 at grasp."""
+        d = self._q_grasp - self._q_pre
+        return float((q_hand - self._q_pre) @ d / (d @ d))
+
+    def _failure(self, now: float, arm: ArmState, hand: HandState) -> Why | None:
         if self._leaving_box(arm):
             return Why.WORKSPACE
         was_held = self._was_held
-        if not self._held() and was_held:
-            graspable = True if self.object_graspable is None else self.object_graspable()
+        held = self._held()
+        graspable = True if self.object_graspable is None else self.object_graspable()
+        if not held and was_held:
             self._was_held = False
             if graspable:
                 return Why.DROP
+        if self.watch_misses:
+            c = self.config
+            empty_closed = (
+                graspable and self.closure(hand.q) >= c.miss_closure and self.watch.links_touching() < c.held_links
+            )
+            if not empty_closed:
+                self._empty_closed_since = None
+            elif self._empty_closed_since is None:  # (it closed beside the object; it may lift away meanwhile)
+                if self.watch.nearest_link_m() <= c.miss_near_m:
+                    self._empty_closed_since = now
+            elif now - self._empty_closed_since >= c.miss_dwell_s:
+                self._empty_closed_since = None
+                return Why.MISS
         return None
 
     def _watch(self, now: float, arm: ArmState, hand: HandState) -> None:
@@ -321,7 +369,7 @@ class SimulatedOperator:
         if self.role != "intervene":
             return
         if self._pending is None:
-            why = self._failure(arm)
+            why = self._failure(now, arm, hand)
             if why is not None:
                 lo, hi = self.config.reaction_delay_s
                 self._pending, self._noticed_at = why, now + float(self.rng.uniform(lo, hi))
@@ -331,7 +379,7 @@ class SimulatedOperator:
         self.devices.glove_posture.set_ergonomics(self._mirror_posture(hand.q))  # type: ignore[union-attr]
         if self._noticed_at is not None and now >= self._noticed_at and self._glove_settled():
             why, self._pending, self._noticed_at = self._pending, None, None
-            if why is Why.DROP and self.object_graspable is not None and not self.object_graspable():
+            if why in (Why.DROP, Why.MISS) and self.object_graspable is not None and not self.object_graspable():
                 self.cancelled += 1  # it rolled out of reach meanwhile: nothing left to rescue
                 return
             if not self._still_failing(why, arm):
@@ -340,7 +388,7 @@ class SimulatedOperator:
             self._press(now, why, hand)
 
     def _still_failing(self, why: Why, arm: ArmState) -> bool:
-        return not self._held() if why is Why.DROP else self._leaving_box(arm)
+        return self._leaving_box(arm) if why is Why.WORKSPACE else not self._held()
 
     def _glove_settled(self, tol_deg: float = 4.0) -> bool:
         live, target = self.devices.glove_live, self.devices.glove_posture

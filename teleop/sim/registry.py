@@ -127,6 +127,7 @@ class OperatorHooks:
     mirror_postures: tuple[NDArray[np.float64], ...] | None
     lifted: Callable[[], bool] | None
     graspable: Callable[[], bool] | None
+    watch_misses: bool = False  # a hand closed on no object is a failure to rescue (pick tasks)
 
 
 def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
@@ -169,7 +170,11 @@ def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
             return bool(p[2] > rest_z - 0.01 and np.all(p[:2] >= lo - 0.02) and np.all(p[:2] <= hi + 0.02))
 
         return OperatorHooks(
-            GraspWatch(rig, (task.config.body,)), (pe.ERGO_OPEN, pe.ERGO_PREGRASP, pe.ERGO_GRASP), lifted, graspable
+            GraspWatch(rig, (task.config.body,)),
+            (pe.ERGO_OPEN, pe.ERGO_PREGRASP, pe.ERGO_GRASP),
+            lifted,
+            graspable,
+            watch_misses=True,
         )
     if spec.name == "pull_drawer":
         from teleop.sim import drawer_expert as de
