@@ -5,6 +5,11 @@ the intervention buffer where the pedal label i_k == 1 (their action is the oper
 autonomous buffer otherwise. Each stored row also holds the prior action at the next state, a_bc_{t+1}, that the
 TD target needs (`eq:td_critic_appendix`).
 
+Demonstrations carry no takeover supervision: their mask m_t is 0 in replay (the paper's "replay segments without
+logged takeover state"). The demonstrator's pedal is down throughout, so its i_{t+1} = 1 says nothing about where
+an autonomous policy would be taken over; with m_t = 1 the intervention head learned p_intv ~ 1 on the
+demonstrated states (25% of each batch), and the actor's -alpha_i p_intv term pushed it away from them.
+
 Missing prior actions (NaN, e.g. demonstrations recorded without a policy) are filled by running the frozen prior
 over each episode in step order (with its temporal ensembling, reset per episode) when a prior is given, and
 otherwise by the executed action (a zero residual).
@@ -187,6 +192,7 @@ class Replay:
             "mask": batch.mask,
         }
         is_demo = np.broadcast_to(np.asarray(demo, dtype=bool), (n,))
+        rows["mask"] = np.where(is_demo, 0.0, batch.mask)  # (no takeover supervision from demonstrations)
         intv = ~is_demo & (batch.label > 0.5)
         where = [is_demo, ~is_demo & ~intv, intv if self.use_interventions else np.zeros(n, bool)]
         added = []

@@ -348,6 +348,11 @@ def test_replay_routing_and_next_step_alignment(data, synergy):
     assert added == (int(demo.sum()), int((~demo & ~intv).sum()), int(intv.sum()))
     ib = replay.buffers[2]
     assert bool((ib.data["label"][: ib.size] == 1).all())
+    # demonstrations give the intervention head no supervision; the other rows keep their recorded mask
+    db, ab = replay.buffers[0], replay.buffers[1]
+    assert db.size > 0 and bool((db.data["mask"][: db.size] == 0).all())
+    assert torch.equal(ib.data["mask"][: ib.size], torch.as_tensor(data.mask[intv]).float())
+    assert torch.equal(ab.data["mask"][: ab.size], torch.as_tensor(data.mask[~demo & ~intv]).float())
     rows = np.flatnonzero(intv)
     assert torch.allclose(ib.data["next_label"][: ib.size], torch.as_tensor(data.next_label[rows]).float())
     assert torch.allclose(ib.data["next_obs"][: ib.size], torch.as_tensor(data.next_obs[rows]).float())
