@@ -31,6 +31,15 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
     whirl = json.loads((tmp_path / "cells" / "whirl_seed0.json").read_text())
     assert whirl["train"]["transitions"] >= cfg.steps  # tallied at the first episode end past the budget
     assert whirl["learner"]["updates"] > 0
+    # the evaluation measured how much of its range each learned residual used; bc's is the prior (none)
+    usage = report["residual_usage"]
+    assert set(usage) == {"resfit", "residual_rl", "whirl"} and usage["whirl"]["0"]["steps"] > 0
+    assert 0.0 <= usage["whirl"]["0"]["arm_mean"] <= 1.0 and 0.0 <= usage["whirl"]["0"]["synergy_mean"] <= 1.5
+    bc = json.loads((tmp_path / "cells" / "bc_seed0.json").read_text())
+    assert bc["residual_usage"]["arm_mean"] == 0.0 and bc["residual_usage"]["synergy_mean"] == pytest.approx(
+        0, abs=1e-9
+    )
+    assert "Residual use in the evaluation" in (tmp_path / "report.md").read_text()
     resfit = json.loads((tmp_path / "cells" / "resfit_seed0.json").read_text())
     assert resfit["train"]["human_transitions"] == 0  # ResFiT trains without the pedal
     for fig in ("rho_k.png", "raw_traces.png"):

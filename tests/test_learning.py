@@ -609,3 +609,35 @@ def test_an_error_on_either_thread_of_an_update_is_raised_and_the_next_update_wo
     m = agent.update(replay.sample(64, generator=gen))  # nothing hangs, and training goes on
     assert np.isfinite(m["critic"]) and np.isfinite(m["wm"])
     assert all(p.dtype == torch.float32 for p in agent.world_model.parameters())
+
+
+# --- residual usage -------------------------------------------------------------------------------------------
+def test_residual_usage_recovers_the_actors_residual_from_executed_actions(data, synergy):
+    from learning.residual_usage import ResidualUsage
+    from teleop.mux import Mode, Transition
+
+    cfg = small_config()
+    agent = WhirlAgent(cfg, OBS_DIM, synergy)
+    r = cfg.residual
+    usage = ResidualUsage(synergy.components, r.arm_scale, r.synergy_scale, r.hand_scale)
+    obs = torch.as_tensor(data.obs[:40], dtype=torch.float32)
+    a_bc = torch.as_tensor(data.action[:40], dtype=torch.float32)
+    with torch.no_grad():
+        s = agent.actor(agent.encode(obs), a_bc, generator=torch.Generator().manual_seed(1))
+    for i in range(40):
+        a, p = s.action[i].double().numpy(), a_bc[i].double().numpy()
+        usage.transition(Transition(0.05 * i, data.obs[i], a, p, a, 0, Mode.AUTONOMOUS, False))
+    # the operator's steps and steps without a prior are not the residual's
+    usage.transition(Transition(9.0, data.obs[0], a + 1.0, p, a + 1.0, 1, Mode.HUMAN, False))
+    usage.transition(Transition(9.1, data.obs[0], a + 1.0, None, a + 1.0, 0, Mode.AUTONOMOUS, False))
+    out = usage.summary()
+    assert out["steps"] == 40
+    want_arm = (s.delta_arm.abs() / r.arm_scale).double().numpy()
+    want_syn = (s.z_hand.abs() / r.synergy_scale).double().numpy()
+    assert out["arm_mean"] == pytest.approx(float(want_arm.mean()), rel=1e-3)
+    assert out["synergy_mean"] == pytest.approx(float(want_syn.mean()), rel=1e-2, abs=1e-4)
+    np.testing.assert_allclose(out["synergy_mean_per_dim"], want_syn.mean(0), rtol=1e-2, atol=1e-4)
+    assert 0.0 < out["arm_mean"] <= 1.0 and out["arm_p95"] <= 1.0 + 1e-6
+    assert ResidualUsage(synergy.components, 1.0, 1.0, 1.0).summary() == {"steps": 0}
+    with pytest.raises(Exception, match="synergy basis must be"):
+        ResidualUsage(np.zeros((3, 15)), 1.0, 1.0, 1.0)

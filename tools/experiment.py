@@ -161,6 +161,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     from learning.online import AgentPolicy, SyncLearner
     from learning.prior import BehaviourPrior
     from learning.replay import Replay
+    from learning.residual_usage import ResidualUsage
     from learning.synergy import SynergyBasis
     from teleop.record.reader import load_transitions
     from tools.sim_session import SimSessionConfig, run_sim_session
@@ -208,11 +209,14 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         _tensorboard(Path(out) / "tb" / f"{method}_seed{seed}", result)
     result["train_wall_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
+    usage = ResidualUsage(synergy.components, res.arm_scale, res.synergy_scale, res.hand_scale)
     ev = run_sim_session(
         SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method),
         AgentPolicy(agent, deterministic=True),
+        sinks=(usage,),
     )
     result["eval"] = ev.summary()
+    result["residual_usage"] = usage.summary()
     result["eval_episodes"] = [dataclasses.asdict(e) for e in ev.episodes]
     result["eval_wall_s"] = time.perf_counter() - t1
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -218,6 +218,15 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
         "fisher_one_sided_whirl_vs_residual_rl": fisher,
         "targets": targets,
         "figures": figures,
+        "residual_usage": {  # per method, per seed: how much of its range the residual used (the evaluation)
+            m: {
+                str(s): c["residual_usage"]
+                for s, c in sorted(cells[m].items())
+                if c.get("residual_usage", {}).get("steps")
+            }
+            for m in methods
+            if m != "bc"
+        },
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
@@ -252,6 +261,20 @@ def _markdown(r: dict[str, Any]) -> str:
     if f:
         per = ", ".join(f"seed {s}: {p:.3f}" for s, p in f["per_seed"].items())
         lines += ["", f"One-sided Fisher exact p, WHIRL vs Residual RL: pooled {f['pooled']:.4f} ({per})."]
+    usage = r.get("residual_usage") or {}
+    if any(usage.values()):
+        lines += [
+            "",
+            "## Residual use in the evaluation (mean |residual| / full scale over steps and dimensions)",
+            "",
+            "| method | arm, per seed | synergies, per seed |",
+            "|---|---|---|",
+        ]
+        for m, per_seed in usage.items():
+            if per_seed:
+                arm = ", ".join(f"{u['arm_mean']:.3f}" for u in per_seed.values())
+                syn = ", ".join(f"{u['synergy_mean']:.3f}" for u in per_seed.values())
+                lines.append(f"| {LABELS.get(m, m)} | {arm} | {syn} |")
     if r["targets"]:
         lines += ["", "## The issue's targets", ""]
         lines += [f"- {k}: {'met' if v else 'NOT met' if v is not None else 'n/a'}" for k, v in r["targets"].items()]
