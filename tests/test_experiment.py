@@ -52,6 +52,15 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
     again = run_ladder(cfg, tmp_path)
     assert time.perf_counter() - t0 < 20
     assert again["success"] == report["success"]
+    # A cell from before the residual's use was measured: its evaluation is re-run from the saved agent to add it,
+    # with the same outcomes (the evaluation is deterministic).
+    cell = tmp_path / "cells" / "whirl_seed0.json"
+    old = json.loads(cell.read_text())
+    cell.write_text(json.dumps({k: v for k, v in old.items() if k != "residual_usage"}))
+    filled = run_ladder(cfg, tmp_path)
+    new = json.loads(cell.read_text())
+    assert new["reeval_same_outcomes"] is True and new["residual_usage"] == old["residual_usage"]
+    assert filled["success"] == report["success"]
 
 
 def test_ladder_config_errors() -> None:

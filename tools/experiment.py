@@ -153,37 +153,38 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
 
 
 def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, Any]:
-    """Online training (unless bc) and autonomous evaluation of one (seed, method) cell."""
+    """Online training (unless bc) and autonomous evaluation of one (seed, method) cell.
+
+    A finished cell is not run again; one finished before the evaluation measured the residual's use
+    (`residual_usage`) has its evaluation re-run from its saved agent to add it (the evaluation is
+    deterministic: the re-run's outcomes are checked against the recorded ones, `reeval_same_outcomes`)."""
     import torch
 
-    from learning.agent import WhirlAgent
-    from learning.config import method_config
     from learning.online import AgentPolicy, SyncLearner
-    from learning.prior import BehaviourPrior
     from learning.replay import Replay
-    from learning.residual_usage import ResidualUsage
-    from learning.synergy import SynergyBasis
-    from teleop.record.reader import load_transitions
     from tools.sim_session import SimSessionConfig, run_sim_session
 
     path = Path(out) / "cells" / f"{method}_seed{seed}.json"
     if path.is_file():
-        return dict(json.loads(path.read_text()))
+        done = dict(json.loads(path.read_text()))
+        if "residual_usage" in done or (method != "bc" and not path.with_suffix(".pt").is_file()):
+            return done
+        _worker_init()
+        agent, demos = _cell_agent(cfg, seed, method, out)
+        if method != "bc":
+            agent.load(path.with_suffix(".pt"))
+        ev, usage, _ = _evaluate(cfg, seed, method, agent)
+        done["residual_usage"] = usage
+        done["reeval_same_outcomes"] = [e["outcome"] for e in ev["episodes"]] == [
+            e["outcome"] for e in done["eval_episodes"]
+        ]
+        _write_json(path, done)
+        return done
     path.parent.mkdir(parents=True, exist_ok=True)
     _worker_init()
-    sdir = Path(out) / f"seed{seed}"
     torch.manual_seed(seed)
-    synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
-    demos = load_transitions(sdir / "demos", outcomes=("success",))
-    config = dataclasses.replace(method_config(method), seed=seed, bf16=cfg.bf16)
-    res = config.residual
-    res = dataclasses.replace(
-        res,
-        alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
-        alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
-    )
-    config = dataclasses.replace(config, residual=res)
-    agent = WhirlAgent(config, demos.obs.shape[1], synergy, prior)
+    agent, demos = _cell_agent(cfg, seed, method, out)
+    config, res, prior = agent.config, agent.config.residual, agent.prior
     result_config = {"bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand}
     result: dict[str, Any] = {
         "seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps, "learner": result_config,
@@ -205,25 +206,64 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         result["train"] = train.summary()
         result["train_episodes"] = [dataclasses.asdict(e) for e in train.episodes]
         result["learner"] |= {"updates": learner.updates, "rows": learner.rows, "per_episode": learner.metrics}
-        agent.save(Path(out) / "cells" / f"{method}_seed{seed}.pt")
+        agent.save(path.with_suffix(".pt"))
         _tensorboard(Path(out) / "tb" / f"{method}_seed{seed}", result)
     result["train_wall_s"] = time.perf_counter() - t0
+    ev, usage, wall = _evaluate(cfg, seed, method, agent)
+    result["eval"] = ev["summary"]
+    result["eval_episodes"] = ev["episodes"]
+    result["eval_wall_s"] = wall
+    result["residual_usage"] = usage
+    _write_json(path, result)
+    return result
+
+
+def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[Any, Any]:
+    """(the cell's untrained agent over its seed's prior and synergy basis, the seed's demonstrations)."""
+    from learning.agent import WhirlAgent
+    from learning.config import method_config
+    from learning.prior import BehaviourPrior
+    from learning.synergy import SynergyBasis
+    from teleop.record.reader import load_transitions
+
+    sdir = Path(out) / f"seed{seed}"
+    synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
+    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    config = dataclasses.replace(method_config(method), seed=seed, bf16=cfg.bf16)
+    res = config.residual
+    res = dataclasses.replace(
+        res,
+        alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
+        alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
+    )
+    config = dataclasses.replace(config, residual=res)
+    return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
+
+
+def _evaluate(cfg: LadderConfig, seed: int, method: str, agent: Any) -> tuple[dict[str, Any], dict[str, Any], float]:
+    """The autonomous evaluation (pedal disabled, deterministic policy): ({"summary", "episodes"}, the residual's
+    use, wall time [s])."""
+    from learning.online import AgentPolicy
+    from learning.residual_usage import ResidualUsage
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    res = agent.config.residual
+    usage = ResidualUsage(agent.actor.synergy.numpy(), res.arm_scale, res.synergy_scale, res.hand_scale)
     t1 = time.perf_counter()
-    usage = ResidualUsage(synergy.components, res.arm_scale, res.synergy_scale, res.hand_scale)
     ev = run_sim_session(
         SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method),
         AgentPolicy(agent, deterministic=True),
         sinks=(usage,),
     )
-    result["eval"] = ev.summary()
-    result["residual_usage"] = usage.summary()
-    result["eval_episodes"] = [dataclasses.asdict(e) for e in ev.episodes]
-    result["eval_wall_s"] = time.perf_counter() - t1
+    episodes = [dataclasses.asdict(e) for e in ev.episodes]
+    return {"summary": ev.summary(), "episodes": episodes}, usage.summary(), time.perf_counter() - t1
+
+
+def _write_json(path: Path, obj: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
+    tmp.write_text(json.dumps(obj, indent=1))
     tmp.replace(path)
-    return result
 
 
 class _Progress:
