@@ -7,6 +7,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tools.experiment import LadderConfig, quick, run_ladder
@@ -61,6 +62,18 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
     new = json.loads(cell.read_text())
     assert new["reeval_same_outcomes"] is True and new["residual_usage"] == old["residual_usage"]
     assert filled["success"] == report["success"]
+    # The critics' diagnosis: one row per trained cell, finite, the penalty's gradient as configured.
+    from tools.cli import main
+    from tools.ladder_diagnose import diagnose
+
+    assert main(["experiment", "diagnose", "--output", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "diagnose.json").read_text())
+    assert sorted(r["method"] for r in rows) == ["resfit", "residual_rl", "whirl"]
+    for r in rows:
+        assert np.isfinite(r["grad_p50"]) and r["penalty_grad_full"] == pytest.approx(2 * 7e4 * 1.5e-3**2)
+        assert r["cos_mean"] is None or -1.0 <= r["cos_mean"] <= 1.0
+    with pytest.raises(Exception, match="no trained cells"):
+        diagnose(tmp_path / "seed0")
 
 
 def test_ladder_config_errors() -> None:

@@ -300,6 +300,13 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
     return 0 if report["success"] else 1
 
 
+def _cmd_experiment_diagnose(a: argparse.Namespace) -> int:
+    from tools.ladder_diagnose import diagnose
+
+    diagnose(a.output)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="whirl", description="Dexterous teleoperation and HIL RL toolkit.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -475,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)
     la.set_defaults(func=_cmd_experiment_ladder)
+    dg = exsub.add_parser("diagnose", help="a ladder's critics: which way do they push each residual? (diagnose.json)")
+    dg.add_argument("--output", required=True, help="the ladder's output folder")
+    dg.set_defaults(func=_cmd_experiment_diagnose)
 
     g = sub.add_parser("glove", help="glove utilities")
     gsub = g.add_subparsers(dest="glove_command", required=True)

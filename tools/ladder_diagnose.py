@@ -1,0 +1,99 @@
+"""`whirl experiment diagnose --output DIR`: does each trained cell's critic know which way its residual should go?
+
+On the seed's demonstration states, with the prior's action a_bc there (temporal ensembling, per episode):
+
+- `grad_p50`: the median norm of dQ/du, the gradient of the critic's min-Q w.r.t. the arm position residual at
+  zero residual, per unit u of the residual's full scale (a_pos = a_bc + arm_scale * u);
+- `penalty_grad_full`: the L2 penalty's gradient at full scale, 2 alpha_arm arm_scale^2 per unit, so
+  `grad_p50 / penalty_grad_full` is the residual fraction where the two balance (the actor's optimum if the
+  gradient held still);
+- `cos_mean`, `cos_pos_frac`: the cosine between that gradient and the demonstrator's correction of the prior,
+  (a_demo - a_bc)[0:3], where it exceeds `min_correction_m`: > 0 when the critic points the residual toward what
+  the demonstrator did;
+- `correction_p50_m`: the median size of that correction [m], to compare with the residual's full scale.
+
+Written to DIR/diagnose.json; one line per cell on stdout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from retarget.errors import ConfigError
+
+
+def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2e-3) -> dict[str, Any]:
+    import torch
+
+    from learning.agent import WhirlAgent
+    from learning.config import LearnerConfig, method_config
+    from learning.prior import BehaviourPrior
+    from learning.replay import prior_actions
+    from learning.synergy import SynergyBasis
+    from teleop.record.reader import load_transitions
+
+    sdir = out / f"seed{seed}"
+    cell = json.loads((out / "cells" / f"{method}_seed{seed}.json").read_text())
+    prior, synergy = BehaviourPrior.load(sdir / "prior.pt"), SynergyBasis.load(sdir / "synergy.npz")
+    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    cfg = method_config(method, LearnerConfig(seed=seed))
+    learner = cell.get("learner", {})
+    res = dataclasses.replace(
+        cfg.residual, alpha_arm=learner.get("alpha_arm", cfg.residual.alpha_arm),
+        alpha_hand=learner.get("alpha_hand", cfg.residual.alpha_hand),
+    )  # fmt: skip
+    cfg = dataclasses.replace(cfg, residual=res)
+    agent = WhirlAgent(cfg, demos.obs.shape[1], synergy, prior)
+    agent.load(out / "cells" / f"{method}_seed{seed}.pt")
+    a_bc_np, _ = prior_actions(demos, prior)
+    a_bc = torch.as_tensor(a_bc_np, dtype=torch.float32)
+    a = a_bc.clone().requires_grad_(True)
+    with torch.no_grad():
+        z = agent.encode(torch.as_tensor(demos.obs, dtype=torch.float32))
+    q = agent.critic(z, agent.features(a, a_bc)).min(0).values
+    (g,) = torch.autograd.grad(q.sum(), a)
+    g_u = g[:, :3].double().numpy() * res.arm_scale  # (N, 3) dQ per unit of full-scale residual
+    d = demos.action[:, :3] - a_bc_np[:, :3]  # (N, 3) [m] the demonstrator's correction of the prior
+    g_norm, d_norm = np.linalg.norm(g_u, axis=1), np.linalg.norm(d, axis=1)
+    sel = d_norm > min_correction_m
+    cos = (g_u[sel] * d[sel]).sum(1) / (g_norm[sel] * d_norm[sel] + 1e-12)
+    pen = 2.0 * res.alpha_arm * res.arm_scale**2
+    return {
+        "method": method,
+        "seed": seed,
+        "states": len(demos),
+        "grad_p50": float(np.median(g_norm)),
+        "penalty_grad_full": pen,
+        "balance_fraction": float(np.median(g_norm) / pen) if pen > 0 else None,
+        "cos_mean": float(cos.mean()) if len(cos) else None,
+        "cos_pos_frac": float((cos > 0).mean()) if len(cos) else None,
+        "corrections": int(sel.sum()),
+        "correction_p50_m": float(np.median(d_norm)),
+        "arm_scale_m": res.arm_scale,
+        "eval_residual_arm_mean": cell.get("residual_usage", {}).get("arm_mean"),
+    }
+
+
+def diagnose(output: str | Path) -> list[dict[str, Any]]:
+    out = Path(output)
+    cells = sorted((out / "cells").glob("*.pt"))
+    if not cells:
+        raise ConfigError(f"{out} has no trained cells (cells/*.pt): run `whirl experiment ladder --output {out}`")
+    rows = []
+    for f in cells:
+        method, seed = f.stem.rsplit("_seed", 1)
+        r = diagnose_cell(out, method, int(seed))
+        rows.append(r)
+        cos = "-" if r["cos_mean"] is None else f"{r['cos_mean']:+.3f} (> 0 at {r['cos_pos_frac']:.0%})"
+        print(
+            f"{method:12s} seed {seed}: |dQ/du| p50 {r['grad_p50']:.4f} vs penalty {r['penalty_grad_full']:.3f} at "
+            f"full scale (balance at {r['balance_fraction']:.1%} of scale); cos(dQ/du, demo - prior) {cos}; "
+            f"|demo - prior| p50 {1e3 * r['correction_p50_m']:.1f} mm vs full scale {1e3 * r['arm_scale_m']:.1f} mm"
+        )
+    (out / "diagnose.json").write_text(json.dumps(rows, indent=1))
+    return rows
