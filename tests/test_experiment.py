@@ -83,6 +83,8 @@ def test_ladder_config_errors() -> None:
         LadderConfig(methods=("dagger",))
     with pytest.raises(Exception, match="seeds must be >= 1"):
         LadderConfig(seeds=0)
+    with pytest.raises(Exception, match="penalty_anneal must be >= 0"):
+        LadderConfig(penalty_anneal=-1)
 
 
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]

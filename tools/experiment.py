@@ -58,6 +58,7 @@ class LadderConfig:
     bf16: bool = True  # bf16 compute copies in the learner (about 1.5x faster here; fp32 masters)
     alpha_arm: float | None = None  # override the residual L2 penalty weights (None: the learner's defaults)
     alpha_hand: float | None = None
+    penalty_anneal: int | None = None  # >0: the penalties fall linearly to 0 over this many updates (None: config)
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -67,6 +68,8 @@ class LadderConfig:
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.penalty_anneal is not None and self.penalty_anneal < 0:
+            raise ConfigError(f"penalty_anneal must be >= 0 updates, got {self.penalty_anneal}")
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ConfigError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
         from learning.config import METHODS
@@ -185,7 +188,10 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     torch.manual_seed(seed)
     agent, demos = _cell_agent(cfg, seed, method, out)
     config, res, prior = agent.config, agent.config.residual, agent.prior
-    result_config = {"bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand}
+    result_config = {
+        "bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand,
+        "penalty_anneal_updates": res.penalty_anneal_updates,
+    }  # fmt: skip
     result: dict[str, Any] = {
         "seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps, "learner": result_config,
     }  # fmt: skip
@@ -235,6 +241,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
         res,
         alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
         alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
+        penalty_anneal_updates=res.penalty_anneal_updates if cfg.penalty_anneal is None else cfg.penalty_anneal,
     )
     config = dataclasses.replace(config, residual=res)
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos

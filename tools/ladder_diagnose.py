@@ -4,7 +4,8 @@ On the seed's demonstration states, with the prior's action a_bc there (temporal
 
 - `grad_p50`: the median norm of dQ/du, the gradient of the critic's min-Q w.r.t. the arm position residual at
   zero residual, per unit u of the residual's full scale (a_pos = a_bc + arm_scale * u);
-- `penalty_grad_full`: the L2 penalty's gradient at full scale, 2 alpha_arm arm_scale^2 per unit, so
+- `penalty_grad_full`: the L2 penalty's gradient at full scale, 2 alpha_arm arm_scale^2 per unit (times the
+  anneal's factor at the end of training), so
   `grad_p50 / penalty_grad_full` is the residual fraction where the two balance (the actor's optimum if the
   gradient held still);
 - `cos_mean`, `cos_pos_frac`: the cosine between that gradient and the demonstrator's correction of the prior,
@@ -62,7 +63,9 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
     g_norm, d_norm = np.linalg.norm(g_u, axis=1), np.linalg.norm(d, axis=1)
     sel = d_norm > min_correction_m
     cos = (g_u[sel] * d[sel]).sum(1) / (g_norm[sel] * d_norm[sel] + 1e-12)
-    pen = 2.0 * res.alpha_arm * res.arm_scale**2
+    n_anneal, updates = int(learner.get("penalty_anneal_updates", 0)), int(learner.get("updates", 0))
+    k = 1.0 if n_anneal <= 0 else max(0.0, 1.0 - updates / n_anneal)  # the anneal's factor at the end of training
+    pen = 2.0 * k * res.alpha_arm * res.arm_scale**2
     return {
         "method": method,
         "seed": seed,
@@ -89,10 +92,11 @@ def diagnose(output: str | Path) -> list[dict[str, Any]]:
         method, seed = f.stem.rsplit("_seed", 1)
         r = diagnose_cell(out, method, int(seed))
         rows.append(r)
+        bal = "-" if r["balance_fraction"] is None else f"{r['balance_fraction']:.1%}"
         cos = "-" if r["cos_mean"] is None else f"{r['cos_mean']:+.3f} (> 0 at {r['cos_pos_frac']:.0%})"
         print(
             f"{method:12s} seed {seed}: |dQ/du| p50 {r['grad_p50']:.4f} vs penalty {r['penalty_grad_full']:.3f} at "
-            f"full scale (balance at {r['balance_fraction']:.1%} of scale); cos(dQ/du, demo - prior) {cos}; "
+            f"full scale (balance at {bal} of scale); cos(dQ/du, demo - prior) {cos}; "
             f"|demo - prior| p50 {1e3 * r['correction_p50_m']:.1f} mm vs full scale {1e3 * r['arm_scale_m']:.1f} mm"
         )
     (out / "diagnose.json").write_text(json.dumps(rows, indent=1))
