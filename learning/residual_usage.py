@@ -45,10 +45,6 @@ class ResidualUsage(LoopSink):
         self._arm.append(np.abs(d[ARM]) / self.arm_scale)
         self._syn.append(np.abs(self.W @ h) / self.synergy_scale)
 
-    @property
-    def steps(self) -> int:
-        return len(self._arm)
-
     def summary(self) -> dict[str, Any]:
         """{"steps", "arm_mean", "arm_p95", "synergy_mean", "synergy_p95"} as fractions of full scale (over
         steps and dimensions); the means also per dimension ("arm_mean_per_dim", "synergy_mean_per_dim")."""

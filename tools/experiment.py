@@ -173,7 +173,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         if "residual_usage" in done or (method != "bc" and not path.with_suffix(".pt").is_file()):
             return done
         _worker_init()
-        agent, demos = _cell_agent(cfg, seed, method, out)
+        agent, _ = _cell_agent(cfg, seed, method, out)
         if method != "bc":
             agent.load(path.with_suffix(".pt"))
         ev, usage, _ = _evaluate(cfg, seed, method, agent)

@@ -18,7 +18,6 @@ Written to DIR/diagnose.json; one line per cell on stdout.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -31,26 +30,17 @@ from retarget.errors import ConfigError
 def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2e-3) -> dict[str, Any]:
     import torch
 
-    from learning.agent import WhirlAgent
-    from learning.config import LearnerConfig, method_config
-    from learning.prior import BehaviourPrior
     from learning.replay import prior_actions
-    from learning.synergy import SynergyBasis
-    from teleop.record.reader import load_transitions
+    from tools.experiment import LadderConfig, _cell_agent
 
-    sdir = out / f"seed{seed}"
+    raw: dict[str, Any] = json.loads((out / "config.json").read_text())
+    if raw.get("methods"):
+        raw["methods"] = tuple(raw["methods"])
+    cfg = LadderConfig(**raw)
     cell = json.loads((out / "cells" / f"{method}_seed{seed}.json").read_text())
-    prior, synergy = BehaviourPrior.load(sdir / "prior.pt"), SynergyBasis.load(sdir / "synergy.npz")
-    demos = load_transitions(sdir / "demos", outcomes=("success",))
-    cfg = method_config(method, LearnerConfig(seed=seed))
-    learner = cell.get("learner", {})
-    res = dataclasses.replace(
-        cfg.residual, alpha_arm=learner.get("alpha_arm", cfg.residual.alpha_arm),
-        alpha_hand=learner.get("alpha_hand", cfg.residual.alpha_hand),
-    )  # fmt: skip
-    cfg = dataclasses.replace(cfg, residual=res)
-    agent = WhirlAgent(cfg, demos.obs.shape[1], synergy, prior)
+    agent, demos = _cell_agent(cfg, seed, method, str(out))  # (the cell's config, penalties and anneal included)
     agent.load(out / "cells" / f"{method}_seed{seed}.pt")
+    prior, res = agent.prior, agent.config.residual
     a_bc_np, _ = prior_actions(demos, prior)
     a_bc = torch.as_tensor(a_bc_np, dtype=torch.float32)
     a = a_bc.clone().requires_grad_(True)
@@ -63,7 +53,7 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
     g_norm, d_norm = np.linalg.norm(g_u, axis=1), np.linalg.norm(d, axis=1)
     sel = d_norm > min_correction_m
     cos = (g_u[sel] * d[sel]).sum(1) / (g_norm[sel] * d_norm[sel] + 1e-12)
-    n_anneal, updates = int(learner.get("penalty_anneal_updates", 0)), int(learner.get("updates", 0))
+    n_anneal, updates = res.penalty_anneal_updates, int(cell.get("learner", {}).get("updates", 0))
     k = 1.0 if n_anneal <= 0 else max(0.0, 1.0 - updates / n_anneal)  # the anneal's factor at the end of training
     pen = 2.0 * k * res.alpha_arm * res.arm_scale**2
     return {

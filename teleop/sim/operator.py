@@ -103,8 +103,8 @@ class OperatorConfig:
         lo, hi = self.reaction_delay_s
         if not 0.0 <= lo <= hi:
             raise ConfigError(f"reaction_delay_s must be (lo, hi) with 0 <= lo <= hi, got {self.reaction_delay_s}")
-        nonneg = ("lookahead_s", "release_margin_m", "held_lift_m", "gain_error", "deflection_noise", "miss_dwell_s")
-        for name in (*nonneg, "miss_near_m"):
+        nonneg = ("lookahead_s", "release_margin_m", "held_lift_m", "gain_error", "deflection_noise")
+        for name in (*nonneg, "miss_dwell_s", "miss_near_m"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not (self.gain > 0 and self.report_every >= 1 and self.held_links >= 1 and self.max_takeover_s > 0):
