@@ -630,6 +630,9 @@ def test_residual_usage_recovers_the_actors_residual_from_executed_actions(data,
     # the operator's steps and steps without a prior are not the residual's
     usage.transition(Transition(9.0, data.obs[0], a + 1.0, p, a + 1.0, 1, Mode.HUMAN, False))
     usage.transition(Transition(9.1, data.obs[0], a + 1.0, None, a + 1.0, 0, Mode.AUTONOMOUS, False))
+    bad = a.copy()
+    bad[3] = np.nan  # a non-finite request is dropped, not averaged in
+    usage.transition(Transition(9.2, data.obs[0], bad, p, bad, 0, Mode.AUTONOMOUS, False))
     out = usage.summary()
     assert out["steps"] == 40
     want_arm = (s.delta_arm.abs() / r.arm_scale).double().numpy()
