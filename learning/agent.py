@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from learning import losses as L
+from learning.checkpoint import load_torch, save_torch
 from learning.config import LearnerConfig
 from learning.networks import (
     ACTION_DIM,
@@ -46,6 +47,7 @@ from learning.networks import (
 from learning.prior import BehaviourPrior
 from learning.replay import Batch
 from learning.synergy import SynergyBasis
+from retarget.errors import CheckpointError
 
 
 def retain_freed_memory() -> bool:
@@ -496,7 +498,18 @@ class WhirlAgent:
             )
 
     def save(self, path: str | Path) -> None:
-        torch.save(self.state_dict(), path)
+        """The whole learner state (networks, normalisers, optimisers, update count), written atomically."""
+        save_torch(self.state_dict(), path)
 
     def load(self, path: str | Path) -> None:
-        self.load_state_dict(torch.load(path, weights_only=True))
+        """Restore `save`'s state; a missing, truncated or mismatched file -> `CheckpointError`."""
+        state = load_torch(path, "agent checkpoint")
+        try:
+            self.load_state_dict(state)
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise CheckpointError(
+                f"not a checkpoint of this agent (obs_dim {self.obs_dim}, "
+                f"world model {self.config.method.use_world_model}): "
+                f"{type(e).__name__}: {str(e).splitlines()[0]}",
+                str(path),
+            ) from e

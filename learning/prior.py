@@ -19,9 +19,10 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from learning.checkpoint import load_torch, save_torch
 from learning.config import PriorConfig
 from learning.networks import ACTION_DIM, Normalizer
-from retarget.errors import InvalidInputError
+from retarget.errors import CheckpointError, InvalidInputError
 from teleop.record.reader import TransitionBatch
 
 
@@ -96,16 +97,21 @@ class BehaviourPrior:
         return (w[:, None] * preds).sum(0) / w.sum()
 
     def save(self, path: str | Path) -> None:
-        torch.save(
+        """Config, observation size and weights, written atomically."""
+        save_torch(
             {"config": asdict(self.config), "obs_dim": self.obs_dim, "state_dict": self.policy.state_dict()}, path
         )
 
     @classmethod
     def load(cls, path: str | Path) -> BehaviourPrior:
-        blob = torch.load(path, weights_only=True)
-        config = PriorConfig(**blob["config"])
-        policy = ChunkPolicy(int(blob["obs_dim"]), config)
-        policy.load_state_dict(blob["state_dict"])
+        """A saved prior; a missing, truncated or foreign file -> `CheckpointError`."""
+        blob = load_torch(path, "behaviour prior")
+        try:
+            config = PriorConfig(**blob["config"])
+            policy = ChunkPolicy(int(blob["obs_dim"]), config)
+            policy.load_state_dict(blob["state_dict"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise CheckpointError(f"not a behaviour prior file: {type(e).__name__}: {e}", str(path)) from e
         return cls(policy, config)
 
 

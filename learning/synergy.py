@@ -7,13 +7,16 @@ each signed so that its largest-magnitude entry is positive (a deterministic sig
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from numpy.typing import NDArray
 
-from retarget.errors import InvalidInputError
+from learning.checkpoint import write_atomic
+from retarget.errors import CheckpointError, InvalidInputError
 from teleop.action import HAND
 from teleop.record.reader import TransitionBatch
 
@@ -40,21 +43,35 @@ class SynergyBasis:
         return (np.asarray(q) - self.mean) @ self.components.T
 
     def save(self, path: str | Path) -> None:
-        np.savez(
-            path,
-            components=self.components,
-            mean=self.mean,
-            explained_variance=self.explained_variance,
-            explained_ratio=self.explained_ratio,
-        )
+        """An ``.npz`` of the basis, written atomically (to exactly `path`: numpy adds no suffix to a file)."""
+
+        def write(f: IO[bytes]) -> None:
+            np.savez(
+                f,
+                components=self.components,
+                mean=self.mean,
+                explained_variance=self.explained_variance,
+                explained_ratio=self.explained_ratio,
+            )
+
+        write_atomic(path, write)
 
     @classmethod
     def load(cls, path: str | Path) -> SynergyBasis:
-        with np.load(path) as f:
-            W = np.asarray(f["components"], dtype=np.float64)
-            if W.ndim != 2 or W.shape[1] != HAND_DOF:
-                raise InvalidInputError(f"{path}: synergy components must be (K, {HAND_DOF}), got {W.shape}")
-            return cls(W, np.asarray(f["mean"]), np.asarray(f["explained_variance"]), np.asarray(f["explained_ratio"]))
+        """A saved basis; a missing, truncated or foreign file -> `CheckpointError`."""
+        if not Path(path).is_file():
+            raise CheckpointError("no synergy basis file here", str(path))
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                W = np.asarray(f["components"], dtype=np.float64)
+                arrays = [np.asarray(f[k]) for k in ("mean", "explained_variance", "explained_ratio")]
+        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as e:
+            raise CheckpointError(
+                f"not a synergy basis .npz (truncated or foreign): {type(e).__name__}: {e}", str(path)
+            ) from e
+        if W.ndim != 2 or W.shape[1] != HAND_DOF:
+            raise InvalidInputError(f"{path}: synergy components must be (K, {HAND_DOF}), got {W.shape}")
+        return cls(W, *arrays)
 
 
 def fit_synergies_from_postures(q: NDArray[np.float64], k: int = 3) -> SynergyBasis:

@@ -23,6 +23,15 @@ class ConfigError(WhirlError, ValueError):
     """A configuration value is out of its valid range or names an unknown choice."""
 
 
+class CheckpointError(WhirlError):
+    """A saved learner file (agent checkpoint, behaviour prior, synergy basis, run progress) is missing,
+    truncated, or not of the layout this version writes. `path` names the file."""
+
+    def __init__(self, message: str, path: str | None = None) -> None:
+        super().__init__(message if path is None else f"{path}: {message}")
+        self.path = path
+
+
 class CalibrationError(WhirlError):
     """A calibration cannot be fitted from the given postures."""
 

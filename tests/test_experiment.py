@@ -3,6 +3,7 @@ online HIL training of each method, autonomous evaluation, report), and its resu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from retarget.errors import ConfigError
 from tools.experiment import LadderConfig, quick, run_ladder
 
 
@@ -74,6 +76,31 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
         assert r["cos_mean"] is None or -1.0 <= r["cos_mean"] <= 1.0
     with pytest.raises(Exception, match="no trained cells"):
         diagnose(tmp_path / "seed0")
+    # Damage after the fact (writes are atomic, so only outside hands truncate): an unreadable cell file or
+    # saved agent is trained again, an unreadable seed preparation redone, with the seeded, same results.
+    (tmp_path / "cells" / "resfit_seed0.json").write_text('{"seed": 0, "meth')
+    cell.write_text(json.dumps({k: v for k, v in new.items() if k != "residual_usage"}))
+    pt = cell.with_suffix(".pt")
+    pt.write_bytes(pt.read_bytes()[:1000])
+    prepared = tmp_path / "seed0" / "prepared.json"
+    before = json.loads(prepared.read_text())
+    prepared.write_text("{")
+    healed = run_ladder(cfg, tmp_path)
+
+    def outcomes(rep):  # type: ignore[no-untyped-def]
+        return [{k: v for k, v in row.items() if k != "train_wall_s"} for row in rep["success"]]
+
+    assert outcomes(healed) == outcomes(report)
+    after = json.loads(prepared.read_text())
+    assert after["demo_transitions"] == before["demo_transitions"]
+    assert after["prior_final_loss"] == pytest.approx(before["prior_final_loss"])
+    assert len(list((tmp_path / "seed0" / "demos").glob("*.mcap"))) == 1  # the new session only
+    for m in ("resfit", "whirl"):
+        assert "residual_usage" in json.loads((tmp_path / "cells" / f"{m}_seed0.json").read_text())
+    # A resume that would mix settings is refused, naming what changed; the run's own changes are free.
+    with pytest.raises(ConfigError, match=r"steps: 120 -> 121.*only seeds, first_seed, methods"):
+        run_ladder(dataclasses.replace(cfg, steps=121), tmp_path)
+    assert run_ladder(dataclasses.replace(cfg, methods=("bc",)), tmp_path)["success"][0]["method"] == "bc"
 
 
 def test_ladder_config_errors() -> None:

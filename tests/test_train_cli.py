@@ -41,6 +41,26 @@ def test_synergies_prior_train_resume(sessions, tmp_path, capsys) -> None:
     assert json.loads((run / "config.json").read_text())["learner"]["method"]["use_world_model"] is True
 
 
+def test_train_resumes_after_a_crash(sessions, tmp_path, capsys) -> None:
+    """Killed after a metrics line but before its checkpoint: the resume starts from the checkpoint's update
+    count, drops the half-written line and the lines past it, and a damaged checkpoint is a typed error."""
+    run = tmp_path / "run"
+    args = ["train", "--sessions", str(sessions), "--method", "residual_rl", "--prior-steps", "5", "--output", str(run)]
+    assert main([*args, "--steps", "10"]) == 0
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({"step": 60, "critic": 1.0}) + "\n" + '{"step": 7')  # past the checkpoint, then cut
+    (run / "progress.json").write_text('{"step": 6')  # cut short too: never read back
+    assert main([*args, "--steps", "15", "--resume"]) == 0
+    steps = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [10, 15]
+    assert json.loads((run / "progress.json").read_text())["step"] == 15
+    raw = (run / "agent.pt").read_bytes()
+    (run / "agent.pt").write_bytes(raw[: len(raw) // 3])
+    capsys.readouterr()
+    assert main([*args, "--steps", "20", "--resume"]) == 2
+    assert "agent.pt: unreadable agent checkpoint" in capsys.readouterr().err
+
+
 def test_train_needs_sessions(tmp_path) -> None:
     with pytest.raises(InvalidInputError, match="no session files"):
         train([str(tmp_path)], None, "whirl", 1, str(tmp_path / "run"))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -31,7 +32,8 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from retarget.errors import ConfigError
+from learning.checkpoint import write_text_atomic
+from retarget.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
     from tools.sim_session import EpisodeLog
@@ -123,10 +125,14 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
 
     sdir = Path(out) / f"seed{seed}"
     done = sdir / "prepared.json"
-    if done.is_file():
-        return dict(json.loads(done.read_text()))
+    info = _read_json(done)
+    if info is not None:
+        return info
     _worker_init()
     demos_dir = sdir / "demos"
+    if demos_dir.is_dir():  # a preparation cut short: its partial session must not join the new demonstrations
+        _log(f"seed {seed}: preparation was cut short; recording its demonstrations again")
+        shutil.rmtree(demos_dir)
     t0 = time.perf_counter()
     rep = record_demos(cfg.task, cfg.demos, demos_dir, seed=seed, max_episodes=3 * cfg.demos)
     t_demos = time.perf_counter() - t0
@@ -151,7 +157,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
         "prior_final_loss": losses[-1] if losses else float("nan"),
         "prior_wall_s": time.perf_counter() - t0 - t_demos,
     }
-    done.write_text(json.dumps(info, indent=2))
+    _write_json(done, info)
     return info
 
 
@@ -168,14 +174,19 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     from tools.sim_session import SimSessionConfig, run_sim_session
 
     path = Path(out) / "cells" / f"{method}_seed{seed}.json"
-    if path.is_file():
-        done = dict(json.loads(path.read_text()))
-        if "residual_usage" in done or (method != "bc" and not path.with_suffix(".pt").is_file()):
-            return done
+    done = _read_json(path)
+    if done is not None and ("residual_usage" in done or (method != "bc" and not path.with_suffix(".pt").is_file())):
+        return done
+    if done is not None:
         _worker_init()
         agent, _ = _cell_agent(cfg, seed, method, out)
-        if method != "bc":
-            agent.load(path.with_suffix(".pt"))
+        try:
+            if method != "bc":
+                agent.load(path.with_suffix(".pt"))
+        except CheckpointError as e:
+            _log(f"cell {method} seed {seed}: {e}; training the cell again")
+            done = None
+    if done is not None:
         ev, usage, _ = _evaluate(cfg, seed, method, agent)
         done["residual_usage"] = usage
         done["reeval_same_outcomes"] = [e["outcome"] for e in ev["episodes"]] == [
@@ -268,9 +279,23 @@ def _evaluate(cfg: LadderConfig, seed: int, method: str, agent: Any) -> tuple[di
 
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(obj, indent=1))
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    """A finished step's record, or None when there is none or it is unreadable (that step is then redone:
+    the ladder writes atomically, so a damaged file was damaged after the fact, and is logged)."""
+    if not path.is_file():
+        return None
+    try:
+        obj = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        _log(f"{path}: unreadable ({e}); redoing that step")
+        return None
+    if not isinstance(obj, dict):
+        _log(f"{path}: not a JSON object; redoing that step")
+        return None
+    return obj
 
 
 class _Progress:
@@ -321,12 +346,32 @@ def _log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+#: What a resumed ladder may change: which cells it runs and how. Every other field shapes the cells' results.
+RESUME_FREE = ("seeds", "first_seed", "methods", "ablations", "jobs")
+
+
+def _check_resume(cfg: LadderConfig, out: Path) -> None:
+    """A folder holding another ladder's cells is not resumed with settings that would mix their results."""
+    old = _read_json(out / "config.json")
+    if old is None or not (any((out / "cells").glob("*.json")) or any(out.glob("seed*/prepared.json"))):
+        return
+    new = dataclasses.asdict(cfg)
+    changed = {k: (old.get(k), v) for k, v in new.items() if k not in RESUME_FREE and k in old and old[k] != v}
+    if changed:
+        diff = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
+        raise ConfigError(
+            f"{out} holds a ladder run with other settings ({diff}); resume it with the same ones "
+            f"(only {', '.join(RESUME_FREE)} may change) or choose another --output"
+        )
+
+
 def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None = None) -> dict[str, Any]:
     from tools.ladder_report import write_report
 
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    _check_resume(cfg, out)
+    _write_json(out / "config.json", dataclasses.asdict(cfg))
     t0 = time.perf_counter()
     seeds = cfg.seed_list
     cells = [(s, m) for m in cfg.method_list for s in seeds]

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from learning.agent import WhirlAgent
+from learning.checkpoint import write_text_atomic
 from learning.config import LearnerConfig, method_config
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
@@ -82,7 +83,7 @@ def train(
     data = _load(sessions)
     demo_batch = _load(demos, only_successes) if demos else data
     resolved = {"method": method, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)}
-    (run / "config.json").write_text(json.dumps(resolved, indent=2))
+    write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"
     if resume and syn_path.is_file() and prior_path.is_file():
         synergy, prior = SynergyBasis.load(syn_path), BehaviourPrior.load(prior_path)
@@ -95,8 +96,9 @@ def train(
     agent = WhirlAgent(config, data.obs.shape[1], synergy, prior)
     start = 0
     if resume and ckpt.is_file():
-        agent.load(ckpt)
-        start = int(json.loads((run / "progress.json").read_text())["step"]) if (run / "progress.json").is_file() else 0
+        agent.load(ckpt)  # (a truncated or foreign checkpoint raises CheckpointError; saves are atomic)
+        start = agent.updates  # the checkpoint is the one record of progress (progress.json is for people)
+    _trim_metrics(run / "metrics.jsonl", start)
     replay = Replay(config.replay, data.obs.shape[1], use_interventions=config.method.use_interventions)
     if demos:
         replay.add_transitions(demo_batch, demo=True, prior=prior)
@@ -119,10 +121,27 @@ def train(
                 bar = "#" * int(30 * (step + 1) / steps)
                 print(f"\r[{bar:<30}] {step + 1}/{steps} {rate:.1f} upd/s {figures}", end="", file=sys.stderr)
                 agent.save(ckpt)
-                (run / "progress.json").write_text(json.dumps({"step": step + 1}))
+                write_text_atomic(run / "progress.json", json.dumps({"step": step + 1}))
     print(file=sys.stderr)
     agent.save(ckpt)
+    write_text_atomic(run / "progress.json", json.dumps({"step": steps}))
     return {"run": str(run), "steps": steps, "transitions": len(data), "last": last}
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """Keep the metric lines a run resumed at `step` has behind it: complete lines of steps <= `step`. A crash
+    can leave a half-written last line, and lines past the last checkpoint whose updates the resume repeats."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
+            kept.append(line + "\n")
+    write_text_atomic(path, "".join(kept))
 
 
 def bench_learner(steps: int = 100) -> dict[str, Any]:

@@ -1,0 +1,116 @@
+"""Crash safety of the learner's files: atomic saves, typed errors on truncated or foreign files, and a
+training run that resumes cleanly after being killed mid-write."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from learning.agent import WhirlAgent
+from learning.checkpoint import load_torch, save_torch, write_atomic, write_text_atomic
+from learning.config import ActorCriticConfig, LearnerConfig, PriorConfig, WorldModelConfig, method_config
+from learning.prior import BehaviourPrior, fit_prior
+from learning.synergy import SynergyBasis, fit_synergies
+from learning.synthetic import OBS_DIM, synthetic_batch
+from retarget.errors import CheckpointError, InvalidInputError
+
+
+class _Code:
+    pass
+
+
+def _config(method: str = "whirl") -> LearnerConfig:
+    base = LearnerConfig(
+        world_model=WorldModelConfig(latent_dim=16, hidden=32, ensemble=2),
+        ac=ActorCriticConfig(encoder_hidden=32, critic_hidden=32, actor_hidden=16),
+        prior=PriorConfig(chunk=2, hidden=32, depth=2, steps=5, batch_size=16),
+        bf16=False,
+    )
+    return method_config(method, base)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_batch(episodes=2, steps=12, seed=3)
+
+
+def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path: Path) -> None:
+    path = tmp_path / "f.bin"
+    write_text_atomic(path, "old")
+
+    def crash(f):  # type: ignore[no-untyped-def]
+        f.write(b"half of the new con")
+        raise KeyboardInterrupt  # killed mid-write
+
+    with pytest.raises(KeyboardInterrupt):
+        write_atomic(path, crash)
+    assert path.read_text() == "old"
+    assert os.listdir(tmp_path) == ["f.bin"]  # no temporary left behind
+
+
+def test_torch_round_trip_and_typed_errors(tmp_path: Path) -> None:
+    path = tmp_path / "x.pt"
+    save_torch({"w": torch.arange(3.0), "n": 2}, path)
+    blob = load_torch(path)
+    assert torch.equal(blob["w"], torch.arange(3.0)) and blob["n"] == 2
+    with pytest.raises(CheckpointError, match="no checkpoint file"):
+        load_torch(tmp_path / "missing.pt")
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match=r"x\.pt: unreadable checkpoint .*truncated"):
+        load_torch(path)
+    path.write_text("not a torch file")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_torch(path)
+
+    torch.save({"obj": _Code()}, path)  # weights_only: a pickled object is refused, never run
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_torch(path)
+
+
+def test_agent_checkpoint_truncated_or_foreign(data, tmp_path: Path) -> None:
+    synergy = fit_synergies(data, 3)
+    agent = WhirlAgent(_config(), OBS_DIM, synergy)
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    other = WhirlAgent(_config(), OBS_DIM, synergy)
+    other.load(path)
+    for a, b in zip(agent.actor.parameters(), other.actor.parameters(), strict=True):
+        assert torch.equal(a, b)
+    raw = path.read_bytes()
+    path.write_bytes(raw[:-100])
+    with pytest.raises(CheckpointError, match="agent checkpoint"):
+        other.load(path)
+    # a checkpoint of another agent's sizes: named, not a bare size-mismatch RuntimeError
+    WhirlAgent(_config(), OBS_DIM + 1, synergy).save(path)
+    with pytest.raises(CheckpointError, match=f"not a checkpoint of this agent .*obs_dim {OBS_DIM}"):
+        other.load(path)
+
+
+def test_prior_and_synergy_truncated(data, tmp_path: Path) -> None:
+    prior, _ = fit_prior(data, _config().prior, seed=0)
+    p = tmp_path / "prior.pt"
+    prior.save(p)
+    assert BehaviourPrior.load(p).obs_dim == prior.obs_dim
+    p.write_bytes(p.read_bytes()[:200])
+    with pytest.raises(CheckpointError, match="behaviour prior"):
+        BehaviourPrior.load(p)
+    save_torch({"config": {"chunk": 2}}, p)
+    with pytest.raises(CheckpointError, match="not a behaviour prior"):
+        BehaviourPrior.load(p)
+
+    s = tmp_path / "W"  # saved to exactly this name (numpy would append .npz to a bare path)
+    fit_synergies(data, 3).save(s)
+    assert SynergyBasis.load(s).components.shape == (3, 16)
+    s.write_bytes(s.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="not a synergy basis"):
+        SynergyBasis.load(s)
+    with pytest.raises(CheckpointError, match="no synergy basis"):
+        SynergyBasis.load(tmp_path / "none.npz")
+    np.savez(tmp_path / "bad.npz", components=np.zeros((3, 15)), mean=0, explained_variance=0, explained_ratio=0)
+    with pytest.raises(InvalidInputError, match=r"\(K, 16\)"):
+        SynergyBasis.load(tmp_path / "bad.npz")
