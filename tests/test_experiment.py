@@ -112,6 +112,8 @@ def test_ladder_config_errors() -> None:
         LadderConfig(seeds=0)
     with pytest.raises(Exception, match="penalty_anneal must be >= 0"):
         LadderConfig(penalty_anneal=-1)
+    with pytest.raises(Exception, match=r"arm_scale must be in \(0, 0.1\]"):
+        LadderConfig(arm_scale=0.0)
 
 
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]

@@ -61,6 +61,7 @@ class LadderConfig:
     alpha_arm: float | None = None  # override the residual L2 penalty weights (None: the learner's defaults)
     alpha_hand: float | None = None
     penalty_anneal: int | None = None  # >0: the penalties fall linearly to 0 over this many updates (None: config)
+    arm_scale: float | None = None  # override the arm residual's full scale [m | rad] (None: the paper's 1.5e-3)
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -70,6 +71,8 @@ class LadderConfig:
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.arm_scale is not None and not 0.0 < self.arm_scale <= 0.1:
+            raise ConfigError(f"arm_scale must be in (0, 0.1] m | rad, got {self.arm_scale}")
         if self.penalty_anneal is not None and self.penalty_anneal < 0:
             raise ConfigError(f"penalty_anneal must be >= 0 updates, got {self.penalty_anneal}")
         if self.eval_episodes is not None and self.eval_episodes < 1:
@@ -201,7 +204,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     config, res, prior = agent.config, agent.config.residual, agent.prior
     result_config = {
         "bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand,
-        "penalty_anneal_updates": res.penalty_anneal_updates,
+        "penalty_anneal_updates": res.penalty_anneal_updates, "arm_scale": res.arm_scale,
     }  # fmt: skip
     result: dict[str, Any] = {
         "seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps, "learner": result_config,
@@ -253,6 +256,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
         alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
         alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
         penalty_anneal_updates=res.penalty_anneal_updates if cfg.penalty_anneal is None else cfg.penalty_anneal,
+        arm_scale=res.arm_scale if cfg.arm_scale is None else cfg.arm_scale,
     )
     config = dataclasses.replace(config, residual=res)
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
