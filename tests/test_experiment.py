@@ -27,7 +27,7 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
         assert 0.0 <= lo <= row["rate"] <= hi <= 1.0
     assert 0.0 <= report["fisher_one_sided_whirl_vs_residual_rl"]["pooled"] <= 1.0
     seed = report["seeds"][0]
-    assert seed["demo_successes"] == cfg.demos  # the expert demonstrates through the real device path
+    assert seed["demo_successes"] == cfg.n_demos  # the expert demonstrates through the real device path
     assert list((tmp_path / "seed0" / "demos").glob("*.mcap"))
     cells = {p.stem for p in (tmp_path / "cells").glob("*.json")}
     assert cells == {"bc_seed0", "resfit_seed0", "residual_rl_seed0", "whirl_seed0"}

@@ -470,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--seeds", type=int, default=3)
     la.add_argument("--first-seed", type=int, default=0)
     la.add_argument("--steps", type=int, default=8000, help="online transitions per (seed, method)")
-    la.add_argument("--demos", type=int, default=20)
+    la.add_argument("--demos", type=int, help="per seed (default: 20; drawer 15: with 20 its prior is perfect)")
     la.add_argument("--prior-steps", type=int, default=2000)
     la.add_argument("--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (drawer)")
     la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")

@@ -43,12 +43,19 @@ ABLATIONS = ("whirl_ai0",)
 HIL_METHODS = ("residual_rl", "whirl", "whirl_ai0")
 
 
+def default_demos(task: str) -> int:
+    """Demonstrations per seed: 20, but 15 for the drawer family (the paper's lower bound: with 20 the drawer's
+    prior succeeded on 60/60 rollouts over 3 seeds (8ab85c1), and the issue wants an imperfect prior; with 15,
+    45/60)."""
+    return 15 if task in ("pull_drawer", "long_horizon") else 20
+
+
 @dataclass(frozen=True)
 class LadderConfig:
     task: str = "pick_cube"
     seeds: int = 3
     steps: int = 8000  # online transitions per (seed, method) [paper app:protocol: ~8,000 for pick and drawer]
-    demos: int = 20  # successful demonstrations per seed [paper: 15-30]
+    demos: int | None = None  # successful demonstrations per seed [paper: 15-30]; None: `default_demos(task)`
     prior_steps: int = 2000
     eval_episodes: int | None = None  # None: 30 for pick tasks, 20 for the drawer [paper]
     ablations: bool = False
@@ -68,6 +75,8 @@ class LadderConfig:
 
         if self.task not in SIMULATED_TASKS:
             raise ConfigError(f"task {self.task!r} is not simulated; choose one of {SIMULATED_TASKS}")
+        if self.demos is None:  # resolved here, so the run's config.json records the number used
+            object.__setattr__(self, "demos", default_demos(self.task))
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -82,6 +91,11 @@ class LadderConfig:
         for m in self.methods or ():
             if m not in METHODS:
                 raise ConfigError(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
+
+    @property
+    def n_demos(self) -> int:
+        assert self.demos is not None  # (resolved in __post_init__)
+        return self.demos
 
     @property
     def n_eval(self) -> int:
@@ -137,7 +151,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
         _log(f"seed {seed}: preparation was cut short; recording its demonstrations again")
         shutil.rmtree(demos_dir)
     t0 = time.perf_counter()
-    rep = record_demos(cfg.task, cfg.demos, demos_dir, seed=seed, max_episodes=3 * cfg.demos)
+    rep = record_demos(cfg.task, cfg.n_demos, demos_dir, seed=seed, max_episodes=3 * cfg.n_demos)
     t_demos = time.perf_counter() - t0
     batch = load_transitions(demos_dir, outcomes=("success",))
     if len(batch) == 0:
