@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from learning import losses as L
+from learning.arm_carry import arm_carry
 from learning.checkpoint import load_torch, save_torch
 from learning.config import LearnerConfig
 from learning.networks import (
@@ -157,6 +158,8 @@ class WhirlAgent:
         self._target: list[Tensor] = [*self.target_encoder.parameters(), *self.target_critic.parameters()]
         self._pool: ThreadPoolExecutor | None = None  # the world model's worker thread (made on first use)
         self.updates = 0
+        # the increment arm residual's carried offset (`learning/arm_carry.py`); bc is the prior alone
+        self.carry = arm_carry(res, config.method.learn_residual)
         self.skipped_updates = 0  # actor-critic steps dropped for a non-finite loss or gradient
         self.skipped_wm_updates = 0  # world-model steps dropped likewise
 
@@ -426,9 +429,17 @@ class WhirlAgent:
 
     # --- acting ---------------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Start of an episode: clears the prior's temporal-ensembling buffer."""
+        """Start of an episode: clears the prior's temporal-ensembling buffer (and the carried arm offset)."""
         if self.prior is not None:
             self.prior.reset()
+        if self.carry is not None:
+            self.carry.reset()
+
+    def observe_executed(self, action: NDArray[np.float64], base: NDArray[np.float64]) -> None:
+        """The action the robot was sent this step (the operator's during a takeover) and the base `act` built it
+        on: the offset the arm carries into the next step (increment arm residual; a no-op otherwise)."""
+        if self.carry is not None:
+            self.carry.observe(action, base)
 
     def residual_action(
         self, obs: NDArray[np.float64], a_bc: NDArray[np.float64], deterministic: bool = False
@@ -444,11 +455,17 @@ class WhirlAgent:
         return np.asarray(a_bc, dtype=np.float64) + delta
 
     def act(self, obs: NDArray[np.float64], deterministic: bool = False) -> tuple[NDArray[np.float64], NDArray]:
-        """(a (22,), a_bc (22,)) for one step: the prior's (ensembled) action plus the residual."""
+        """(a (22,), b (22,)) for one step: the prior's (ensembled) action plus the residual, and the base it was
+        added to (the prior's action; with the increment arm residual, plus the carried arm offset)."""
         if self.prior is None:
             raise RuntimeError("WhirlAgent.act needs a behaviour prior (use residual_action with a_bc)")
         a_bc = self.prior.act(obs)
-        return self.residual_action(obs, a_bc, deterministic), a_bc
+        if self.carry is None:
+            return self.residual_action(obs, a_bc, deterministic), a_bc
+        base = self.carry.base(a_bc)
+        a = self.residual_action(obs, base, deterministic)
+        self.carry.observe(a, base)  # (until `observe_executed` says what was executed)
+        return a, base
 
     # --- persistence ----------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:

@@ -76,6 +76,9 @@ class ActorCriticConfig:
     log_std_max: float = 2.0  # [ours]
 
 
+ARM_MODES = ("offset", "increment")
+
+
 @dataclass(frozen=True)
 class ResidualConfig:
     synergies: int = 3  # K [paper]
@@ -88,6 +91,20 @@ class ResidualConfig:
     alpha_arm: float = 7e4  # L2 weight on ||delta_arm||^2 [1/m^2] (max penalty 7e4 * 6 * 1.5e-3^2 = 0.95) [ours]
     alpha_hand: float = 5.0  # L2 weight on ||z_hand||^2 [1/rad^2] (max penalty 5 * 3 * 0.25^2 = 0.94) [ours]
     penalty_anneal_updates: int = 0  # >0: alpha_arm, alpha_hand fall linearly to 0 over this many updates [ours]
+    # How the arm residual acts (`learning/arm_carry.py`) [ours]: "offset" of the prior's absolute target, or
+    # "increment": added to the offset the arm carried from the prior at the last step, kept within the bounds.
+    arm_mode: str = "offset"
+    carry_max_m: float = 0.05  # [m] most the carried position offset (the safety layer's target lead, 5 cm)
+    carry_max_rad: float = 0.1  # [rad] most the carried orientation offset
+
+    def __post_init__(self) -> None:
+        if self.arm_mode not in ARM_MODES:
+            raise ConfigError(f"arm_mode must be one of {ARM_MODES}, got {self.arm_mode!r}")
+        if not (0.0 < self.carry_max_m <= 0.2 and 0.0 < self.carry_max_rad <= 0.5):
+            raise ConfigError(
+                f"carry_max_m must be in (0, 0.2] m and carry_max_rad in (0, 0.5] rad, "
+                f"got {self.carry_max_m}, {self.carry_max_rad}"
+            )
 
 
 @dataclass(frozen=True)

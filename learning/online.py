@@ -25,6 +25,7 @@ import torch
 from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
+from learning.arm_carry import arm_carry
 from learning.config import method_config
 from learning.prior import BehaviourPrior
 from learning.replay import Replay
@@ -52,7 +53,10 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     return agent, meta
 
 
-class RunPolicy:
+class RunPolicy(LoopSink):
+    """A `whirl train` run's policy for the loop (weights swapped in by an `OnlineLearner`); also a sink, as
+    `AgentPolicy`."""
+
     def __init__(self, run_dir: str | Path, deterministic: bool = True) -> None:
         # Batch-1 inference gains nothing from a second intra-op thread, and an OpenMP worker spinning on
         # the other core after every call starves the 120 Hz loop (tick work p99 20 ms here with 2).
@@ -74,6 +78,10 @@ class RunPolicy:
         with self.lock, torch.no_grad():
             a, a_bc = self.agent.act(obs, deterministic=self.deterministic)
         return PolicyOutput(a, a_bc)
+
+    def transition(self, tr: Transition) -> None:
+        if tr.prior_action is not None:
+            self.agent.observe_executed(tr.action, tr.prior_action)
 
     def take_weights(self, learner: WhirlAgent) -> None:
         states = {n: getattr(learner, n).state_dict() for n in _ACTING}
@@ -102,7 +110,10 @@ class OnlineLearner(LoopSink):
             demos = meta.get("demos") or meta.get("sessions") or []
             files = session_files(demos) if demos else []
             if files:
-                self.replay.add_transitions(load_transitions(files), demo=True, prior=self.agent.prior)
+                self.replay.add_transitions(
+                    load_transitions(files), demo=True, prior=self.agent.prior,
+                    carry=arm_carry(cfg.residual, cfg.method.learn_residual),
+                )  # fmt: skip
         self.sync_every, self.min_rows = sync_every, min_rows
         self.updates = 0
         self.rows = 0
@@ -212,8 +223,9 @@ def add_pairs(replay: Replay, pairs: list[tuple[Transition, Transition]]) -> int
     return len(pairs)
 
 
-class AgentPolicy:
-    """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks)."""
+class AgentPolicy(LoopSink):
+    """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks). Also a sink:
+    each step's executed action reaches the agent (`WhirlAgent.observe_executed`)."""
 
     def __init__(self, agent: WhirlAgent, deterministic: bool = False) -> None:
         self.agent, self.deterministic = agent, deterministic
@@ -225,6 +237,10 @@ class AgentPolicy:
         with torch.no_grad():
             a, a_bc = self.agent.act(obs, deterministic=self.deterministic)
         return PolicyOutput(a, a_bc)
+
+    def transition(self, tr: Transition) -> None:
+        if tr.prior_action is not None:
+            self.agent.observe_executed(tr.action, tr.prior_action)
 
 
 class SyncLearner(LoopSink):

@@ -26,6 +26,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from learning.arm_carry import ArmCarry
 from learning.config import ReplayConfig
 from retarget.errors import InvalidInputError
 from teleop.record.reader import TransitionBatch
@@ -63,9 +64,13 @@ class Batch:
 
 
 def prior_actions(
-    batch: TransitionBatch, prior: PriorPolicy | None = None
+    batch: TransitionBatch, prior: PriorPolicy | None = None, carry: ArmCarry | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(a_bc (N, 22), a_bc_next (N, 22)) of a batch, the missing ones filled (see the module docstring)."""
+    """(a_bc (N, 22), a_bc_next (N, 22)) of a batch, the missing ones filled (see the module docstring).
+
+    With `carry` (the arm residual as an increment, `learning/arm_carry.py`) the filled rows hold the bases
+    b_t = a_bc_t + [o_{t-1}, 0], the offset carried along each stretch of consecutive steps from the executed
+    actions (recorded rows already hold the base their policy acted on)."""
     n = len(batch)
     a_bc = np.array(batch.prior_action, dtype=np.float64, copy=True).reshape(n, 22)
     nxt = np.full((n, 22), np.nan)
@@ -76,16 +81,23 @@ def prior_actions(
             rows = np.flatnonzero(batch.episode == ep)
             rows = rows[np.argsort(batch.step[rows])]
             prior.reset()
+            if carry is not None:
+                carry.reset()
             last: int | None = None
             for i in rows:
                 if last is not None and batch.step[i] != batch.step[last] + 1:
                     prior.reset()  # a gap in the episode: the ensembling history is broken
+                    if carry is not None:
+                        carry.reset()  # (and the carried offset)
                 pred = prior.act(batch.obs[i])
                 if missing[i]:
-                    a_bc[i] = pred
+                    a_bc[i] = pred if carry is None else carry.base(pred)
+                if carry is not None:
+                    carry.observe(batch.action[i], a_bc[i] if missing[i] else carry.base(pred))
                 last = int(i)
             if last is not None and missing[last]:  # the episode's last transition: the prior at o_{T}
-                nxt[last] = prior.act(batch.next_obs[last])
+                pred = prior.act(batch.next_obs[last])
+                nxt[last] = pred if carry is None else carry.base(pred)
     a_bc = np.where(np.isfinite(a_bc), a_bc, batch.action)
     for r in range(n):
         j = key.get((int(batch.episode[r]), int(batch.step[r]) + 1))
@@ -168,8 +180,10 @@ class Replay:
         batch: TransitionBatch,
         demo: bool | NDArray[np.bool_] = False,
         prior: PriorPolicy | None = None,
+        carry: ArmCarry | None = None,
     ) -> tuple[int, int, int]:
-        """Route a batch into the buffers; `demo`: all rows, or a per-row mask, are demonstrations.
+        """Route a batch into the buffers; `demo`: all rows, or a per-row mask, are demonstrations; `carry`: the
+        filled prior actions are the bases of an increment arm residual (`prior_actions`).
 
         Without interventions (`use_interventions` False: ResFiT), label == 1 rows of non-demo data are dropped.
         Returns the rows added per buffer."""
@@ -178,7 +192,7 @@ class Replay:
             return 0, 0, 0
         if batch.obs.shape[1] != self.obs_dim:
             raise InvalidInputError(f"replay holds obs of dim {self.obs_dim}, the batch has {batch.obs.shape[1]}")
-        a_bc, a_bc_next = prior_actions(batch, prior)
+        a_bc, a_bc_next = prior_actions(batch, prior, carry)
         rows = {
             "obs": batch.obs,
             "action": batch.action,

@@ -291,7 +291,7 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         task=a.task, seeds=a.seeds, steps=a.steps, demos=a.demos, prior_steps=a.prior_steps,
         eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
         methods=tuple(a.methods) if a.methods else None, bf16=not a.fp32, alpha_arm=a.alpha_arm,
-        alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale,
+        alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale, arm_mode=a.arm_mode,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -483,6 +483,11 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument(
         "--arm-scale", type=float, help="the arm residual's full scale [m | rad] (default: the paper's 1.5e-3)"
     )
+    la.add_argument(
+        "--arm-mode", choices=["offset", "increment"],
+        help="the arm residual: an offset of the prior's target, or a per-step increment of the offset the arm "
+        "carries (default: offset)",
+    )  # fmt: skip
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)
     la.set_defaults(func=_cmd_experiment_ladder)

@@ -32,6 +32,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from retarget.errors import CheckpointError, ConfigError
 
@@ -69,6 +70,7 @@ class LadderConfig:
     alpha_hand: float | None = None
     penalty_anneal: int | None = None  # >0: the penalties fall linearly to 0 over this many updates (None: config)
     arm_scale: float | None = None  # override the arm residual's full scale [m | rad] (None: the paper's 1.5e-3)
+    arm_mode: str | None = None  # "offset" | "increment" (`learning/arm_carry.py`; None: the learner's default)
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -80,6 +82,10 @@ class LadderConfig:
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        from learning.config import ARM_MODES
+
+        if self.arm_mode is not None and self.arm_mode not in ARM_MODES:
+            raise ConfigError(f"arm_mode must be one of {ARM_MODES}, got {self.arm_mode!r}")
         if self.arm_scale is not None and not 0.0 < self.arm_scale <= 0.1:
             raise ConfigError(f"arm_scale must be in (0, 0.1] m | rad, got {self.arm_scale}")
         if self.penalty_anneal is not None and self.penalty_anneal < 0:
@@ -218,7 +224,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     config, res, prior = agent.config, agent.config.residual, agent.prior
     result_config = {
         "bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand,
-        "penalty_anneal_updates": res.penalty_anneal_updates, "arm_scale": res.arm_scale,
+        "penalty_anneal_updates": res.penalty_anneal_updates, "arm_scale": res.arm_scale, "arm_mode": res.arm_mode,
     }  # fmt: skip
     result: dict[str, Any] = {
         "seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps, "learner": result_config,
@@ -226,7 +232,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     t0 = time.perf_counter()
     if config.method.learn_residual:
         replay = Replay(config.replay, agent.obs_dim, use_interventions=config.method.use_interventions)
-        replay.add_transitions(demos, demo=True, prior=prior)
+        replay.add_transitions(demos, demo=True, prior=prior, carry=arm_carry(res))
         learner = SyncLearner(agent, replay, cfg.updates_per_step, cfg.min_rows, seed=seed)
         progress = _Progress(f"{method} seed {seed}", cfg.steps, learner)
         hil = method in HIL_METHODS
@@ -271,6 +277,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
         alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
         penalty_anneal_updates=res.penalty_anneal_updates if cfg.penalty_anneal is None else cfg.penalty_anneal,
         arm_scale=res.arm_scale if cfg.arm_scale is None else cfg.arm_scale,
+        arm_mode=res.arm_mode if cfg.arm_mode is None else cfg.arm_mode,
     )
     config = dataclasses.replace(config, residual=res)
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos

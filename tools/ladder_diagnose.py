@@ -30,6 +30,7 @@ from retarget.errors import ConfigError
 def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2e-3) -> dict[str, Any]:
     import torch
 
+    from learning.arm_carry import arm_carry
     from learning.replay import prior_actions
     from tools.experiment import LadderConfig, _cell_agent
 
@@ -41,7 +42,7 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
     agent, demos = _cell_agent(cfg, seed, method, str(out))  # (the cell's config, penalties and anneal included)
     agent.load(out / "cells" / f"{method}_seed{seed}.pt")
     prior, res = agent.prior, agent.config.residual
-    a_bc_np, _ = prior_actions(demos, prior)
+    a_bc_np, _ = prior_actions(demos, prior, arm_carry(res))  # (with an increment arm residual, its bases)
     a_bc = torch.as_tensor(a_bc_np, dtype=torch.float32)
     a = a_bc.clone().requires_grad_(True)
     with torch.no_grad():

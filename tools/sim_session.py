@@ -183,6 +183,8 @@ def run_sim_session(
             object_graspable=hooks.graspable, object_lifted=hooks.lifted, watch_misses=hooks.watch_misses,
         )  # fmt: skip
         operator.enabled = config.operator
+        if isinstance(policy, LoopSink):  # a policy that follows what was executed (learning.online.AgentPolicy)
+            sinks = (*sinks, policy)
         sink: LoopSink = TeeSink(log, *sinks) if sinks else log
         recording = None
         if config.record is not None:

@@ -90,6 +90,8 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
     policy, learner = _policy(config, task)
     if learner is not None:
         sink = learner if sink is None else TeeSink(sink, learner)
+    if isinstance(policy, LoopSink):  # it follows what was executed (learning.online.RunPolicy)
+        sink = policy if sink is None else TeeSink(sink, policy)
     cal = Calibration.load(config.calibration) if config.calibration else Calibration.nominal()
     retargeter = make_retargeter(config.method, cal)
     with ExitStack() as stack:

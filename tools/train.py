@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from learning.agent import WhirlAgent
+from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from learning.config import LearnerConfig, method_config
 from learning.prior import BehaviourPrior, fit_prior
@@ -100,11 +101,12 @@ def train(
         start = agent.updates  # the checkpoint is the one record of progress (progress.json is for people)
     _trim_metrics(run / "metrics.jsonl", start)
     replay = Replay(config.replay, data.obs.shape[1], use_interventions=config.method.use_interventions)
+    carry = arm_carry(config.residual, config.method.learn_residual)  # (bases of an increment arm residual)
     if demos:
-        replay.add_transitions(demo_batch, demo=True, prior=prior)
-        replay.add_transitions(data, demo=False, prior=prior)
+        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry)
+        replay.add_transitions(data, demo=False, prior=prior, carry=carry)
     else:
-        replay.add_transitions(data, demo=True, prior=prior)
+        replay.add_transitions(data, demo=True, prior=prior, carry=carry)
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
