@@ -165,6 +165,11 @@ class PullDrawerExpert:
         self._open0 = 0.0
         self.regrasps = 0
 
+    @property
+    def step_m(self) -> float:
+        """This episode's flange target speed [m per 20 Hz step, per axis]."""
+        return float(self._step)
+
     def _set(self, phase: str) -> None:
         self.phase, self._k = phase, 0
 
