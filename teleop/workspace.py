@@ -79,7 +79,7 @@ TASKS: dict[str, TaskSpec] = {
 
 
 #: Tasks with a simulated counterpart (scene objects, success check, scripted expert): teleop/sim/registry.py.
-SIMULATED_TASKS: tuple[str, ...] = ("pick_cube", "pick_lego", "pick_place", "pull_drawer")
+SIMULATED_TASKS: tuple[str, ...] = ("pick_cube", "pick_lego", "pick_place", "pull_drawer", "long_horizon")
 
 
 def task_spec(name: str) -> TaskSpec:

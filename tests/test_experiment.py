@@ -105,7 +105,7 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
 
 def test_ladder_config_errors() -> None:
     with pytest.raises(Exception, match="not simulated"):
-        LadderConfig(task="long_horizon")
+        LadderConfig(task="open_door")  # not a task of the paper: not simulated
     with pytest.raises(Exception, match="unknown method"):
         LadderConfig(methods=("dagger",))
     with pytest.raises(Exception, match="seeds must be >= 1"):

@@ -137,7 +137,7 @@ class LongHorizonConfig:
     riser: str = "riser"
     open_m: float = 0.13  # [m] opening that counts as opened (room for the hand to put the cube in)
     closed_m: float = 0.01  # [m] success: the drawer this close to shut
-    place_in_front_m: float = 0.07  # [m] where the cube goes: its centre this far in front of the carcass
+    place_in_front_m: float = 0.08  # [m] where the cube goes: its centre this far in front of the carcass
     rest_tol_m: float = 0.006  # [m] the cube counts as resting within this of its rest height
     fell_below_m: float = -0.02  # [m] failure: the cube's centre below the table top (it fell off)
     depth_randomization_m: float = 0.008  # [m] most the cabinet moves along world x at reset

@@ -68,11 +68,11 @@ from teleop.sim.long_horizon import (
 from teleop.sim.rig import SimRig
 from teleop.workspace import TASKS, TaskSpec
 
-#: Letting go inside the drawer: the thumb back as in the pick's pre-grasp, the fingers hanging 20 deg forward
-#: of vertical (MCP 70, PIP/DIP 0): off the cube's far face, their upper links clear of the front rail.
+#: Letting go inside the drawer: the thumb back as in the pick's pre-grasp, the fingers hanging 10 deg forward
+#: of vertical (MCP 80, PIP/DIP 0): off the cube's far face, their upper links clear of the front rail.
 ERGO_RELEASE = pe.ERGO_PREGRASP.copy()
 for _f in range(1, 5):
-    ERGO_RELEASE[4 * _f + 1 : 4 * _f + 4] = (70.0, 0.0, 0.0)
+    ERGO_RELEASE[4 * _f + 1 : 4 * _f + 4] = (80.0, 0.0, 0.0)
 #: The postures a simulated operator blends to mirror the robot's hand: open, the hook pair, then the pick's
 #: pre-grasp -> grasp (the last two: the closure path of its failed-grasp check).
 MIRROR_POSTURES: tuple[NDArray[np.float64], ...] = (pe.ERGO_OPEN, de.ERGO_HOOK, de.ERGO_GRIP, pe.ERGO_PREGRASP, pe.ERGO_GRASP)

@@ -1,8 +1,9 @@
 """Which simulated scene and task belong to a task name, and the simulator's episode reset.
 
 `sim_scene(task)` builds the workcell with that task's objects (the cube for the pick family, the brick
-for `pick_lego`, the drawer cabinet for the drawer family); `sim_task(rig, spec)` returns the task object
-that observes the object's state and judges success from the simulator (`PickCube`, `PullDrawer`), or
+for `pick_lego`, the drawer cabinet for `pull_drawer`, cabinet, riser and cube for `long_horizon`);
+`sim_task(rig, spec)` returns the task object that observes the object's state and judges success from
+the simulator (`PickCube`, `PullDrawer`, `LongHorizon`), or
 None when the task has no simulated counterpart yet. `EpisodeReset` puts the arm at the task's reset pose
 (`tab:workspace`; the joint posture is solved once by IK), opens the hand (the calibration's open posture)
 and re-randomises the objects: what an operator does between real episodes, done here by teleporting.
@@ -43,6 +44,10 @@ class SimTask(Protocol):
 
 
 def sim_scene(task: str | None, meshes: str = "primitive") -> Scene:
+    if task == "long_horizon":
+        from teleop.sim.long_horizon import long_horizon_scene
+
+        return long_horizon_scene(meshes=meshes)
     if task in DRAWER_TASKS:
         from teleop.sim.drawer import drawer_scene
 
@@ -75,6 +80,10 @@ def sim_task(rig: object, spec: TaskSpec, seed: int = 0) -> SimTask | None:
         from teleop.sim.drawer import PullDrawer
 
         return PullDrawer(rig, spec, seed=seed)
+    if spec.name == "long_horizon":
+        from teleop.sim.long_horizon import LongHorizon
+
+        return LongHorizon(rig, spec, seed=seed)
     return None
 
 
@@ -145,6 +154,10 @@ def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
         from teleop.sim.drawer_expert import PullDrawerExpert, noisy_config
 
         return PullDrawerExpert(spec, noisy_config() if noisy else None, seed=seed)
+    if spec.name == "long_horizon":
+        from teleop.sim import long_horizon_expert as lhe
+
+        return lhe.LongHorizonExpert(spec, lhe.noisy_config() if noisy else None, seed=seed)
     raise ConfigError(f"no scripted expert for task {spec.name!r}; simulated: {SIMULATED_TASKS}")
 
 
@@ -186,4 +199,41 @@ def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
             return bool(task.state()[3] > 0.01)
 
         return OperatorHooks(GraspWatch(rig, handle), de.MIRROR_POSTURES, opened, None)
+    if spec.name == "long_horizon":
+        return _long_horizon_hooks(rig, task)
     raise ConfigError(f"no operator hooks for task {spec.name!r}")
+
+
+def _long_horizon_hooks(rig: SimRig, task: SimTask) -> OperatorHooks:
+    """`long_horizon`: the operator watches the cube and the drawer (its hand links touching either).
+
+    Held: the cube carried (off the riser, not yet in the drawer), or the drawer being pulled (stage
+    ``pull``: opened by more than 1 cm, less than `open_m`). Graspable (a lost hold worth a rescue): during
+    the pull, a hook that slipped off the bar; afterwards the cube back on the riser, and only once the hand
+    has let go of the drawer (the hold on the bar ends, by design, when the opening passes `open_m`: that
+    is the pull done, not a drop). A cube in the drawer, on the table or on the floor is nothing to rescue.
+    Failed closures (`watch_misses`) are judged on the pick's pre-grasp -> grasp path."""
+    from teleop.sim import long_horizon_expert as lhe
+    from teleop.sim.long_horizon import LongHorizon
+    from teleop.sim.operator import GraspWatch
+
+    assert isinstance(task, LongHorizon)
+    c = task.config
+    on_drawer = GraspWatch(rig, (f"{c.drawer}_drawer",))
+
+    def lifted() -> bool:
+        if task.cube_in_drawer():
+            return False
+        carried = float(task.cube_pos[2]) > task.riser_rest_z + 0.015
+        return carried or (task.stage == "pull" and task.opening > 0.01)
+
+    def graspable() -> bool:
+        if task.cube_in_drawer():
+            return False
+        if task.stage == "pull":
+            return True
+        return task.cube_on_riser() and on_drawer.links_touching() == 0
+
+    return OperatorHooks(
+        GraspWatch(rig, (c.cube, f"{c.drawer}_drawer")), lhe.MIRROR_POSTURES, lifted, graspable, watch_misses=True
+    )

@@ -1,0 +1,242 @@
+"""long_horizon: the scene (narrow cabinet, riser, cube), the stages and the end-to-end outcome set from the
+simulator state, the reset, the expert's pull-place-close, demonstrations through the real device path."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from retarget.errors import ConfigError
+from teleop.episode import Outcome
+from teleop.sim.long_horizon import (
+    LONG_HORIZON_DRAWER,
+    RISER_CENTER_XY,
+    TASK_STATE_DIM,
+    LongHorizon,
+    LongHorizonConfig,
+    Riser,
+    long_horizon_scene,
+)
+from teleop.sim.long_horizon_expert import (
+    LongHorizonExpert,
+    LongHorizonExpertConfig,
+    LongHorizonHarness,
+    evaluate_expert,
+    noisy_config,
+    run_episode,
+)
+from teleop.sim.registry import operator_hooks, sim_expert, sim_scene, sim_task, solve_reset_posture
+from teleop.sim.rig import SimRig
+from teleop.workspace import SIMULATED_TASKS, task_spec
+
+TASK = task_spec("long_horizon")
+
+
+@pytest.fixture(scope="module")
+def rig() -> SimRig:
+    r = SimRig(long_horizon_scene(cameras=False))
+    r.reset(solve_reset_posture(r, TASK.T_reset))
+    return r
+
+
+def _put_cube(task: LongHorizon, p: np.ndarray) -> None:
+    d = task.rig.data
+    d.qpos[task._qadr : task._qadr + 3] = p
+    d.qvel[task._dadr : task._dadr + 6] = 0.0
+    mujoco.mj_forward(task.rig.model, d)
+
+
+def _set_opening(task: LongHorizon, opening: float, cube_x_drawer: float | None = None) -> None:
+    """Slide the drawer to `opening` [m] (teleported); the cube (a free body) stays where it is unless
+    `cube_x_drawer` puts it back inside, at that drawer-frame x [m]."""
+    task.rig.data.qpos[task.pull._qadr] = opening
+    mujoco.mj_forward(task.rig.model, task.rig.data)
+    if cube_x_drawer is not None:
+        _put_cube(task, _in_drawer_world(task, cube_x_drawer))
+
+
+def _in_drawer_world(task: LongHorizon, x_drawer: float) -> np.ndarray:
+    """World position of a cube resting in the drawer at drawer-frame x `x_drawer`, on its centre line."""
+    d = task.rig.data
+    R = d.xmat[task._drawer_bid].reshape(3, 3)
+    p = d.xpos[task._drawer_bid] + R @ np.array([x_drawer, 0.0, 0.0])
+    return np.array([p[0], p[1], task.drawer_rest_z])
+
+
+def _feedback(task: LongHorizon, rig: SimRig):  # type: ignore[no-untyped-def]
+    return task(rig.arm.state(), rig.hand.state())
+
+
+def test_scene_builds_with_the_riser_and_the_cube_clear_of_the_cabinet(rig: SimRig) -> None:
+    assert set(rig.scene.object_bodies) == {"drawer", "riser", "cube"}
+    task = LongHorizon(rig, TASK, seed=0)
+    s = task.state()
+    assert s.shape == (TASK_STATE_DIM,)
+    np.testing.assert_allclose(s[:3], LONG_HORIZON_DRAWER.handle_world(task.pull.cabinet_xy), atol=1e-9)
+    assert task.riser_rest_z == pytest.approx(Riser().top_z + 0.025)
+    # the flange's grasp height (cube centre + 0.18 m) is above the workspace floor with the expert's margin
+    assert task.riser_rest_z + 0.18 >= TASK.workspace.lo[2] + 0.011
+    rig.step(100)  # nothing moves by itself: the cube stands on the riser, the drawer stays shut
+    assert task.cube_on_riser() and task.opening < 1e-4 and task.stage == "pull"
+    assert not _feedback(task, rig).done
+
+
+def test_success_only_when_opened_cube_inside_closed_and_let_go(rig: SimRig) -> None:
+    task = LongHorizon(rig, TASK, seed=1)
+    task.reset()
+    c = task.config
+    # closed without ever opening, cube still on the riser: nothing
+    assert not _feedback(task, rig).done and task.stage == "pull"
+    _set_opening(task, 0.15)
+    assert task.stage == "place" and not _feedback(task, rig).done  # opened, the cube not in yet
+    x = 0.15 - c.place_in_front_m
+    _put_cube(task, _in_drawer_world(task, x))
+    assert task.cube_in_drawer() and task.stage == "close"
+    assert not _feedback(task, rig).done  # inside, but the drawer still open
+    _set_opening(task, c.closed_m + 0.005, x)
+    assert task.cube_in_drawer() and not _feedback(task, rig).done  # not shut enough
+    _set_opening(task, c.closed_m * 0.5, x)
+    fb = _feedback(task, rig)
+    assert fb.done and fb.reward == 1.0 and fb.outcome is Outcome.SUCCESS and task.stage == "done"
+
+
+def test_no_success_when_closed_without_the_cube_or_never_opened(rig: SimRig) -> None:
+    task = LongHorizon(rig, TASK, seed=2)
+    task.reset()
+    _set_opening(task, 0.15)
+    assert not _feedback(task, rig).done
+    _set_opening(task, 0.0)  # opened and shut again with the cube still on the riser
+    fb = _feedback(task, rig)
+    assert not fb.done and task.stage == "place" and task.cube_on_riser()
+    # a cube held above the (shut) drawer's floor height but outside its box: not inside
+    _put_cube(task, np.array([*task.cube_pos[:2], task.drawer_rest_z]))
+    assert not task.cube_in_drawer()
+    # the cube in the drawer's box while the drawer was never opened past `open_m` in this episode
+    task.reset()
+    _set_opening(task, 0.10, 0.05)
+    _set_opening(task, 0.0, 0.05)
+    assert task.cube_in_drawer() and not task.opened and not _feedback(task, rig).done
+
+
+def test_no_success_while_the_hand_touches_the_cube() -> None:
+    rig = SimRig(long_horizon_scene(cameras=False))
+    task = LongHorizon(rig, TASK, seed=3)
+    task.reset()
+    _set_opening(task, 0.15)
+    assert task.opened
+    _put_cube(task, _in_drawer_world(task, 0.07))
+    _set_opening(task, 0.0, 0.07)
+    rig.step(20)
+    assert task.cube_in_drawer() and _feedback(task, rig).outcome is Outcome.SUCCESS
+    orig = task.hand_touching_cube
+    task.hand_touching_cube = lambda: True  # type: ignore[method-assign]
+    try:
+        assert not _feedback(task, rig).done
+    finally:
+        task.hand_touching_cube = orig  # type: ignore[method-assign]
+
+
+def test_failure_when_the_cube_falls_off_the_table_or_the_riser(rig: SimRig) -> None:
+    task = LongHorizon(rig, TASK, seed=4)
+    task.reset()
+    _put_cube(task, np.array([0.4, -0.3, -0.05]))  # below the table top: fell off
+    fb = _feedback(task, rig)
+    assert fb.done and fb.outcome is Outcome.FAILURE and fb.reward == 0.0
+    task.reset()
+    _put_cube(task, np.array([0.4, 0.2, 0.025]))  # on the table beside the riser: out of the flange's reach
+    fb = _feedback(task, rig)
+    assert fb.done and fb.outcome is Outcome.FAILURE
+    task.reset()
+    _put_cube(task, np.array([*task.cube_pos[:2], 0.15]))  # carried up in the air: nothing yet
+    assert not _feedback(task, rig).done
+
+
+def test_reset_is_reproducible_randomised_and_closes_the_drawer(rig: SimRig) -> None:
+    a, b = LongHorizon(rig, TASK, seed=7), LongHorizon(rig, TASK, seed=7)
+    spots_a, spots_b = [], []
+    for _ in range(30):
+        spots_a.append((a.reset(), a.pull.cabinet_xy))
+    for _ in range(30):
+        spots_b.append((b.reset(), b.pull.cabinet_xy))
+    cube_a = np.array([s[0] for s in spots_a])
+    cab_a = np.array([s[1] for s in spots_a])
+    np.testing.assert_array_equal(cube_a, np.array([s[0] for s in spots_b]))
+    r = TASK.object_randomization_m
+    off = cube_a - np.asarray(RISER_CENTER_XY)
+    assert np.all(np.abs(off) <= r + 1e-12) and off.std(axis=0).min() > 0.02  # +-5 cm per axis
+    lim = a.randomization_limits()
+    assert np.all(np.abs(cab_a - np.asarray(LONG_HORIZON_DRAWER.pos)) <= lim + 1e-12)
+    _set_opening(a, 0.12)
+    _put_cube(a, _in_drawer_world(a, 0.05))
+    a.reset()
+    assert a.opening == 0.0 and a.cube_on_riser() and not a.opened and a.stage == "pull"
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="open_m"):
+        LongHorizonConfig(open_m=0.5)
+    with pytest.raises(ConfigError, match="closed_m"):
+        LongHorizonConfig(closed_m=0.2)
+    with pytest.raises(ConfigError, match="riser size"):
+        Riser(size=(0.2, 0.2, 0.5))
+    with pytest.raises(ConfigError, match="carry_z_m"):
+        LongHorizonExpertConfig(carry_z_m=0.9)
+
+
+def test_expert_pulls_places_and_closes_in_one_episode() -> None:
+    h = LongHorizonHarness(TASK, seed=11)
+    expert = LongHorizonExpert(TASK, noisy_config(), seed=11)
+    ep = run_episode(h, expert)
+    assert ep.success, ep.reason
+    assert ep.steps < TASK.horizon and ep.min_margin_m > 0.0  # the flange never left the workspace box
+    order = ["pull", "pick_close", "carry", "let_go", "push"]
+    assert all(p in ep.phases for p in order) and [ep.phases[p] for p in order] == sorted(ep.phases[p] for p in order)
+    assert h.lh.opened and h.lh.cube_in_drawer() and h.lh.opening <= h.lh.config.closed_m
+
+
+def test_expert_resumes_from_the_stage_the_scene_shows(rig: SimRig) -> None:
+    task = LongHorizon(rig, TASK, seed=5)
+    task.reset()
+    expert = LongHorizonExpert(TASK, seed=5)
+    arm, hand = rig.arm.state(), rig.hand.state()
+    assert expert(task.state(), arm, hand).phase == "approach"  # drawer shut: the pull
+    _set_opening(task, 0.15)
+    expert.reset()
+    assert expert(task.state(), arm, hand).phase == "transit"  # opened: the pick
+    _put_cube(task, _in_drawer_world(task, 0.07))
+    expert.reset()
+    assert expert.cube_in_drawer(task.state()) and expert(task.state(), arm, hand).phase == "close_approach"
+
+
+def test_registry_wires_the_task_and_its_operator_hooks() -> None:
+    assert "long_horizon" in SIMULATED_TASKS and TASK.horizon == 2100
+    rig = SimRig(sim_scene("long_horizon"))
+    task = sim_task(rig, TASK, seed=0)
+    assert isinstance(task, LongHorizon)
+    assert isinstance(sim_expert(TASK, seed=0), LongHorizonExpert)
+    rig.reset(solve_reset_posture(rig, TASK.T_reset))  # (the home posture's hand would touch the opened drawer)
+    task.reset()
+    hooks = operator_hooks(rig, TASK, task)
+    assert hooks.graspable is not None and hooks.lifted is not None and hooks.watch_misses
+    assert hooks.graspable() and not hooks.lifted()  # the pull stage: a slipped hook is rescued
+    _set_opening(task, 0.15)
+    assert hooks.graspable() and not hooks.lifted()  # opened: the cube on the riser is graspable
+    _put_cube(task, np.array([*task.cube_pos[:2], 0.2]))
+    assert hooks.lifted()  # carried
+    _put_cube(task, _in_drawer_world(task, 0.07))
+    assert not hooks.graspable() and not hooks.lifted()  # put in: a release, not a drop
+
+
+def test_evaluate_expert_summary() -> None:
+    r = evaluate_expert(1, seed=5)
+    assert r["episodes"] == 1 and r["successes"] == 1 and r["failures"] == [] and r["min_margin_m"] > 0.0
+
+
+def test_whirl_demos_long_horizon_through_the_devices(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from teleop.record.reader import load_transitions, session_files
+    from tools.cli import main
+
+    assert main(["demos", "--task", "long_horizon", "--n", "1", "--output", str(tmp_path)]) == 0
+    batch = load_transitions(session_files(tmp_path), outcomes=("success",))
+    assert len(batch.episodes) == 1 and batch.reward.sum() == 1.0 and batch.done[-1]
