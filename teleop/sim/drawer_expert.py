@@ -166,6 +166,11 @@ class PullDrawerExpert:
         self.regrasps = 0
 
     @property
+    def grip_posture(self) -> NDArray[np.float64]:
+        """This episode's grip ergonomics (20,) [deg] (a copy)."""
+        return self._grip.copy()
+
+    @property
     def step_m(self) -> float:
         """This episode's flange target speed [m per 20 Hz step, per axis]."""
         return float(self._step)

@@ -72,8 +72,9 @@ from teleop.workspace import TaskSpec
 TASK_STATE_DIM = 11
 #: The cabinet for `long_horizon` (see the module docstring): narrower than `pull_drawer`'s and further left.
 LONG_HORIZON_DRAWER = Drawer(
-    pos=(0.62, 0.27), cabinet_size=(0.30, 0.27, 0.31), front_size=(0.24, 0.10, 0.018), handle_length=0.16
-)
+    pos=(0.62, 0.27), cabinet_size=(0.30, 0.27, 0.31), front_size=(0.24, 0.10, 0.018), handle_length=0.16,
+    damping=8.0, frictionloss=5.0,
+)  # fmt: skip
 #: Cube centre minus flange (3,) [m], base frame, at the tripod grasp with the drawer family's orientation.
 CUBE_GRASP_OFFSET_M: tuple[float, float, float] = (0.0102, 0.0340, -0.1820)
 #: Centre (x, y) [m] of the riser and of the cube's placement square, base frame.
@@ -149,7 +150,9 @@ class LongHorizonConfig:
         if not 0.0 < self.closed_m < self.open_m:
             raise ConfigError(f"closed_m must be in (0, open_m = {self.open_m}) m, got {self.closed_m}")
         if not 0.03 <= self.place_in_front_m <= self.open_m:
-            raise ConfigError(f"place_in_front_m must be in [0.03, open_m = {self.open_m}] m, got {self.place_in_front_m}")
+            raise ConfigError(
+                f"place_in_front_m must be in [0.03, open_m = {self.open_m}] m, got {self.place_in_front_m}"
+            )
         if not 0.0 < self.rest_tol_m <= 0.02:
             raise ConfigError(f"rest_tol_m must be in (0, 0.02] m, got {self.rest_tol_m}")
         if not -0.5 <= self.fell_below_m <= 0.0:

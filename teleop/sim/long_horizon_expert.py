@@ -13,9 +13,10 @@ inside the drawer -> close it; the drawer opened by less than `open_m` -> pull; 
 simulated operator resets the expert at each takeover, so a rescue resumes from what the scene shows.
 
 Phases (`ExpertCommand.phase`):
-- the pull: ``approach``, ``descend``, ``grip``, ``pull``, ``release`` (`PullDrawerExpert`, pulling to
-  `pull_to_m`), then ``unhook`` (uncurl to the hook posture, `unhook_steps` still, then up to `carry_z_m`:
-  the fingers rise out of the gap between bar and front);
+- the pull: ``approach``, ``descend``, ``grip``, ``pull``, ``release`` (`PullDrawerExpert`, pulling to its
+  `success_m`), then ``unhook`` (the grip held at the pull's end until the flange and the drawer have stopped;
+  then the fingers uncurl to the hook posture for `unhook_steps`), then ``lift_off`` (up to `carry_z_m`
+  and `lift_off_back_m` back along the pull: out of the gap between bar and front);
 - the pick: ``transit`` (up to `carry_z_m`, then over the cube's grasp pose at that height: the hand never
   crosses the drawer low), then ``pick_approach``, ``pick_descend``, ``pick_close``, ``pick_lift``
   (`PickCubeExpert` at `grasp_height_m`);
@@ -25,7 +26,8 @@ Phases (`ExpertCommand.phase`):
   drawer floor), ``let_go`` (thumb back and fingers a little forward, `ERGO_RELEASE`: they move off the
   cube without swinging into the carcass's front rail; `release_steps` + `settle_steps`), ``retreat``
   (up to `carry_z_m`);
-- the close: ``close_approach`` (hook posture over the bar where it is now, at the pull's hover height),
+- the close: ``close_approach`` (hook posture, across at `carry_z_m` to above the bar where it is now, then
+  down to the pull's hover height),
   ``close_descend`` (fingers into the gap), ``push`` (along the slide into the cabinet, to
   `push_extra_m` past shut, until the opening is under `closed_m`), ``leave`` (straight up by
   `leave_m`), ``done`` (holds).
@@ -75,7 +77,9 @@ for _f in range(1, 5):
     ERGO_RELEASE[4 * _f + 1 : 4 * _f + 4] = (80.0, 0.0, 0.0)
 #: The postures a simulated operator blends to mirror the robot's hand: open, the hook pair, then the pick's
 #: pre-grasp -> grasp (the last two: the closure path of its failed-grasp check).
-MIRROR_POSTURES: tuple[NDArray[np.float64], ...] = (pe.ERGO_OPEN, de.ERGO_HOOK, de.ERGO_GRIP, pe.ERGO_PREGRASP, pe.ERGO_GRASP)
+MIRROR_POSTURES: tuple[NDArray[np.float64], ...] = (
+    pe.ERGO_OPEN, de.ERGO_HOOK, de.ERGO_GRIP, pe.ERGO_PREGRASP, pe.ERGO_GRASP,
+)  # fmt: skip
 #: The cube's centre on the riser [m] (the riser's 2 cm top plus the cube's half edge).
 _RISER_REST_Z = Riser().top_z + 0.025
 
@@ -96,7 +100,12 @@ class LongHorizonExpertConfig:
     task: LongHorizonConfig = field(default_factory=LongHorizonConfig)  # open_m, closed_m, place_in_front_m
     carry_z_m: float = 0.52  # [m] flange height for moves across the scene (the held cube's bottom 0.31 m up)
     place_height_m: float = 0.42  # [m] flange height when letting go (the cube ~8 mm above the drawer floor)
-    unhook_steps: int = 6  # 20 Hz steps uncurling before rising out of the handle gap
+    settle_tolerance_m: float = 0.003  # [m] the unhook uncurls once the flange is this close to the grasp pose ...
+    settle_max_steps: int = 30  # ... or after this many 20 Hz steps
+    still_m_per_step: float = 0.0005  # [m] the drawer counts as stopped when its opening changes less per step
+    unhook_steps: int = 14  # 20 Hz steps uncurling before rising out of the handle gap
+    lift_off_back_m: float = 0.015  # [m] the rise out of the gap also moves this far back along the pull
+    push_steps: int = 120  # 20 Hz steps after which a push that has not shut the drawer counts as stalled
     release_steps: int = 6
     settle_steps: int = 6
     push_extra_m: float = 0.01  # [m] push target past shut (the slide's limit stops the drawer)
@@ -110,15 +119,27 @@ class LongHorizonExpertConfig:
         if not lo <= self.carry_z_m <= hi:
             raise ConfigError(f"carry_z_m must be in [{lo}, {hi}] m, got {self.carry_z_m}")
         if not 0.30 <= self.place_height_m <= self.carry_z_m:
-            raise ConfigError(f"place_height_m must be in [0.30, carry_z_m = {self.carry_z_m}] m, got {self.place_height_m}")
-        if min(self.unhook_steps, self.release_steps) < 1 or self.settle_steps < 0 or self.max_close_tries < 1:
-            raise ConfigError("unhook_steps, release_steps and max_close_tries must be >= 1, settle_steps >= 0")
+            raise ConfigError(
+                f"place_height_m must be in [0.30, carry_z_m = {self.carry_z_m}] m, got {self.place_height_m}"
+            )
+        steps = (self.unhook_steps, self.release_steps, self.max_close_tries, self.settle_max_steps, self.push_steps)
+        if min(steps) < 1 or self.settle_steps < 0:
+            raise ConfigError(
+                "unhook_steps, release_steps, max_close_tries, settle_max_steps and push_steps must be >= 1, "
+                f"settle_steps >= 0, got {steps}, {self.settle_steps}"
+            )
+        if not 0.0 <= self.lift_off_back_m <= 0.05:
+            raise ConfigError(f"lift_off_back_m must be in [0, 0.05] m, got {self.lift_off_back_m}")
+        if not 0.0005 <= self.settle_tolerance_m <= 0.02:
+            raise ConfigError(f"settle_tolerance_m must be in [0.0005, 0.02] m, got {self.settle_tolerance_m}")
         if not (0.0 <= self.push_extra_m <= 0.03 and 0.02 <= self.leave_m <= 0.2):
             raise ConfigError("push_extra_m must be in [0, 0.03] m and leave_m in [0.02, 0.2] m")
         if not (0.0 < self.xy_tolerance_m <= 0.02 and 0.0 <= self.place_noise_m <= 0.015):
             raise ConfigError("xy_tolerance_m must be in (0, 0.02] m and place_noise_m in [0, 0.015] m")
         if self.pull.success_m < self.task.open_m:
-            raise ConfigError(f"the pull ({self.pull.success_m} m) must open the drawer past open_m ({self.task.open_m} m)")
+            raise ConfigError(
+                f"the pull ({self.pull.success_m} m) must open the drawer past open_m ({self.task.open_m} m)"
+            )
 
 
 def noisy_config() -> LongHorizonExpertConfig:
@@ -156,6 +177,9 @@ class LongHorizonExpert:
         self._p_cmd: NDArray[np.float64] | None = None
         self._place_shift = self._rng.uniform(-1.0, 1.0, 2) * self.config.place_noise_m
         self._hold = np.zeros(3)
+        self._unhook_at: int | None = None  # the unhook's step at which the fingers started to uncurl
+        self._over_bar = False  # the close's approach has crossed to above the bar
+        self._opening_prev = 0.0  # [m] the opening at the previous step (the unhook waits for the drawer to stop)
         self.close_tries = 0
 
     def _set(self, phase: str) -> None:
@@ -209,6 +233,10 @@ class LongHorizonExpert:
             self._set(self._stage_phase(s))
         step = self.puller.step_m
         # The pull: the drawer expert (its phases), until it reports the drawer open.
+        if self.phase == "approach" and float(s[3]) >= c.task.open_m:
+            self.picker.reset()  # (a re-grasp after a slip, with the drawer already open far enough)
+            self._set("lift_off")
+            self._hold = self._p_cmd.copy()
         if self.phase in ("approach", "descend", "grip", "pull", "release"):
             cmd = self.puller(s[:4], arm, hand)
             self.phase = cmd.phase
@@ -216,12 +244,31 @@ class LongHorizonExpert:
             if cmd.phase != "done":
                 return cmd
             self._hold = self._p_cmd.copy()
+            self._unhook_at = None
+            self._opening_prev = float(s[3])
             self._set("unhook")
         ergo: NDArray[np.float64] = de.ERGO_HOOK
         goal = self._p_cmd.copy()
         if self.phase == "unhook":
-            goal = self._hold if self._k < c.unhook_steps else np.array([*self._hold[:2], c.carry_z_m])
-            if self._k >= c.unhook_steps and p[2] > c.carry_z_m - 0.01:
+            # Hold the grip at the pull's end until the flange and the drawer have stopped (through the
+            # devices the flange lags the plan by ~2 cm and catches up after it stops), uncurl there, and
+            # only then rise (`lift_off`): fingers that uncurl while the arm still pulls are bent back by
+            # the bar and, springing back as they rise, push the drawer in again.
+            opening = float(s[3])
+            goal = self._hold
+            moving = abs(opening - self._opening_prev) > c.still_m_per_step
+            if self._unhook_at is None:
+                ergo = self.puller.grip_posture
+                settled = np.linalg.norm(p - goal) < c.settle_tolerance_m and not moving
+                if settled or self._k >= c.settle_max_steps:
+                    self._unhook_at = self._k
+            elif self._k - self._unhook_at >= c.unhook_steps:
+                self._set("lift_off")
+            self._opening_prev = opening
+        if self.phase == "lift_off":  # up, and back toward the robot: a finger caught on the bar pulls, never pushes
+            goal = self._hold + self.puller.pull_direction * c.lift_off_back_m
+            goal[2] = c.carry_z_m
+            if p[2] > c.carry_z_m - 0.01:
                 self.picker.reset()
                 self._set("transit")
         if self.phase == "transit":
@@ -285,9 +332,11 @@ class LongHorizonExpert:
         push_dir = -self.puller.pull_direction
         grasp = self.puller.grasp_pose(handle)
         hover = grasp + np.array([0.0, 0.0, pc.hover_m])
-        if self.phase == "close_approach":
-            goal = hover
-            if np.linalg.norm(p - hover) < pc.tolerance_m and self._k >= 8:
+        if self.phase == "close_approach":  # across at the carry height, then down to the hover
+            goal, over = self._across(p, hover[:2])
+            if over or self._over_bar:
+                self._over_bar, goal = True, hover
+            if self._over_bar and np.linalg.norm(p - hover) < pc.tolerance_m:
                 self._set("close_descend")
         if self.phase == "close_descend":
             goal = grasp
@@ -301,7 +350,7 @@ class LongHorizonExpert:
             if opening <= c.task.closed_m * 0.5:
                 self._hold = self._p_cmd.copy()  # type: ignore[union-attr]
                 self._set("leave")
-            elif self._k > 120:  # stalled: lift out and start the close over
+            elif self._k > c.push_steps:  # stalled: lift out and start the close over
                 self._retry_close()
         if self.phase == "leave":
             goal = self._hold + np.array([0.0, 0.0, c.leave_m])
@@ -313,6 +362,7 @@ class LongHorizonExpert:
 
     def _retry_close(self) -> None:
         self.close_tries += 1
+        self._over_bar = False
         self._hold = self._p_cmd.copy()  # type: ignore[union-attr]
         self._set("leave" if self.close_tries >= self.config.max_close_tries else "close_approach")
 
