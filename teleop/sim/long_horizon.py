@@ -200,8 +200,10 @@ class LongHorizon:
         floor = d.handle_height + d.handle_from_top - d.front_size[1] + 0.01 + 0.008  # the drawer box's floor
         self.drawer_rest_z = CABINET_CLEARANCE_M + floor + self.cube_half_m  # the cube's centre on it [m]
         wall = 0.008  # the drawer box's wall thickness (`Drawer.add_to`)
-        self._inside_x = (wall + self.cube_half_m, d.drawer_depth - wall - self.cube_half_m)
-        self._inside_y = (d.front_size[0] - 0.02) / 2 - wall - self.cube_half_m
+        # the box's inside (drawer frame): a centre in it, at the floor's rest height, is a cube in the drawer
+        # (the walls keep the rest of the cube inside; turned, it may rest against one)
+        self._inside_x = (wall, d.drawer_depth - wall)
+        self._inside_y = (d.front_size[0] - 0.02) / 2 - wall
         h = math.radians(CUBE_YAW_DEG) / 2
         self._quat0 = (math.cos(h), 0.0, 0.0, math.sin(h))
         self._opened = False
