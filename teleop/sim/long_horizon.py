@@ -31,10 +31,15 @@ for the flange, orientation fixed at RPY (-179, 3, 19) deg):
   drawer's side and its grasp inside the box (`RISER_CENTER_XY`).
 - Placing: the fingers hang ~0.05 m on the cabinet side of the cube and the thumb ~0.05 m on the robot
   side; the fingers cross the height of the carcass's front rail (0.29-0.31 m) so they must stay in
-  front of the carcass's front plane. The cube goes 0.07 m in front of that plane (`place_in_front_m`),
-  which needs the drawer open by >= 0.13 m (`open_m`; the expert pulls to 0.17 m). The cabinet stands so
-  the hook grasp (closed) and the pulled flange (0.17 m open) stay inside the box: its randomisation is
-  clipped to +-8 mm along world x (as for `pull_drawer`) and +-15 mm along world y.
+  front of the carcass's front plane. The cube goes 0.08 m in front of that plane (`place_in_front_m`),
+  which needs the drawer open by >= 0.13 m (`open_m`; the expert pulls to 0.165 m). The cabinet stands so
+  the hook grasp (closed) and the pulled flange stay inside the box: its randomisation is clipped to
+  +-8 mm along world x (as for `pull_drawer`) and +-15 mm along world y.
+- The runners are stiffer than `pull_drawer`'s (dry friction 5 N, damping 8 N s/m, against 2 N and 5
+  N s/m): through the devices the operator's pull ends with a jerk, and a freer drawer coasted 2-3 cm
+  past the hooked hand, so the front met the hanging fingers, which then pushed it half shut again as
+  they straightened (measured: 5/8 episodes through `whirl demos` with the freer runners, 23/24 with
+  these, seeds 0-2). The hook still opens it at the first pull in most episodes.
 - Closing: the hand pushes the drawer front (the fingers in the gap between bar and front, as for the
   hook) back to within `closed_m` of shut.
 

@@ -100,19 +100,19 @@ class LongHorizonExpertConfig:
     task: LongHorizonConfig = field(default_factory=LongHorizonConfig)  # open_m, closed_m, place_in_front_m
     carry_z_m: float = 0.52  # [m] flange height for moves across the scene (the held cube's bottom 0.31 m up)
     place_height_m: float = 0.42  # [m] flange height when letting go (the cube ~8 mm above the drawer floor)
-    settle_tolerance_m: float = 0.003  # [m] the unhook uncurls once the flange is this close to the grasp pose ...
+    settle_tolerance_m: float = 0.003  # [m] the unhook uncurls once the flange is this close to the pull's end ...
     settle_max_steps: int = 30  # ... or after this many 20 Hz steps
     still_m_per_step: float = 0.0005  # [m] the drawer counts as stopped when its opening changes less per step
     unhook_steps: int = 14  # 20 Hz steps uncurling before rising out of the handle gap
     lift_off_back_m: float = 0.015  # [m] the rise out of the gap also moves this far back along the pull
     push_steps: int = 120  # 20 Hz steps after which a push that has not shut the drawer counts as stalled
-    release_steps: int = 6
-    settle_steps: int = 6
+    release_steps: int = 6  # 20 Hz steps blending the grasp into `ERGO_RELEASE` inside the drawer ...
+    settle_steps: int = 6  # ... then this many still before the retreat
     push_extra_m: float = 0.01  # [m] push target past shut (the slide's limit stops the drawer)
     leave_m: float = 0.08  # [m] rise after the push
     xy_tolerance_m: float = 0.005  # [m] a move across is done this close (x, y)
     place_noise_m: float = 0.0  # [m] per-episode error of where the cube goes, uniform +-this per axis
-    max_close_tries: int = 4
+    max_close_tries: int = 4  # close descents / pushes tried before the expert gives up (``leave``, ``done``)
 
     def __post_init__(self) -> None:
         lo, hi = 0.30, 0.64
@@ -274,7 +274,8 @@ class LongHorizonExpert:
         if self.phase == "transit":
             ergo = pe.ERGO_PREGRASP
             cube = s[4:7]
-            grasp_xy = np.clip(cube[:2] - self.picker.grasp_offset, self._lo[:2], self._hi[:2])
+            lo, hi = self._box_pick
+            grasp_xy = np.clip(cube[:2] - self.picker.grasp_offset, lo[:2], hi[:2])
             goal, arrived = self._across(p, grasp_xy)
             if arrived:
                 self._set("pick_approach")
