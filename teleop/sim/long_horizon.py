@@ -38,7 +38,7 @@ for the flange, orientation fixed at RPY (-179, 3, 19) deg):
 - The runners are stiffer than `pull_drawer`'s (dry friction 5 N, damping 8 N s/m, against 2 N and 5
   N s/m): through the devices the operator's pull ends with a jerk, and a freer drawer coasted 2-3 cm
   past the hooked hand, so the front met the hanging fingers, which then pushed it half shut again as
-  they straightened (measured: 5/8 episodes through `whirl demos` with the freer runners, 23/24 with
+  they straightened (measured: 5/8 episodes through `whirl demos` with the freer runners, 24/24 with
   these, seeds 0-2). The hook still opens it at the first pull in most episodes.
 - Closing: the hand pushes the drawer front (the fingers in the gap between bar and front, as for the
   hook) back to within `closed_m` of shut.
