@@ -182,6 +182,8 @@ def test_config_validation() -> None:
         Riser(size=(0.2, 0.2, 0.5))
     with pytest.raises(ConfigError, match="carry_z_m"):
         LongHorizonExpertConfig(carry_z_m=0.9)
+    with pytest.raises(ConfigError, match="place_open_m"):
+        LongHorizonExpertConfig(place_open_m=0.1)  # below the task's open_m
 
 
 def test_expert_pulls_places_and_closes_in_one_episode() -> None:
@@ -201,6 +203,9 @@ def test_expert_resumes_from_the_stage_the_scene_shows(rig: SimRig) -> None:
     expert = LongHorizonExpert(TASK, seed=5)
     arm, hand = rig.arm.state(), rig.hand.state()
     assert expert(task.state(), arm, hand).phase == "approach"  # drawer shut: the pull
+    _set_opening(task, 0.14)
+    expert.reset()
+    assert expert(task.state(), arm, hand).phase == "approach"  # opened, not far enough for the place: pull on
     _set_opening(task, 0.15)
     expert.reset()
     assert expert(task.state(), arm, hand).phase == "transit"  # opened: the pick

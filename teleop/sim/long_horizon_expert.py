@@ -9,7 +9,7 @@ the task's fixed reset orientation, and the glove's ergonomics posture (20,) [de
 same stand-in device path (`whirl demos`).
 
 Which stage to work on is read from the state at the first call after `reset` (and after a drop): the cube
-inside the drawer -> close it; the drawer opened by less than `open_m` -> pull; else pick and place. The
+inside the drawer -> close it; the drawer opened by less than `place_open_m` -> pull; else pick and place. The
 simulated operator resets the expert at each takeover, so a rescue resumes from what the scene shows.
 
 Phases (`ExpertCommand.phase`):
@@ -31,7 +31,9 @@ Phases (`ExpertCommand.phase`):
   ``close_descend`` (fingers into the gap), ``push`` (along the slide into the cabinet, to
   `push_extra_m` past shut, until the opening is under `closed_m`), ``leave`` (straight up by
   `leave_m`), ``done`` (holds).
-If the cube is seen back on the riser while carried (dropped), the pick starts over; a close descent that
+If the drawer is found opened by less than `place_open_m` after the lift-off (the fingers pushed it back
+in on their way out), it is pulled again, the drawer expert aiming at the bar where it is now; if the cube
+is seen back on the riser while carried (dropped), the pick starts over; a close descent that
 does not arrive (blocked on the bar) or a push that stalls is retried from ``close_approach``.
 
 The target moves at most ``speed * 0.005 m`` per axis per 20 Hz step (the SpaceMouse's 0.1 m/s at full
@@ -98,6 +100,7 @@ class LongHorizonExpertConfig:
     )
     drawer: Drawer = LONG_HORIZON_DRAWER  # the cabinet's geometry (where the cube goes relative to the bar)
     task: LongHorizonConfig = field(default_factory=LongHorizonConfig)  # open_m, closed_m, place_in_front_m
+    place_open_m: float = 0.145  # [m] the opening the place needs (the thumb behind the cube clears the front)
     carry_z_m: float = 0.52  # [m] flange height for moves across the scene (the held cube's bottom 0.31 m up)
     place_height_m: float = 0.42  # [m] flange height when letting go (the cube ~8 mm above the drawer floor)
     settle_tolerance_m: float = 0.003  # [m] the unhook uncurls once the flange is this close to the pull's end ...
@@ -136,9 +139,10 @@ class LongHorizonExpertConfig:
             raise ConfigError("push_extra_m must be in [0, 0.03] m and leave_m in [0.02, 0.2] m")
         if not (0.0 < self.xy_tolerance_m <= 0.02 and 0.0 <= self.place_noise_m <= 0.015):
             raise ConfigError("xy_tolerance_m must be in (0, 0.02] m and place_noise_m in [0, 0.015] m")
-        if self.pull.success_m < self.task.open_m:
+        if not self.task.open_m <= self.place_open_m <= self.pull.success_m:
             raise ConfigError(
-                f"the pull ({self.pull.success_m} m) must open the drawer past open_m ({self.task.open_m} m)"
+                f"place_open_m must be in [open_m = {self.task.open_m}, the pull's success_m = "
+                f"{self.pull.success_m}] m, got {self.place_open_m}"
             )
 
 
@@ -180,6 +184,7 @@ class LongHorizonExpert:
         self._unhook_at: int | None = None  # the unhook's step at which the fingers started to uncurl
         self._over_bar = False  # the close's approach has crossed to above the bar
         self._opening_prev = 0.0  # [m] the opening at the previous step (the unhook waits for the drawer to stop)
+        self._pull_origin = 0.0  # [m] the opening when the current pull began
         self.close_tries = 0
 
     def _set(self, phase: str) -> None:
@@ -206,11 +211,15 @@ class LongHorizonExpert:
     def _stage_phase(self, task_state: NDArray[np.float64]) -> str:
         if self.cube_in_drawer(task_state):
             return "close_approach"
-        if float(task_state[3]) < self.config.task.open_m:
-            self.puller.reset()
+        if float(task_state[3]) < self.config.place_open_m:
+            self._start_pull(float(task_state[3]))
             return "approach"
         self.picker.reset()
         return "transit"
+
+    def _start_pull(self, opening: float) -> None:
+        self.puller.reset()
+        self._pull_origin = opening  # [m] the opening when this pull began
 
     def _across(self, p: NDArray[np.float64], xy: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
         """Goal for a move across at `carry_z_m`: first straight up, then over; -> (goal, arrived)."""
@@ -233,12 +242,17 @@ class LongHorizonExpert:
             self._set(self._stage_phase(s))
         step = self.puller.step_m
         # The pull: the drawer expert (its phases), until it reports the drawer open.
-        if self.phase == "approach" and float(s[3]) >= c.task.open_m:
+        if self.phase == "approach" and float(s[3]) >= c.place_open_m:
             self.picker.reset()  # (a re-grasp after a slip, with the drawer already open far enough)
             self._set("lift_off")
             self._hold = self._p_cmd.copy()
         if self.phase in ("approach", "descend", "grip", "pull", "release"):
-            cmd = self.puller(s[:4], arm, hand)
+            pull_state = s[:4].copy()
+            if self.phase in ("approach", "descend", "release"):
+                # The drawer expert aims at the bar with the drawer shut; from a drawer already open, at the bar
+                # where it was when this pull began (a finger brushing it must not drag the target along).
+                pull_state[3] -= self._pull_origin
+            cmd = self.puller(pull_state, arm, hand)
             self.phase = cmd.phase
             self._p_cmd = cmd.p_target.copy()
             if cmd.phase != "done":
@@ -269,8 +283,12 @@ class LongHorizonExpert:
             goal = self._hold + self.puller.pull_direction * c.lift_off_back_m
             goal[2] = c.carry_z_m
             if p[2] > c.carry_z_m - 0.01:
-                self.picker.reset()
-                self._set("transit")
+                if float(s[3]) < c.place_open_m:  # pushed back in on the way out: pull it open again
+                    self._start_pull(float(s[3]))
+                    self._set("approach")
+                else:
+                    self.picker.reset()
+                    self._set("transit")
         if self.phase == "transit":
             ergo = pe.ERGO_PREGRASP
             cube = s[4:7]
