@@ -245,3 +245,30 @@ def test_whirl_demos_long_horizon_through_the_devices(tmp_path) -> None:  # type
     assert main(["demos", "--task", "long_horizon", "--n", "1", "--output", str(tmp_path)]) == 0
     batch = load_transitions(session_files(tmp_path), outcomes=("success",))
     assert len(batch.episodes) == 1 and batch.reward.sum() == 1.0 and batch.done[-1]
+
+
+def test_operator_hooks_see_no_drop_in_a_clean_expert_episode() -> None:
+    """The hold on the bar ends when the pull is done and the hold on the cube when it is put in: neither is a
+    drop for the operator's rule (held, then not held while graspable)."""
+    from teleop.sim.operator import OperatorConfig
+
+    h = LongHorizonHarness(TASK, seed=0)
+    expert = LongHorizonExpert(TASK, noisy_config(), seed=0)
+    h.reset()
+    expert.reset()
+    hooks = operator_hooks(h.rig, TASK, h.lh)
+    assert hooks.lifted is not None and hooks.graspable is not None
+    was_held, drops, held_in = False, [], set()
+    for _ in range(TASK.horizon):
+        cmd = expert(h.lh.state(), h.rig.arm.state(), h.rig.hand.state())
+        h.step(cmd)
+        held = hooks.watch.links_touching() >= OperatorConfig().held_links and hooks.lifted()
+        if held:
+            held_in.add(cmd.phase)
+        if was_held and not held and hooks.graspable():
+            drops.append(cmd.phase)
+        was_held = held
+        if h.lh(h.rig.arm.state(), h.rig.hand.state()).done:
+            break
+    assert h.lh.stage == "done" and drops == []
+    assert {"pull", "carry"} <= held_in  # it did see both holds
