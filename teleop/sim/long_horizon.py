@@ -32,7 +32,8 @@ for the flange, orientation fixed at RPY (-179, 3, 19) deg):
 - Placing: the fingers hang ~0.05 m on the cabinet side of the cube and the thumb ~0.05 m on the robot
   side; the fingers cross the height of the carcass's front rail (0.29-0.31 m) so they must stay in
   front of the carcass's front plane. The cube goes 0.08 m in front of that plane (`place_in_front_m`),
-  which needs the drawer open by >= 0.13 m (`open_m`; the expert pulls to 0.165 m). The cabinet stands so
+  which needs the drawer open by >= 0.13 m (`open_m`; the expert pulls to 0.165 m and carries the cube
+  over only with >= 0.145 m, its `place_open_m`, for the thumb's margin). The cabinet stands so
   the hook grasp (closed) and the pulled flange stay inside the box: its randomisation is clipped to
   +-8 mm along world x (as for `pull_drawer`) and +-15 mm along world y.
 - The runners are stiffer than `pull_drawer`'s (dry friction 5 N, damping 8 N s/m, against 2 N and 5
