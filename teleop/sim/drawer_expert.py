@@ -165,6 +165,16 @@ class PullDrawerExpert:
         self._open0 = 0.0
         self.regrasps = 0
 
+    @property
+    def grip_posture(self) -> NDArray[np.float64]:
+        """This episode's grip ergonomics (20,) [deg] (a copy)."""
+        return self._grip.copy()
+
+    @property
+    def step_m(self) -> float:
+        """This episode's flange target speed [m per 20 Hz step, per axis]."""
+        return float(self._step)
+
     def _set(self, phase: str) -> None:
         self.phase, self._k = phase, 0
 
