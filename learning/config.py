@@ -96,10 +96,13 @@ class ResidualConfig:
     arm_mode: str = "offset"
     carry_max_m: float = 0.05  # [m] most the carried position offset (the safety layer's target lead, 5 cm)
     carry_max_rad: float = 0.1  # [rad] most the carried orientation offset
+    carry_keep: float = 1.0  # lambda: the share of the carried offset that survives a step (1 - the prior's pull back)
 
     def __post_init__(self) -> None:
         if self.arm_mode not in ARM_MODES:
             raise ConfigError(f"arm_mode must be one of {ARM_MODES}, got {self.arm_mode!r}")
+        if not 0.0 <= self.carry_keep <= 1.0:
+            raise ConfigError(f"carry_keep must be in [0, 1], got {self.carry_keep}")
         if not (0.0 < self.carry_max_m <= 0.2 and 0.0 < self.carry_max_rad <= 0.5):
             raise ConfigError(
                 f"carry_max_m must be in (0, 0.2] m and carry_max_rad in (0, 0.5] rad, "

@@ -51,6 +51,19 @@ def test_carry_follows_the_executed_action_within_its_bounds() -> None:
     assert not c.offset.any()
 
 
+def test_a_kept_share_below_one_settles_at_delta_over_one_minus_keep() -> None:
+    c = ArmCarry(0.05, 0.1, keep=0.9)
+    for _ in range(200):  # a steady 1 mm increment in x: o -> 1 mm / (1 - 0.9) = 10 mm
+        b = c.base(np.zeros(22))
+        a = b.copy()
+        a[0] += 0.001
+        c.observe(a, b)
+    assert c.offset[0] == pytest.approx(0.01, rel=1e-6)
+    assert c.base(np.zeros(22))[0] == pytest.approx(0.009, rel=1e-6)  # the base holds lambda o
+    with pytest.raises(ConfigError, match=r"carry_keep must be in \[0, 1\]"):
+        ResidualConfig(carry_keep=1.5)
+
+
 def test_demonstration_bases_carry_the_demonstrators_correction() -> None:
     """A demonstrator 1 cm beside the prior throughout: the bases hold that 1 cm from the second step on, so
     the demonstrated residual is 1 cm at the first step and 0 after; a 10 cm correction carries 5 cm."""

@@ -292,6 +292,7 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
         methods=tuple(a.methods) if a.methods else None, bf16=not a.fp32, alpha_arm=a.alpha_arm,
         alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale, arm_mode=a.arm_mode,
+        carry_keep=a.carry_keep,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -488,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the arm residual: an offset of the prior's target, or a per-step increment of the offset the arm "
         "carries (default: offset)",
     )  # fmt: skip
+    la.add_argument(
+        "--carry-keep", type=float, help="increment arm residual: share of the carried offset kept per step (default 1)"
+    )
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)
     la.set_defaults(func=_cmd_experiment_ladder)

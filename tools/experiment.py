@@ -71,6 +71,7 @@ class LadderConfig:
     penalty_anneal: int | None = None  # >0: the penalties fall linearly to 0 over this many updates (None: config)
     arm_scale: float | None = None  # override the arm residual's full scale [m | rad] (None: the paper's 1.5e-3)
     arm_mode: str | None = None  # "offset" | "increment" (`learning/arm_carry.py`; None: the learner's default)
+    carry_keep: float | None = None  # the increment's lambda (None: the learner's default, 1)
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -86,6 +87,8 @@ class LadderConfig:
 
         if self.arm_mode is not None and self.arm_mode not in ARM_MODES:
             raise ConfigError(f"arm_mode must be one of {ARM_MODES}, got {self.arm_mode!r}")
+        if self.carry_keep is not None and not 0.0 <= self.carry_keep <= 1.0:
+            raise ConfigError(f"carry_keep must be in [0, 1], got {self.carry_keep}")
         if self.arm_scale is not None and not 0.0 < self.arm_scale <= 0.1:
             raise ConfigError(f"arm_scale must be in (0, 0.1] m | rad, got {self.arm_scale}")
         if self.penalty_anneal is not None and self.penalty_anneal < 0:
@@ -225,6 +228,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     result_config = {
         "bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand,
         "penalty_anneal_updates": res.penalty_anneal_updates, "arm_scale": res.arm_scale, "arm_mode": res.arm_mode,
+        "carry_keep": res.carry_keep,
     }  # fmt: skip
     result: dict[str, Any] = {
         "seed": seed, "method": method, "task": cfg.task, "steps_budget": cfg.steps, "learner": result_config,
@@ -278,6 +282,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
         penalty_anneal_updates=res.penalty_anneal_updates if cfg.penalty_anneal is None else cfg.penalty_anneal,
         arm_scale=res.arm_scale if cfg.arm_scale is None else cfg.arm_scale,
         arm_mode=res.arm_mode if cfg.arm_mode is None else cfg.arm_mode,
+        carry_keep=res.carry_keep if cfg.carry_keep is None else cfg.carry_keep,
     )
     config = dataclasses.replace(config, residual=res)
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
