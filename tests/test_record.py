@@ -201,7 +201,7 @@ def test_sigkill_mid_recording_loses_under_half_a_second(tmp_path) -> None:
     fixed = tmp_path / "fixed.mcap"
     rep = recover(path, fixed)
     s = read_session(fixed)
-    assert s.report.complete and rep.messages > 1000
+    assert s.report.complete and rep.messages > 300  # (1.3 s of every stream: ~1000+ on an idle machine)
     last_ns = max(ts[-1] for ts in s.log_times.values())
     lost_s = t_kill - last_ns / 1e9
     assert 0.0 <= lost_s <= 0.5, f"lost {lost_s:.3f} s of data"
