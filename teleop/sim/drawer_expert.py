@@ -36,7 +36,6 @@ calibration), the hand's 8 rad/s rate limit (`teleop.safety.HandRateLimiter`) an
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -48,7 +47,7 @@ from retarget.synthetic_glove import posture
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
 from teleop.sim.drawer import Drawer, PullDrawer, PullDrawerConfig, drawer_scene
-from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin, step_toward
+from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, step_toward
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene
 from teleop.workspace import TASKS, TaskSpec
@@ -265,28 +264,13 @@ class DrawerHarness(ExpertHarness):
 
 
 def run_episode(h: DrawerHarness, expert: PullDrawerExpert, horizon: int | None = None) -> DrawerEpisode:
-    """One episode from a fresh reset; ends at success or the horizon (20 Hz steps)."""
-    task = h.task
-    horizon = task.horizon if horizon is None else horizon
-    t0 = time.perf_counter()
-    h.reset()
-    expert.reset()
-    margin = math.inf
-    phases: dict[str, int] = {}
-    for k in range(1, horizon + 1):
-        arm, hand = h.rig.arm.state(), h.rig.hand.state()
-        cmd = expert(h.pull.state(), arm, hand)
-        phases.setdefault(cmd.phase, k)
-        margin = min(margin, box_margin(cmd.p_target, task), box_margin(h.p_cmd, task))
-        h.step(cmd)
-        margin = min(margin, box_margin(h.rig.arm.state().T_base_ee[:3, 3], task))
-        fb = h.pull(h.rig.arm.state(), h.rig.hand.state())
-        if fb.done and fb.outcome is Outcome.SUCCESS:
-            return DrawerEpisode(True, k, "", margin, h.pull.opening, expert.regrasps, time.perf_counter() - t0, phases)
+    """One episode from a fresh reset; ends at success or the horizon (20 Hz steps; `PullDrawer` has no
+    failure outcome)."""
+    r = h.rollout(expert, horizon)
+    if r.feedback is not None and r.feedback.outcome is Outcome.SUCCESS:
+        return DrawerEpisode(True, r.steps, "", r.margin_m, h.pull.opening, expert.regrasps, r.wall_s, r.phases)
     reason = f"timeout in phase {expert.phase} (opening {h.pull.opening:.3f} m, {expert.regrasps} regrasps)"
-    return DrawerEpisode(
-        False, horizon, reason, margin, h.pull.opening, expert.regrasps, time.perf_counter() - t0, phases
-    )
+    return DrawerEpisode(False, r.steps, reason, r.margin_m, h.pull.opening, expert.regrasps, r.wall_s, r.phases)
 
 
 def evaluate_expert(

@@ -13,7 +13,10 @@ rate limiter, then ``rig.hand.command`` and the physics for 1/120 s.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +29,10 @@ from teleop.safety import HandRateLimiter
 from teleop.sim.registry import SimTask, solve_reset_posture
 from teleop.sim.rig import SimRig
 from teleop.workspace import TaskSpec
+
+if TYPE_CHECKING:
+    from teleop.episode import TaskFeedback
+    from teleop.interfaces import ArmState, HandState
 
 #: SpaceMouse full deflection: 0.1 m/s per axis (teleop/spacemouse.py), integrated at 20 Hz.
 MAX_STEP_M = 0.1 * 0.05
@@ -55,6 +62,25 @@ def box_margin(p: NDArray[np.float64], task: TaskSpec) -> float:
     """Signed distance of `p` to the workspace box's faces [m] (> 0 inside)."""
     lo, hi = np.asarray(task.workspace.lo), np.asarray(task.workspace.hi)
     return float(min((p - lo).min(), (hi - p).min()))
+
+
+class HarnessExpert(Protocol):
+    """A scripted expert as the harness drives it (`teleop.sim.operator.Expert`, returning `ExpertCommand`)."""
+
+    def reset(self) -> None: ...
+
+    def __call__(self, task_state: NDArray[np.float64], arm: ArmState, hand: HandState, /) -> ExpertCommand: ...
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One expert episode in the harness (`ExpertHarness.rollout`)."""
+
+    steps: int  # 20 Hz steps taken
+    feedback: TaskFeedback | None  # the task's terminal feedback; None when the horizon ran out
+    margin_m: float  # least workspace-box margin of the expert's target, the command and the flange [m]
+    phases: dict[str, int]  # the step each expert phase began
+    wall_s: float
 
 
 class ExpertHarness:
@@ -109,3 +135,29 @@ class ExpertHarness:
     @property
     def p_cmd(self) -> NDArray[np.float64]:
         return self._p_cmd.copy()
+
+    def rollout(
+        self, expert: HarnessExpert, horizon: int | None = None, on_step: Callable[[ExpertCommand], None] | None = None
+    ) -> Rollout:
+        """One episode from a fresh reset, until the task is done (success or failure) or `horizon` steps
+        (default the task's); `on_step(cmd)` runs after each step, before the task is judged."""
+        task = self.task
+        horizon = task.horizon if horizon is None else horizon
+        t0 = time.perf_counter()
+        self.reset()
+        expert.reset()
+        margin = math.inf
+        phases: dict[str, int] = {}
+        for k in range(1, horizon + 1):
+            arm, hand = self.rig.arm.state(), self.rig.hand.state()
+            cmd = expert(self.sim_task.state(), arm, hand)
+            phases.setdefault(cmd.phase, k)
+            margin = min(margin, box_margin(cmd.p_target, task), box_margin(self._p_cmd, task))
+            self.step(cmd)
+            margin = min(margin, box_margin(self.rig.arm.state().T_base_ee[:3, 3], task))
+            if on_step is not None:
+                on_step(cmd)
+            fb = self.sim_task(self.rig.arm.state(), self.rig.hand.state())
+            if fb.done:
+                return Rollout(k, fb, margin, phases, time.perf_counter() - t0)
+        return Rollout(horizon, None, margin, phases, time.perf_counter() - t0)

@@ -47,7 +47,6 @@ and stays inside the task's workspace box less each sub-expert's margin.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -60,7 +59,7 @@ from teleop.interfaces import ArmState, HandState
 from teleop.sim import drawer_expert as de
 from teleop.sim import pick_expert as pe
 from teleop.sim.drawer import Drawer
-from teleop.sim.expert_harness import ExpertCommand, ExpertHarness, box_margin, step_toward
+from teleop.sim.expert_harness import ExpertCommand, ExpertHarness, step_toward
 from teleop.sim.long_horizon import (
     CUBE_GRASP_OFFSET_M,
     LONG_HORIZON_DRAWER,
@@ -411,31 +410,17 @@ class LongHorizonHarness(ExpertHarness):
 
 def run_episode(h: LongHorizonHarness, expert: LongHorizonExpert, horizon: int | None = None) -> LongHorizonEpisode:
     """One episode from a fresh reset; ends at success, failure or the horizon (20 Hz steps)."""
-    task = h.task
-    horizon = task.horizon if horizon is None else horizon
-    t0 = time.perf_counter()
-    h.reset()
-    expert.reset()
-    margin = math.inf
-    phases: dict[str, int] = {}
-    for k in range(1, horizon + 1):
-        arm, hand = h.rig.arm.state(), h.rig.hand.state()
-        cmd = expert(h.lh.state(), arm, hand)
-        phases.setdefault(cmd.phase, k)
-        margin = min(margin, box_margin(cmd.p_target, task), box_margin(h.p_cmd, task))
-        h.step(cmd)
-        margin = min(margin, box_margin(h.rig.arm.state().T_base_ee[:3, 3], task))
-        fb = h.lh(h.rig.arm.state(), h.rig.hand.state())
-        if fb.done:
-            ok = fb.outcome is Outcome.SUCCESS
-            reason = "" if ok else f"failure in phase {expert.phase} (cube at {np.round(h.lh.cube_pos, 3)})"
-            return LongHorizonEpisode(ok, k, reason, margin, time.perf_counter() - t0, phases)
+    r = h.rollout(expert, horizon)
     lh = h.lh
+    if r.feedback is not None:
+        ok = r.feedback.outcome is Outcome.SUCCESS
+        reason = "" if ok else f"failure in phase {expert.phase} (cube at {np.round(lh.cube_pos, 3)})"
+        return LongHorizonEpisode(ok, r.steps, reason, r.margin_m, r.wall_s, r.phases)
     reason = (
         f"timeout in phase {expert.phase} (stage {lh.stage}, opening {lh.opening:.3f} m, "
         f"cube at {np.round(lh.cube_pos, 3)}, hand on cube {lh.hand_touching_cube()})"
     )
-    return LongHorizonEpisode(False, horizon, reason, margin, time.perf_counter() - t0, phases)
+    return LongHorizonEpisode(False, r.steps, reason, r.margin_m, r.wall_s, r.phases)
 
 
 def evaluate_expert(

@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 from retarget.errors import ConfigError
 from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState
-from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, box_margin, step_toward
+from teleop.sim.expert_harness import MAX_STEP_M, ExpertCommand, ExpertHarness, step_toward
 from teleop.sim.rig import SimRig
 from teleop.sim.scene import Scene, build_scene
 from teleop.sim.tasks import BRICK_GRASP_OFFSET_M, GRASP_OFFSET_M, PickCube, PickCubeConfig
@@ -292,32 +292,22 @@ class PickHarness(ExpertHarness):
 
 
 def run_episode(h: PickHarness, expert: PickCubeExpert, horizon: int | None = None) -> _Episode:
-    task = h.task
-    horizon = task.horizon if horizon is None else horizon
-    h.reset()
-    expert.reset()
-    margin = math.inf
-    pen = tilt = 0.0
-    phases: dict[str, int] = {}
-    for k in range(1, horizon + 1):
-        arm, hand = h.rig.arm.state(), h.rig.hand.state()
-        cmd = expert(h.pick.state(), arm, hand)
-        phases.setdefault(cmd.phase, k)
-        margin = min(margin, box_margin(cmd.p_target, task), box_margin(h.p_cmd, task))
-        h.step(cmd)
-        T = h.rig.arm.state().T_base_ee
-        margin = min(margin, box_margin(T[:3, 3], task))
-        tilt = max(tilt, _tilt_deg(T, task.R_reset))
+    worst = {"pen": 0.0, "tilt": 0.0}  # cube penetration while lifting [m], flange tilt [deg]
+
+    def measure(cmd: ExpertCommand) -> None:
+        worst["tilt"] = max(worst["tilt"], _tilt_deg(h.rig.arm.state().T_base_ee, h.task.R_reset))
         if cmd.phase in ("lift", "done"):
-            pen = max(pen, cube_penetration(h.rig, h.pick.config.body))
-        fb = h.pick(h.rig.arm.state(), h.rig.hand.state())
-        if fb.done:
-            ok = fb.outcome is Outcome.SUCCESS
-            return _Episode(ok, k, "" if ok else "cube fell off the table", margin, pen, tilt, phases)
+            worst["pen"] = max(worst["pen"], cube_penetration(h.rig, h.pick.config.body))
+
+    r = h.rollout(expert, horizon, on_step=measure)
+    pen, tilt = worst["pen"], worst["tilt"]
+    if r.feedback is not None:
+        ok = r.feedback.outcome is Outcome.SUCCESS
+        return _Episode(ok, r.steps, "" if ok else "cube fell off the table", r.margin_m, pen, tilt, r.phases)
     z = h.pick.state()[2]
     touching = cube_hand_contacts(h.rig, h.pick.config.body)
     reason = f"timeout in phase {expert.phase} (object z {z:.3f} m, hand contacts {touching})"
-    return _Episode(False, horizon, reason, margin, pen, tilt, phases)
+    return _Episode(False, r.steps, reason, r.margin_m, pen, tilt, r.phases)
 
 
 def evaluate_expert(
