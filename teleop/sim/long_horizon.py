@@ -70,7 +70,7 @@ from teleop.episode import Outcome, TaskFeedback
 from teleop.interfaces import ArmState, HandState
 from teleop.sim.drawer import CABINET_CLEARANCE_M, Drawer, PullDrawer, PullDrawerConfig
 from teleop.sim.rig import SimRig
-from teleop.sim.scene import HAND_PREFIX, Box, Scene, SceneObject, build_scene
+from teleop.sim.scene import Box, HandContact, Scene, SceneObject, build_scene
 from teleop.workspace import TaskSpec
 
 #: Task state the policy observes: handle bar centre [m] (3,), drawer opening [m] (1,), cube position [m] (3,)
@@ -198,8 +198,7 @@ class LongHorizon:
         self._cube_bid = bid
         self._qadr, self._dadr = int(m.jnt_qposadr[jid]), int(m.jnt_dofadr[jid])
         self._drawer_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{c.drawer}_drawer")
-        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(m.nbody)]
-        self._hand_bodies = frozenset(b for b, n in enumerate(names) if n.startswith(HAND_PREFIX))
+        self._hand_on_cube = HandContact(m, bid)
         self.cube_half_m = float(m.geom_size[int(m.body_geomadr[bid])][2])
         self.riser_rest_z = self.riser.top_z + self.cube_half_m  # the cube's centre on the riser [m]
         d = self.drawer
@@ -254,12 +253,7 @@ class LongHorizon:
         return on_top and abs(float(p[2]) - self.riser_rest_z) <= self.config.rest_tol_m
 
     def hand_touching_cube(self) -> bool:
-        m, d = self.rig.model, self.rig.data
-        for con in d.contact[: d.ncon]:
-            b1, b2 = int(m.geom_bodyid[con.geom1]), int(m.geom_bodyid[con.geom2])
-            if (b1 == self._cube_bid and b2 in self._hand_bodies) or (b2 == self._cube_bid and b1 in self._hand_bodies):
-                return True
-        return False
+        return self._hand_on_cube(self.rig.data)
 
     @property
     def opened(self) -> bool:

@@ -25,7 +25,7 @@ from retarget.errors import ConfigError
 from teleop.episode import Outcome, TaskFeedback
 from teleop.interfaces import ArmState, HandState
 from teleop.sim.rig import SimRig
-from teleop.sim.scene import HAND_PREFIX, SceneObject
+from teleop.sim.scene import HandContact, SceneObject
 from teleop.sim.tasks import PickCube, PickCubeConfig
 from teleop.workspace import TaskSpec
 
@@ -76,8 +76,7 @@ class PickPlace(PickCube):
         super().__init__(rig, task, pick, seed=seed)
         self.place = config or PickPlaceConfig()
         m = rig.model
-        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(m.nbody)]
-        self._hand_bodies = frozenset(b for b, n in enumerate(names) if n.startswith(HAND_PREFIX))
+        self._hand_on_cube = HandContact(m, self._bid)
         lo, hi = self.placement_region()
         t, r = np.asarray(self.place.target_xy), self.place.target_half_m + self.place.clear_m
         if np.all(lo >= t - r) and np.all(hi <= t + r):
@@ -87,12 +86,7 @@ class PickPlace(PickCube):
         return bool(np.all(np.abs(np.asarray(xy) - self.place.target_xy) <= self.place.target_half_m))
 
     def hand_touching(self) -> bool:
-        m, d = self.rig.model, self.rig.data
-        for c in d.contact[: d.ncon]:
-            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
-            if (b1 == self._bid and b2 in self._hand_bodies) or (b2 == self._bid and b1 in self._hand_bodies):
-                return True
-        return False
+        return self._hand_on_cube(self.rig.data)
 
     def __call__(self, arm: ArmState, hand: HandState) -> TaskFeedback:
         d = self.rig.data

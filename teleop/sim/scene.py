@@ -77,6 +77,24 @@ _ROBOT_CONTYPE = 2
 _ROBOT_CONAFFINITY = 1
 
 
+class HandContact:
+    """Whether any LEAP hand link (a body named under `HAND_PREFIX`) touches body `body` now; the hand's body ids
+    are looked up once."""
+
+    def __init__(self, model: mujoco.MjModel, body: int) -> None:
+        self.model, self.body = model, body
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(model.nbody)]
+        self.hand_bodies = frozenset(b for b, n in enumerate(names) if n.startswith(HAND_PREFIX))
+
+    def __call__(self, data: mujoco.MjData) -> bool:
+        m, body, hand = self.model, self.body, self.hand_bodies
+        for c in data.contact[: data.ncon]:
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            if (b1 == body and b2 in hand) or (b2 == body and b1 in hand):
+                return True
+        return False
+
+
 def models_dir() -> Path:
     return Path(str(resources.files("teleop.sim") / _MODELS))
 
