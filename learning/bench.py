@@ -25,6 +25,7 @@ import torch
 
 from learning.agent import WhirlAgent
 from learning.config import LearnerConfig, method_config
+from learning.precision import cpu_capability, native_bf16
 from learning.replay import Batch, Replay
 from learning.synergy import fit_synergies
 from learning.synthetic import OBS_DIM, synthetic_batch
@@ -160,11 +161,16 @@ def run_bench(
     steps: int = 100,
     warmup: int = 10,
     threads: Sequence[int] = (1, 2),
-    precisions: Sequence[bool] = (True, False),
+    precisions: Sequence[bool] | None = None,
     methods: Sequence[str] = ("whirl", "residual_rl"),
     seed: int = 0,
 ) -> dict[str, Any]:
-    """{"runs": [{threads, bf16, precision, method: {...}, wm_share}], "best": the fastest whirl run, ...}."""
+    """{"runs": [{threads, bf16, precision, method: {...}, wm_share}], "best": the fastest whirl run, ...}.
+
+    `precisions` (bf16 flags) None: bf16 and fp32 where the CPU has hardware bf16, else fp32 alone (emulated bf16
+    is ~60x slower: `learning.precision`)."""
+    if precisions is None:
+        precisions = (True, False) if native_bf16() else (False,)
     before = torch.get_num_threads()
     runs: list[dict[str, Any]] = []
     try:
@@ -188,5 +194,7 @@ def run_bench(
         "steps": steps,
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
+        "cpu_capability": cpu_capability(),
+        "native_bf16": native_bf16(),
         "load_avg": list(os.getloadavg()),  # other load on the machine while it ran (start)
     }

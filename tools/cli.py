@@ -260,7 +260,7 @@ def _cmd_bench_learner(a: argparse.Namespace) -> int:
     from tools.teleop_run import save_json
     from tools.train import bench_learner, format_bench
 
-    result = bench_learner(a.steps)
+    result = bench_learner(a.steps, a.precision)
     print(format_bench(result))
     if a.json:
         print(f"wrote {save_json(result, a.json)}")
@@ -285,14 +285,15 @@ def _cmd_demos(a: argparse.Namespace) -> int:
 
 
 def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
+    from learning.precision import resolve_bf16
     from tools.experiment import LadderConfig, quick, run_ladder
 
     cfg = LadderConfig(
         task=a.task, seeds=a.seeds, steps=a.steps, demos=a.demos, prior_steps=a.prior_steps,
         eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
-        methods=tuple(a.methods) if a.methods else None, bf16=not a.fp32, alpha_arm=a.alpha_arm,
-        alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale, arm_mode=a.arm_mode,
-        carry_keep=a.carry_keep,
+        methods=tuple(a.methods) if a.methods else None, bf16=resolve_bf16("fp32" if a.fp32 else a.precision),
+        alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale,
+        arm_mode=a.arm_mode, carry_keep=a.carry_keep,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -359,6 +360,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     bln = bsub.add_parser("learner", help="WHIRL and residual_rl update rates (paper sizes, batch 128)")
     bln.add_argument("--steps", type=int, default=100)
+    bln.add_argument(
+        "--precision", choices=["auto", "both", "bf16", "fp32"], default="auto",
+        help="auto: fp32, and bf16 where the CPU has it in hardware (emulated bf16 is ~60x slower)",
+    )  # fmt: skip
     bln.add_argument("--json", help="write the result JSON here")
     bln.set_defaults(func=_cmd_bench_learner)
 
@@ -477,7 +482,11 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")
     la.add_argument("--methods", nargs="+", choices=list(LEARN_METHODS), help="run only these methods")
     la.add_argument("--jobs", type=int, default=2, help="worker processes")
-    la.add_argument("--fp32", action="store_true", help="fp32 learner (default: bf16 compute copies)")
+    la.add_argument(
+        "--precision", choices=["auto", "bf16", "fp32"], default="auto",
+        help="the learner's matmuls: bf16 compute copies or fp32 (auto: bf16 only with hardware bf16, AMX / AVX-512)",
+    )  # fmt: skip
+    la.add_argument("--fp32", action="store_true", help="the same as --precision fp32")
     la.add_argument("--alpha-arm", type=float, help="residual L2 penalty weight on the arm (default: config)")
     la.add_argument("--alpha-hand", type=float, help="residual L2 penalty weight on the synergies (default: config)")
     la.add_argument("--penalty-anneal", type=int, help="the residual penalties fall to 0 over this many updates")

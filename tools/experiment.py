@@ -65,7 +65,9 @@ class LadderConfig:
     min_rows: int = 256  # replay rows before the first update
     first_seed: int = 0
     methods: tuple[str, ...] | None = None  # None: the ladder (+ ablations)
-    bf16: bool = True  # bf16 compute copies in the learner (about 1.5x faster here; fp32 masters)
+    # bf16 compute copies in the learner (fp32 masters); None: only where the CPU has hardware bf16
+    # (`learning.precision`: 1.5x faster with AMX, ~60x slower emulated on an AVX2-only CPU)
+    bf16: bool | None = None
     alpha_arm: float | None = None  # override the residual L2 penalty weights (None: the learner's defaults)
     alpha_hand: float | None = None
     penalty_anneal: int | None = None  # >0: the penalties fall linearly to 0 over this many updates (None: config)
@@ -80,6 +82,10 @@ class LadderConfig:
             raise ConfigError(f"task {self.task!r} is not simulated; choose one of {SIMULATED_TASKS}")
         if self.demos is None:  # resolved here, so the run's config.json records the number used
             object.__setattr__(self, "demos", default_demos(self.task))
+        if self.bf16 is None:  # (likewise: a resume on a machine that resolves otherwise is refused)
+            from learning.precision import native_bf16
+
+            object.__setattr__(self, "bf16", native_bf16())
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -273,7 +279,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
     sdir = Path(out) / f"seed{seed}"
     synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
     demos = load_transitions(sdir / "demos", outcomes=("success",))
-    config = dataclasses.replace(method_config(method), seed=seed, bf16=cfg.bf16)
+    config = dataclasses.replace(method_config(method), seed=seed, bf16=bool(cfg.bf16))
     res = config.residual
     res = dataclasses.replace(
         res,

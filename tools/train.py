@@ -25,7 +25,7 @@ from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis, fit_synergies
 from learning.tensorboard import ScalarWriter
-from retarget.errors import InvalidInputError
+from retarget.errors import ConfigError, InvalidInputError
 from teleop.record.reader import TransitionBatch, load_transitions, session_files, session_metadata
 
 
@@ -146,14 +146,20 @@ def _trim_metrics(path: Path, step: int) -> None:
     write_text_atomic(path, "".join(kept))
 
 
-def bench_learner(steps: int = 100) -> dict[str, Any]:
+def bench_learner(steps: int = 100, precision: str = "auto") -> dict[str, Any]:
+    """`precision` "auto": the precisions this CPU computes natively (fp32; bf16 too with AMX / AVX-512 BF16);
+    "both", "bf16" or "fp32" to choose."""
     from learning.bench import run_bench
 
-    return run_bench(steps=steps)
+    choices = {"auto": None, "both": (True, False), "bf16": (True,), "fp32": (False,)}
+    if precision not in choices:
+        raise ConfigError(f"precision must be one of {tuple(choices)}, got {precision!r}")
+    precisions = choices[precision]
+    return run_bench(steps=steps, precisions=precisions)
 
 
 def format_bench(r: dict[str, Any]) -> str:
-    lines = []
+    lines = [f"cpu {r.get('cpu_capability', '?')}, hardware bf16: {r.get('native_bf16', '?')}"]
     for run in r["runs"]:
         parts = []
         for m in ("whirl", "residual_rl"):
