@@ -39,6 +39,17 @@ def test_synergies_prior_train_resume(sessions, tmp_path, capsys) -> None:
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [20, 30] and all(np.isfinite(x["critic"]) for x in lines)
     assert json.loads((run / "config.json").read_text())["learner"]["method"]["use_world_model"] is True
+    from learning.precision import native_bf16
+
+    assert json.loads((run / "config.json").read_text())["learner"]["bf16"] is native_bf16()  # --precision auto
+
+
+def test_train_precision_is_recorded_and_checked(sessions, tmp_path) -> None:
+    args = ["train", "--sessions", str(sessions), "--method", "resfit", "--prior-steps", "5", "--steps", "2"]
+    assert main([*args, "--precision", "bf16", "--output", str(tmp_path / "b")]) == 0
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["learner"]["bf16"] is True
+    with pytest.raises(SystemExit):  # argparse: not a choice
+        main([*args, "--precision", "fp16", "--output", str(tmp_path / "c")])
 
 
 def test_train_resumes_after_a_crash(sessions, tmp_path, capsys) -> None:

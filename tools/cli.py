@@ -240,7 +240,10 @@ def _cmd_train(a: argparse.Namespace) -> int:
         return _cmd_train_prior(a)
     if not a.sessions or not a.output:
         raise WhirlError("whirl train needs --sessions DIR and --output RUN (or the `prior` subcommand)")
-    out = train(a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps)
+    out = train(
+        a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
+        precision=a.precision,
+    )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
 
@@ -449,6 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--prior-steps", type=int, help="behaviour-prior fitting steps (default: the config's)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue the run in --output")
+    tr.add_argument(
+        "--precision", choices=["auto", "bf16", "fp32"], default="auto",
+        help="the learner's matmuls (auto: bf16 compute copies only with hardware bf16, AMX / AVX-512 BF16)",
+    )  # fmt: skip
     tr.add_argument("--output", help="run folder")
     tr.set_defaults(func=_cmd_train, train_command=None)
     trsub = tr.add_subparsers(dest="train_command", required=False)

@@ -21,6 +21,7 @@ from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from learning.config import LearnerConfig, method_config
+from learning.precision import resolve_bf16
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis, fit_synergies
@@ -64,14 +65,16 @@ def train(
     resume: bool = False,
     log_every: int = 50,
     prior_steps: int | None = None,
+    precision: str = "auto",
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
-    kind "demonstration"; their successful episodes); else the sessions themselves."""
+    kind "demonstration"; their successful episodes); else the sessions themselves. `precision`: the
+    learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`)."""
     torch.manual_seed(seed)
     run = Path(output)
     run.mkdir(parents=True, exist_ok=True)
-    config = dataclasses.replace(method_config(method), seed=seed)
+    config = dataclasses.replace(method_config(method), seed=seed, bf16=resolve_bf16(precision))
     only_successes: tuple[str, ...] | None = None
     if not demos:
         files = session_files(sessions)
