@@ -25,7 +25,7 @@ import torch
 
 from learning.agent import WhirlAgent
 from learning.config import LearnerConfig, method_config
-from learning.precision import cpu_capability, native_bf16
+from learning.precision import cpu_capability, cpu_model, native_bf16
 from learning.replay import Batch, Replay
 from learning.synergy import fit_synergies
 from learning.synthetic import OBS_DIM, synthetic_batch
@@ -194,6 +194,7 @@ def run_bench(
         "steps": steps,
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
+        "cpu": cpu_model(),
         "cpu_capability": cpu_capability(),
         "native_bf16": native_bf16(),
         "load_avg": list(os.getloadavg()),  # other load on the machine while it ran (start)

@@ -31,3 +31,17 @@ def resolve_bf16(precision: str) -> bool:
 def cpu_capability() -> str:
     """torch's name of the CPU's vector ISA ("AVX512", "AVX2", ...), for benchmark reports."""
     return str(torch.backends.cpu.get_cpu_capability())
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo; the platform's processor string elsewhere), for reports."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"

@@ -38,6 +38,11 @@ def _versions() -> dict[str, str]:
     out = {"python": platform.python_version(), "machine": platform.machine(), "platform": platform.platform()}
     from importlib.metadata import PackageNotFoundError, version
 
+    from learning.precision import cpu_capability, cpu_model, native_bf16
+
+    # (the cells' numbers depend on the CPU: fp32 / bf16 rounding and the matmul kernels it selects)
+    out |= {"cpu": cpu_model(), "cpu_capability": cpu_capability(), "hardware_bf16": str(native_bf16())}
+
     for dist in ("numpy", "torch", "mujoco", "mink", "scipy", "matplotlib"):
         try:
             out[dist] = version(dist)

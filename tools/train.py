@@ -162,7 +162,7 @@ def bench_learner(steps: int = 100, precision: str = "auto") -> dict[str, Any]:
 
 
 def format_bench(r: dict[str, Any]) -> str:
-    lines = [f"cpu {r.get('cpu_capability', '?')}, hardware bf16: {r.get('native_bf16', '?')}"]
+    lines = [f"cpu {r.get('cpu', '?')} ({r.get('cpu_capability', '?')}), hardware bf16: {r.get('native_bf16', '?')}"]
     for run in r["runs"]:
         parts = []
         for m in ("whirl", "residual_rl"):
