@@ -3,13 +3,18 @@ simulator state, the reset, the expert's pull-place-close, demonstrations throug
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import mujoco
 import numpy as np
 import pytest
 
 from retarget.errors import ConfigError
+from teleop.action import ACTION_DIM, ARM_POS, ARM_ROT, HAND, rotvec_to_matrix
 from teleop.episode import Outcome
+from teleop.mux import PolicyOutput, Transition
 from teleop.sim.long_horizon import (
+    CUBE_GRASP_OFFSET_M,
     LONG_HORIZON_DRAWER,
     RISER_CENTER_XY,
     TASK_STATE_DIM,
@@ -28,6 +33,7 @@ from teleop.sim.long_horizon_expert import (
 )
 from teleop.sim.registry import operator_hooks, sim_expert, sim_scene, sim_task, solve_reset_posture
 from teleop.sim.rig import SimRig
+from teleop.sink import LoopSink
 from teleop.workspace import SIMULATED_TASKS, task_spec
 
 TASK = task_spec("long_horizon")
@@ -184,6 +190,8 @@ def test_config_validation() -> None:
         LongHorizonExpertConfig(carry_z_m=0.9)
     with pytest.raises(ConfigError, match="place_open_m"):
         LongHorizonExpertConfig(place_open_m=0.1)  # below the task's open_m
+    with pytest.raises(ConfigError, match="regrasp_xy_m"):
+        LongHorizonExpertConfig(regrasp_xy_m=0.1)  # a pick straight from 10 cm off could sweep the hand low
 
 
 def test_expert_pulls_places_and_closes_in_one_episode() -> None:
@@ -209,6 +217,14 @@ def test_expert_resumes_from_the_stage_the_scene_shows(rig: SimRig) -> None:
     _set_opening(task, 0.15)
     expert.reset()
     assert expert(task.state(), arm, hand).phase == "transit"  # opened: the pick
+    # opened, the flange already over the cube's grasp pose (a rescue after a drop): the pick, without the transit
+    T_over = arm.T_base_ee.copy()
+    T_over[:3, 3] = (*(task.cube_pos[:2] - np.asarray(CUBE_GRASP_OFFSET_M[:2]) + 0.01), 0.28)
+    expert.reset()
+    assert expert(task.state(), replace(arm, T_base_ee=T_over), hand).phase == "pick_approach"
+    T_over[0, 3] += 0.03  # 4 cm off: the transit (up to the carry height, then over)
+    expert.reset()
+    assert expert(task.state(), replace(arm, T_base_ee=T_over), hand).phase == "transit"
     _put_cube(task, _in_drawer_world(task, 0.07))
     expert.reset()
     assert expert.cube_in_drawer(task.state()) and expert(task.state(), arm, hand).phase == "close_approach"
@@ -229,6 +245,12 @@ def test_registry_wires_the_task_and_its_operator_hooks() -> None:
     assert hooks.graspable() and not hooks.lifted()  # opened: the cube on the riser is graspable
     _put_cube(task, np.array([*task.cube_pos[:2], 0.2]))
     assert hooks.lifted()  # carried
+    _put_cube(task, np.array([*RISER_CENTER_XY, 0.15]))
+    assert hooks.graspable()  # let go of over the riser: it falls back onto it (a drop, seen as the hand lets go)
+    _put_cube(task, np.array([RISER_CENTER_XY[0], RISER_CENTER_XY[1] - 0.15, 0.15]))
+    assert not hooks.graspable()  # over the table beside the riser: it lands out of reach
+    _put_cube(task, np.array([RISER_CENTER_XY[0], RISER_CENTER_XY[1] - 0.15, 0.025]))
+    assert not hooks.graspable()  # on the table
     _put_cube(task, _in_drawer_world(task, 0.07))
     assert not hooks.graspable() and not hooks.lifted()  # put in: a release, not a drop
 
@@ -272,3 +294,205 @@ def test_operator_hooks_see_no_drop_in_a_clean_expert_episode() -> None:
             break
     assert h.lh.stage == "done" and drops == []
     assert {"pull", "carry"} <= held_in  # it did see both holds
+
+
+# --- the simulated operator's rescues on long_horizon, through the whole device path (run_sim_session) --------
+
+
+class _Transitions(LoopSink):
+    def __init__(self) -> None:
+        self.items: list[Transition] = []
+
+    def transition(self, tr: Transition) -> None:
+        self.items.append(tr)
+
+
+class LongHorizonExpertPolicy:
+    """The long_horizon expert's plan as a policy: its flange target, and its glove posture retargeted (the hand
+    targets an operator's glove would give)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        from calibration.calibration import Calibration
+        from retarget import make_retargeter
+        from retarget.synthetic_glove import HumanHand
+
+        self.expert = LongHorizonExpert(TASK, seed=seed)
+        self.retargeter = make_retargeter("hybrid", Calibration.nominal())
+        self.human = HumanHand()
+        self.t = 0.0  # [s] (the retargeter's and the expert's clock: 20 Hz steps)
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def plan(self, obs: np.ndarray) -> np.ndarray:
+        from retarget.glove import GloveSample
+        from teleop.interfaces import ArmState, HandState
+
+        self.t += 0.05
+        T_base_ee = np.eye(4)
+        T_base_ee[:3, :3] = TASK.R_reset @ rotvec_to_matrix(obs[17:20])
+        T_base_ee[:3, 3] = obs[14:17]
+        arm = ArmState(self.t, obs[0:7], obs[7:14], T_base_ee)
+        hand = HandState(self.t, obs[20:36], np.zeros(16), np.zeros(16))
+        cmd = self.expert(obs[36 : 36 + TASK_STATE_DIM], arm, hand)
+        res = self.retargeter.retarget(GloveSample(self.t, cmd.ergonomics, self.human.fingertips(cmd.ergonomics)))
+        a = np.empty(ACTION_DIM)
+        a[ARM_POS] = cmd.p_target
+        a[ARM_ROT] = 0.0
+        a[HAND] = res.q if res.ok else obs[20:36]
+        return a
+
+    def __call__(self, obs: np.ndarray) -> PolicyOutput:
+        a = self.plan(obs)
+        return PolicyOutput(a, prior_action=a.copy())
+
+
+#: obs indices (teleop.observation): flange position [m], drawer opening [m], cube centre [m] (base frame)
+_EE, _OPENING, _CUBE = slice(14, 17), 36 + 3, slice(36 + 4, 36 + 7)
+
+
+class DroppingPolicy(LongHorizonExpertPolicy):
+    """Does the task like the expert (pull, then the pick) until the cube is 2.5 cm off the riser, then stops and
+    opens its fingers (the thumb stays): the cube falls back onto the riser, outside the opened drawer and still
+    graspable. Once it is up again (the operator's re-grasp) the policy carries on with the plan where it
+    stopped (carry, place, close)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rest_z = Riser().top_z + 0.025  # [m] the cube's centre on the riser
+        self.k = 0  # 20 Hz steps (= transition index: the policy runs during takeovers too)
+        self.drop_step: int | None = None
+        self.resume_step: int | None = None
+        self._landed = False
+        self._p_hold = np.zeros(3)
+
+    def __call__(self, obs: np.ndarray) -> PolicyOutput:
+        from calibration.reference import REFERENCE_Q
+
+        z = float(obs[_CUBE][2])
+        if self.drop_step is None:
+            a = self.plan(obs)
+            if self.expert.phase in ("pick_lift", "raise") and z > self.rest_z + 0.025:
+                self.drop_step, self._p_hold = self.k, obs[_EE].copy()
+        elif self.resume_step is not None:
+            a = self.plan(obs)
+        if self.drop_step is not None and self.resume_step is None:
+            self._landed |= z < self.rest_z + 0.005
+            if self._landed and z > self.rest_z + 0.015:
+                self.resume_step = self.k
+                a = self.plan(obs)
+            else:  # stop and let go: the fingers open, the thumb stays
+                a = np.empty(ACTION_DIM)
+                a[ARM_POS], a[ARM_ROT] = self._p_hold, 0.0
+                q = obs[20:36].copy()
+                q[:12] = REFERENCE_Q["open"][:12]
+                a[HAND] = q
+        self.k += 1
+        return PolicyOutput(a, prior_action=a.copy())
+
+
+def _operator_drove(tr: Transition) -> bool:
+    """The executed action is not the policy's (queried during takeovers too): the operator's command."""
+    assert tr.policy_action is not None
+    return not np.allclose(tr.action, tr.policy_action)
+
+
+def _one_takeover(labels: np.ndarray) -> tuple[int, int]:
+    """(first, last) transition index of the only human segment; fails unless there is exactly one."""
+    human = np.flatnonzero(labels)
+    assert len(human) > 0, "the operator never took over"
+    first, last = int(human[0]), int(human[-1])
+    assert np.all(labels[first : last + 1] == 1), "more than one takeover"
+    return first, last
+
+
+def test_operator_rescues_a_cube_dropped_back_onto_the_riser_and_releases_once_it_is_held() -> None:
+    from teleop.sim.operator import OperatorConfig
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    sink, policy = _Transitions(), DroppingPolicy()
+    rep = run_sim_session(SimSessionConfig(task="long_horizon", episodes=1, seed=2), policy, sinks=(sink,))
+    assert policy.drop_step is not None and policy.resume_step is not None
+    assert rep.operator_takeovers == {"workspace": 0, "drop": 1, "miss": 0, "demo": 0} and rep.operator_gave_up == 0
+    items = sink.items
+    assert all(t.label_available for t in items)  # the pedal was live: the labels are supervision
+    labels = np.array([t.label for t in items])
+    first, last = _one_takeover(labels)
+    ep = rep.episodes[0]
+    assert ep.takeovers == 1 and ep.human_steps == last - first + 1
+    z = np.array([t.obs[_CUBE][2] for t in items])
+    rest, tol = policy.rest_z, LongHorizonConfig().rest_tol_m
+    # The policy had opened the drawer and lifted the cube before it let go; nobody stepped in meanwhile.
+    assert items[policy.drop_step].obs[_OPENING] >= LongHorizonConfig().open_m
+    assert z[policy.drop_step] > rest + 0.025 and labels[: policy.drop_step + 1].sum() == 0
+    # The press came after the operator's reaction time (it noticed the lost hold at the drop at the earliest) ...
+    assert (first - policy.drop_step) * 0.05 >= OperatorConfig().reaction_delay_s[0] - 0.05
+    # ... with the cube lying on the riser again: graspable (not in the drawer, not on the table).
+    cube = items[first].obs[_CUBE]
+    on_riser = np.all(np.abs(cube[:2] - np.asarray(RISER_CENTER_XY)) <= np.asarray(Riser().size[:2]) / 2)
+    assert on_riser and abs(cube[2] - rest) <= tol
+    # Through the devices (its commands are the executed actions, not the policy's open fingers) the operator
+    # picked it up again, and let go of the pedal as soon as it was held: within a step of the cube's rise.
+    assert any(_operator_drove(t) for t in items[first : last + 1])
+    up = first + int(np.argmax(z[first:] > rest + 0.015))
+    assert z[up] > rest + 0.015 and up <= last + 1 and last <= up + 1
+    assert z[last + 1] > rest + 0.01  # still held when the policy took over again
+    # It picked the cube up from where the hand was (over it): no detour up to the height for moves across the
+    # drawer, so the rescue is a re-grasp, well inside the operator's patience.
+    carry_z = LongHorizonExpertConfig().carry_z_m
+    assert max(t.obs[_EE][2] for t in items[first : last + 1]) < carry_z - 0.1
+    assert (last - first + 1) * 0.05 < OperatorConfig().max_takeover_s / 2
+    # The episode went on under the policy (no second takeover): cube put in, drawer shut.
+    assert ep.outcome == "success" and ep.steps > last + 1
+
+
+class DriftThenTaskPolicy(LongHorizonExpertPolicy, LoopSink):
+    """Pushes the flange straight up (+z) at ~5 cm/s from the reset pose, toward the workspace box's ceiling (a
+    policy about to leave the box); once the operator has taken over and let go again it does the task like
+    the expert. (A LoopSink: it follows the executed transitions, as `learning.online.AgentPolicy` does.)"""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.drifting = True
+        self._pressed = False
+
+    def transition(self, tr: Transition) -> None:
+        if self._pressed and not tr.label:
+            self.drifting = False
+        self._pressed = bool(tr.label)
+
+    def __call__(self, obs: np.ndarray) -> PolicyOutput:
+        if not self.drifting:
+            return super().__call__(obs)
+        a = np.empty(ACTION_DIM)
+        a[ARM_POS] = obs[_EE] + np.array([0.0, 0.0, 0.01])
+        a[ARM_ROT] = 0.0
+        a[HAND] = obs[20:36]
+        return PolicyOutput(a, prior_action=a.copy())
+
+
+def test_operator_takes_over_before_the_box_ceiling_is_left_and_releases_inside() -> None:
+    from teleop.sim.operator import OperatorConfig
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    sink, policy = _Transitions(), DriftThenTaskPolicy()
+    rep = run_sim_session(SimSessionConfig(task="long_horizon", episodes=1, seed=1), policy, sinks=(sink,))
+    assert rep.operator_takeovers == {"workspace": 1, "drop": 0, "miss": 0, "demo": 0} and rep.operator_gave_up == 0
+    items = sink.items
+    labels = np.array([t.label for t in items])
+    first, last = _one_takeover(labels)
+    assert rep.episodes[0].takeovers == 1 and rep.episodes[0].human_steps == last - first + 1
+    ee = np.stack([t.obs[_EE] for t in items])
+    lo, hi = np.asarray(TASK.workspace.lo), np.asarray(TASK.workspace.hi)
+    # Not preemptive: the policy drove up to the ceiling, the press came with the flange at it (reaction delay).
+    assert first > 0 and ee[first - 1, 2] > hi[2] - 0.02
+    cross = int(np.argmax(ee[:, 2] > hi[2]))
+    assert ee[cross, 2] > hi[2] and (first - cross) * 0.05 <= OperatorConfig().reaction_delay_s[1] + 0.1
+    # Never past the mux's hard box (task box + 3 cm), and the drift stopped by the takeover: a small overshoot.
+    assert ee[:, 2].max() < hi[2] + 0.02
+    # While the operator drives (its SpaceMouse command is the action): back down into the box ...
+    assert ee[last, 2] < ee[first, 2] and all(_operator_drove(t) for t in items[first:last])
+    # ... released inside, by its release margin, and the policy had it from there on (no second takeover).
+    m = OperatorConfig().release_margin_m
+    assert np.all(ee[last + 1] >= lo) and ee[last + 1, 2] <= hi[2] - m + 0.005
+    assert not policy.drifting and rep.episodes[0].outcome == "success"

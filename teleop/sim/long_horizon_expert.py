@@ -9,8 +9,10 @@ the task's fixed reset orientation, and the glove's ergonomics posture (20,) [de
 same stand-in device path (`whirl demos`).
 
 Which stage to work on is read from the state at the first call after `reset` (and after a drop): the cube
-inside the drawer -> close it; the drawer opened by less than `place_open_m` -> pull; else pick and place. The
-simulated operator resets the expert at each takeover, so a rescue resumes from what the scene shows.
+inside the drawer -> close it; the drawer opened by less than `place_open_m` -> pull; else pick and place (the
+pick straight away, without the transit, when the flange is already within `regrasp_xy_m` of the cube's
+grasp pose: the hand over the cube, as after a drop). The simulated operator resets the expert at each
+takeover, so a rescue resumes from what the scene shows.
 
 Phases (`ExpertCommand.phase`):
 - the pull: ``approach``, ``descend``, ``grip``, ``pull``, ``release`` (`PullDrawerExpert`, pulling to its
@@ -113,6 +115,9 @@ class LongHorizonExpertConfig:
     push_extra_m: float = 0.01  # [m] push target past shut (the slide's limit stops the drawer)
     leave_m: float = 0.08  # [m] rise after the push
     xy_tolerance_m: float = 0.005  # [m] a move across is done this close (x, y)
+    #: [m] a pick read from the scene (`reset`) starts without the transit's climb when the flange is already
+    #: this close (x, y, per axis) to the cube's grasp pose: the hand over the cube (a drop), no drawer to cross
+    regrasp_xy_m: float = 0.02
     place_noise_m: float = 0.0  # [m] per-episode error of where the cube goes, uniform +-this per axis
     max_close_tries: int = 4  # close descents / pushes tried before the expert gives up (``leave``, ``done``)
 
@@ -138,6 +143,8 @@ class LongHorizonExpertConfig:
             raise ConfigError("push_extra_m must be in [0, 0.03] m and leave_m in [0.02, 0.2] m")
         if not (0.0 < self.xy_tolerance_m <= 0.02 and 0.0 <= self.place_noise_m <= 0.015):
             raise ConfigError("xy_tolerance_m must be in (0, 0.02] m and place_noise_m in [0, 0.015] m")
+        if not 0.0 <= self.regrasp_xy_m <= 0.03:
+            raise ConfigError(f"regrasp_xy_m must be in [0, 0.03] m, got {self.regrasp_xy_m}")
         if not self.task.open_m <= self.place_open_m <= self.pull.success_m:
             raise ConfigError(
                 f"place_open_m must be in [open_m = {self.task.open_m}, the pull's success_m = "
@@ -207,13 +214,20 @@ class LongHorizonExpert:
         target = handle + self._R_cab @ (np.array([x_drawer, 0.0, 0.0]) - self._handle_in_drawer)
         return target[:2] + self._place_shift - self.picker.grasp_offset
 
-    def _stage_phase(self, task_state: NDArray[np.float64]) -> str:
+    def _grasp_xy(self, cube_xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The flange's (x, y) [m] at the grasp of a cube centred at `cube_xy`, inside the pick's margin box."""
+        lo, hi = self._box_pick
+        return np.clip(cube_xy - self.picker.grasp_offset, lo[:2], hi[:2])
+
+    def _stage_phase(self, task_state: NDArray[np.float64], p: NDArray[np.float64]) -> str:
         if self.cube_in_drawer(task_state):
             return "close_approach"
         if float(task_state[3]) < self.config.place_open_m:
             self._start_pull(float(task_state[3]))
             return "approach"
         self.picker.reset()
+        if np.abs(p[:2] - self._grasp_xy(task_state[4:6])).max() <= self.config.regrasp_xy_m:
+            return "pick_approach"  # the hand is over the cube already (a rescue after a drop): pick it up there
         return "transit"
 
     def _start_pull(self, opening: float) -> None:
@@ -238,7 +252,7 @@ class LongHorizonExpert:
         if self._p_cmd is None:
             self._p_cmd = np.clip(p, self._lo, self._hi)
         if self.phase == "start":
-            self._set(self._stage_phase(s))
+            self._set(self._stage_phase(s, p))
         step = self.puller.step_m
         # The pull: the drawer expert (its phases), until it reports the drawer open.
         if self.phase == "approach" and float(s[3]) >= c.place_open_m:
@@ -290,10 +304,7 @@ class LongHorizonExpert:
                     self._set("transit")
         if self.phase == "transit":
             ergo = pe.ERGO_PREGRASP
-            cube = s[4:7]
-            lo, hi = self._box_pick
-            grasp_xy = np.clip(cube[:2] - self.picker.grasp_offset, lo[:2], hi[:2])
-            goal, arrived = self._across(p, grasp_xy)
+            goal, arrived = self._across(p, self._grasp_xy(s[4:6]))
             if arrived:
                 self._set("pick_approach")
         if self.phase.startswith("pick_"):

@@ -209,9 +209,11 @@ def _long_horizon_hooks(rig: SimRig, task: SimTask) -> OperatorHooks:
 
     Held: the cube carried (off the riser, not yet in the drawer), or the drawer being pulled (stage
     ``pull``: opened by more than 1 cm, less than `open_m`). Graspable (a lost hold worth a rescue): during
-    the pull, a hook that slipped off the bar; afterwards the cube back on the riser, and only once the hand
-    has let go of the drawer (the hold on the bar ends, by design, when the opening passes `open_m`: that
-    is the pull done, not a drop). A cube in the drawer, on the table or on the floor is nothing to rescue.
+    the pull, a hook that slipped off the bar; afterwards the cube on the riser or above it (a cube let go
+    of over the riser is still in the air when the hold is lost: it falls back onto it, as the pick's rule
+    counts a cube above the table), and only once the hand has let go of the drawer (the hold on the bar
+    ends, by design, when the opening passes `open_m`: that is the pull done, not a drop). A cube in the
+    drawer, on the table or on the floor, or over them, is nothing to rescue.
     Failed closures (`watch_misses`) are judged on the pick's pre-grasp -> grasp path."""
     from teleop.sim import long_horizon_expert as lhe
     from teleop.sim.long_horizon import LongHorizon
@@ -227,12 +229,19 @@ def _long_horizon_hooks(rig: SimRig, task: SimTask) -> OperatorHooks:
         carried = float(task.cube_pos[2]) > task.riser_rest_z + 0.015
         return carried or (task.stage == "pull" and task.opening > 0.01)
 
+    riser_xy, riser_half_xy = np.asarray(task.riser.center_xy), np.asarray(task.riser.size[:2]) / 2
+
+    def on_or_over_riser() -> bool:  # resting on its top, or above it (falling back onto it)
+        p = task.cube_pos
+        over = bool(np.all(np.abs(p[:2] - riser_xy) <= riser_half_xy))
+        return over and float(p[2]) >= task.riser_rest_z - c.rest_tol_m
+
     def graspable() -> bool:
         if task.cube_in_drawer():
             return False
         if task.stage == "pull":
             return True
-        return task.cube_on_riser() and on_drawer.links_touching() == 0
+        return on_or_over_riser() and on_drawer.links_touching() == 0
 
     return OperatorHooks(
         GraspWatch(rig, (c.cube, f"{c.drawer}_drawer")), lhe.MIRROR_POSTURES, lifted, graspable, watch_misses=True
