@@ -38,6 +38,7 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
     usage = report["residual_usage"]
     assert set(usage) == {"resfit", "residual_rl", "whirl"} and usage["whirl"]["0"]["steps"] > 0
     assert 0.0 <= usage["whirl"]["0"]["arm_mean"] <= 1.0 and 0.0 <= usage["whirl"]["0"]["synergy_mean"] <= 1.5
+    prepared_file = tmp_path / "seed0" / "prepared.json"
     bc = json.loads((tmp_path / "cells" / "bc_seed0.json").read_text())
     assert bc["residual_usage"]["arm_mean"] == 0.0 and bc["residual_usage"]["synergy_mean"] == pytest.approx(
         0, abs=1e-9
@@ -76,6 +77,16 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
         assert r["cos_mean"] is None or -1.0 <= r["cos_mean"] <= 1.0
     with pytest.raises(Exception, match="no trained cells"):
         diagnose(tmp_path / "seed0")
+    # The prior's fit-to-fit spread: fit seed 0 is the ladder's own prior (seed 0), so it reproduces the bc cell.
+    from tools.prior_spread import prior_spread
+
+    spread = prior_spread(tmp_path, fits=2, jobs=1)["0"]
+    bc_eval = json.loads((tmp_path / "cells" / "bc_seed0.json").read_text())["eval"]
+    assert [r["fit_seed"] for r in spread] == [0, 1] and spread[0]["successes"] == bc_eval["successes"]
+    assert spread[0]["final_loss"] == pytest.approx(json.loads(prepared_file.read_text())["prior_final_loss"])
+    assert json.loads((tmp_path / "prior_spread.json").read_text())["0"][1]["episodes"] == cfg.n_eval
+    with pytest.raises(ConfigError, match="not a ladder's output folder"):
+        prior_spread(tmp_path / "cells")
     # Damage after the fact (writes are atomic, so only outside hands truncate): an unreadable cell file or
     # saved agent is trained again, an unreadable seed preparation redone, with the seeded, same results.
     (tmp_path / "cells" / "resfit_seed0.json").write_text('{"seed": 0, "meth')

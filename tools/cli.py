@@ -305,6 +305,13 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
     return 0 if report["success"] else 1
 
 
+def _cmd_experiment_prior_spread(a: argparse.Namespace) -> int:
+    from tools.prior_spread import prior_spread
+
+    prior_spread(a.output, a.fits, a.jobs)
+    return 0
+
+
 def _cmd_experiment_diagnose(a: argparse.Namespace) -> int:
     from tools.ladder_diagnose import diagnose
 
@@ -514,6 +521,13 @@ def build_parser() -> argparse.ArgumentParser:
     dg = exsub.add_parser("diagnose", help="a ladder's critics: which way do they push each residual? (diagnose.json)")
     dg.add_argument("--output", required=True, help="the ladder's output folder")
     dg.set_defaults(func=_cmd_experiment_diagnose)
+    ps = exsub.add_parser(
+        "prior-spread", help="refit each seed's prior with other fit seeds and evaluate each (prior_spread.json)"
+    )
+    ps.add_argument("--output", required=True, help="the ladder's output folder")
+    ps.add_argument("--fits", type=int, default=6, help="fit seeds 0 .. fits-1 per prepared seed")
+    ps.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ps.set_defaults(func=_cmd_experiment_prior_spread)
 
     g = sub.add_parser("glove", help="glove utilities")
     gsub = g.add_subparsers(dest="glove_command", required=True)

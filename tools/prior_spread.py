@@ -1,0 +1,87 @@
+"""`whirl experiment prior-spread --output DIR [--fits 6]`: how much of a seed's prior success is the fit's luck?
+
+For each prepared seed of a ladder (DIR/seed*/prepared.json), the behaviour prior is fitted again on that seed's
+demonstrations, with the ladder's prior steps, for fit seeds 0 .. fits-1 (the ladder's own prior is fit seed =
+the seed), and each fit is evaluated exactly as the ladder evaluates `bc`: the same rollouts (seeds
+20000 + 100 seed), pedal disabled. Only the fit's randomness (initialisation, minibatch order) differs between
+the rows of a seed: same demonstrations, synergy basis, steps and evaluation.
+
+Written to DIR/prior_spread.json ({seed: [{fit_seed, final_loss, successes, episodes}]}); one line per seed on
+stdout with the successes of each fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from retarget.errors import ConfigError
+
+
+def _ladder_config(out: Path) -> Any:
+    from tools.experiment import LadderConfig
+
+    raw: dict[str, Any] = json.loads((out / "config.json").read_text())
+    if raw.get("methods"):
+        raw["methods"] = tuple(raw["methods"])
+    return LadderConfig(**raw)
+
+
+def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
+    """Refit seed `seed`'s prior with `fit_seed` and evaluate it as the ladder's bc cell."""
+    import torch
+
+    from learning.agent import WhirlAgent
+    from learning.config import LearnerConfig, method_config
+    from learning.prior import fit_prior
+    from learning.synergy import SynergyBasis
+    from teleop.record.reader import load_transitions
+    from tools.experiment import _evaluate, _worker_init
+
+    _worker_init()
+    cfg, sdir = _ladder_config(Path(out)), Path(out) / f"seed{seed}"
+    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    torch.manual_seed(fit_seed)  # (as the ladder's preparation does, with fit seed = seed)
+    pcfg = dataclasses.replace(LearnerConfig().prior, steps=cfg.prior_steps)
+    prior, losses = fit_prior(demos, pcfg, fit_seed)
+    agent = WhirlAgent(method_config("bc"), demos.obs.shape[1], SynergyBasis.load(sdir / "synergy.npz"), prior)
+    ev, _, wall = _evaluate(cfg, seed, "bc", agent)
+    s = ev["summary"]
+    return {
+        "fit_seed": fit_seed,
+        "final_loss": losses[-1] if losses else float("nan"),
+        "successes": int(s["successes"]),
+        "episodes": int(s["episodes"]),
+        "eval_wall_s": wall,
+    }
+
+
+def prior_spread(output: str | Path, fits: int = 6, jobs: int = 2) -> dict[str, list[dict[str, Any]]]:
+    out = Path(output)
+    if fits < 1 or jobs < 1:
+        raise ConfigError(f"fits and jobs must be >= 1, got fits={fits}, jobs={jobs}")
+    if not (out / "config.json").is_file():
+        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+    seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prepared.json"))
+    if not seeds:
+        raise ConfigError(f"{out} has no prepared seeds (seed*/prepared.json): run `whirl experiment ladder`")
+    jobs_list = [(s, k) for s in seeds for k in range(fits)]
+    if jobs == 1:
+        rows = [fit_and_evaluate(str(out), s, k) for s, k in jobs_list]
+    else:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+            rows = list(pool.map(fit_and_evaluate, [str(out)] * len(jobs_list), *zip(*jobs_list, strict=True)))
+    result: dict[str, list[dict[str, Any]]] = {}
+    for (seed, _), row in zip(jobs_list, rows, strict=True):
+        result.setdefault(str(seed), []).append(row)
+    for s, rs in result.items():
+        wins = ", ".join(f"{r['successes']}" for r in rs)
+        total = sum(r["successes"] for r in rs)
+        n = sum(r["episodes"] for r in rs)
+        print(f"seed {s}: prior successes per fit seed 0..{fits - 1}: {wins} of {rs[0]['episodes']} ({total}/{n})")
+    (out / "prior_spread.json").write_text(json.dumps(result, indent=1))
+    return result
