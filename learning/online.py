@@ -13,6 +13,7 @@ normalisers under a lock (a swap between two 20 Hz calls).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import threading
@@ -27,6 +28,7 @@ from numpy.typing import NDArray
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
 from learning.config import method_config
+from learning.precision import native_bf16
 from learning.prior import BehaviourPrior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis
@@ -47,7 +49,9 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     meta = json.loads((run / "config.json").read_text())
     synergy, prior = SynergyBasis.load(run / "synergy.npz"), BehaviourPrior.load(run / "prior.pt")
     obs_dim = int(prior.policy.obs_norm.mean.numel())
-    agent = WhirlAgent(method_config(meta["method"]), obs_dim, synergy, prior)
+    # (the online learner's matmuls: bf16 compute copies where the CPU has hardware bf16, `learning.precision`)
+    config = dataclasses.replace(method_config(meta["method"]), bf16=native_bf16())
+    agent = WhirlAgent(config, obs_dim, synergy, prior)
     if (run / "agent.pt").is_file():
         agent.load(run / "agent.pt")
     return agent, meta
