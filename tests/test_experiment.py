@@ -102,6 +102,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
         return [{k: v for k, v in row.items() if k != "train_wall_s"} for row in rep["success"]]
 
     assert outcomes(healed) == outcomes(report)
+    assert healed["prior_spread"]["0"] == spread  # the report shows the prior's spread once it was measured
+    assert f"| {spread[0]['successes']}/2, {spread[1]['successes']}/2 |" in (tmp_path / "report.md").read_text()
     after = json.loads(prepared.read_text())
     assert after["demo_transitions"] == before["demo_transitions"]
     assert after["prior_final_loss"] == pytest.approx(before["prior_final_loss"])

@@ -195,6 +195,8 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
     seeds_info = []
     for p in sorted(out.glob("seed*/prepared.json")):
         seeds_info.append(json.loads(p.read_text()))
+    spread_file = out / "prior_spread.json"  # (`whirl experiment prior-spread`, if it was run)
+    spread: dict[str, Any] = json.loads(spread_file.read_text()) if spread_file.is_file() else {}
     figures = _figures(out, cells, cfg.task) if cells else []
     targets = {}
     if "whirl" in by and "residual_rl" in by:
@@ -219,6 +221,7 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
         "versions": _versions(),
         "wall_s": wall_s,
         "seeds": seeds_info,
+        "prior_spread": spread,
         "success": table,
         "fisher_one_sided_whirl_vs_residual_rl": fisher,
         "targets": targets,
@@ -284,13 +287,24 @@ def _markdown(r: dict[str, Any]) -> str:
         lines += ["", "## The issue's targets", ""]
         lines += [f"- {k}: {'met' if v else 'NOT met' if v is not None else 'n/a'}" for k, v in r["targets"].items()]
     if r["seeds"]:
-        lines += ["", "## Demonstrations and prior", "", "| seed | expert success | demo transitions | prior loss |"]
-        lines += ["|---|---|---|---|"]
+        spread = r.get("prior_spread") or {}
+        lines += ["", "## Demonstrations and prior", ""]
+        lines += ["| seed | expert success | demo transitions | prior loss | prior successes, fit seeds 0.. |"]
+        lines += ["|---|---|---|---|---|"]
         for s in r["seeds"]:
+            fits = spread.get(str(s["seed"]), [])
+            wins = ", ".join(f"{f['successes']}/{f['episodes']}" for f in fits) if fits else "-"
             lines.append(
                 f"| {s['seed']} | {s['demo_successes']}/{s['demo_episodes']} | {s['demo_transitions']} "
-                f"| {s['prior_final_loss']:.4f} |"
+                f"| {s['prior_final_loss']:.4f} | {wins} |"
             )
+        if spread:
+            lines += [
+                "",
+                "The last column (`whirl experiment prior-spread`): the prior fitted again on the same "
+                "demonstrations with other fit seeds, each evaluated as the bc cell (fit seed = seed is the "
+                "ladder's own prior).",
+            ]
     lines += ["", "## Figures", ""] + [f"![{fig}]({fig})" for fig in r["figures"]]
     v = r["versions"]
     lines += ["", "## Versions", "", ", ".join(f"{k} {val}" for k, val in v.items()), ""]
