@@ -15,7 +15,7 @@ from retarget.errors import ConfigError
 from tools.experiment import LadderConfig, quick, run_ladder
 
 
-def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
+def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = quick(LadderConfig(task="pick_cube"))
     report = run_ladder(cfg, tmp_path, command=["whirl", "experiment", "ladder", "--quick"])
     methods = [row["method"] for row in report["success"]]
@@ -85,6 +85,14 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path) -> None:
     assert [r["fit_seed"] for r in spread] == [0, 1] and spread[0]["successes"] == bc_eval["successes"]
     assert spread[0]["final_loss"] == pytest.approx(json.loads(prepared_file.read_text())["prior_final_loss"])
     assert json.loads((tmp_path / "prior_spread.json").read_text())["0"][1]["episodes"] == cfg.n_eval
+    import tools.prior_spread as ps
+
+    def no_refit(*args):  # type: ignore[no-untyped-def]
+        raise AssertionError(f"refitted a measured fit: {args}")
+
+    monkeypatch.setattr(ps, "fit_and_evaluate", no_refit)
+    assert prior_spread(tmp_path, fits=2, jobs=1)["0"] == spread  # measured fits are kept, not refitted
+    monkeypatch.undo()
     with pytest.raises(ConfigError, match="not a ladder's output folder"):
         prior_spread(tmp_path / "cells")
     # Damage after the fact (writes are atomic, so only outside hands truncate): an unreadable cell file or

@@ -60,7 +60,17 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     }
 
 
+def _read_done(path: Path) -> dict[tuple[int, int], dict[str, Any]]:
+    """The fits an earlier run measured: {(seed, fit_seed): row}; none if the file is missing or unreadable."""
+    try:
+        raw = json.loads(path.read_text())
+        return {(int(s), int(r["fit_seed"])): r for s, rows in raw.items() for r in rows}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
 def prior_spread(output: str | Path, fits: int = 6, jobs: int = 2) -> dict[str, list[dict[str, Any]]]:
+    """Fit seeds 0 .. fits-1 for every prepared seed (those already in DIR/prior_spread.json are kept)."""
     out = Path(output)
     if fits < 1 or jobs < 1:
         raise ConfigError(f"fits and jobs must be >= 1, got fits={fits}, jobs={jobs}")
@@ -69,19 +79,23 @@ def prior_spread(output: str | Path, fits: int = 6, jobs: int = 2) -> dict[str, 
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prepared.json"))
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds (seed*/prepared.json): run `whirl experiment ladder`")
-    jobs_list = [(s, k) for s in seeds for k in range(fits)]
-    if jobs == 1:
-        rows = [fit_and_evaluate(str(out), s, k) for s, k in jobs_list]
+    done = _read_done(out / "prior_spread.json")  # (fits measured before are kept, not refitted)
+    todo = [(s, k) for s in seeds for k in range(fits) if (s, k) not in done]
+    if jobs == 1 or len(todo) <= 1:
+        rows = [fit_and_evaluate(str(out), s, k) for s, k in todo]
     else:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            rows = list(pool.map(fit_and_evaluate, [str(out)] * len(jobs_list), *zip(*jobs_list, strict=True)))
+            rows = list(pool.map(fit_and_evaluate, [str(out)] * len(todo), *zip(*todo, strict=True)))
+    done |= dict(zip(todo, rows, strict=True))
     result: dict[str, list[dict[str, Any]]] = {}
-    for (seed, _), row in zip(jobs_list, rows, strict=True):
+    for (seed, _), row in sorted(done.items()):
         result.setdefault(str(seed), []).append(row)
     for s, rs in result.items():
         wins = ", ".join(f"{r['successes']}" for r in rs)
         total = sum(r["successes"] for r in rs)
         n = sum(r["episodes"] for r in rs)
-        print(f"seed {s}: prior successes per fit seed 0..{fits - 1}: {wins} of {rs[0]['episodes']} ({total}/{n})")
-    (out / "prior_spread.json").write_text(json.dumps(result, indent=1))
+        print(f"seed {s}: prior successes per fit seed 0..{len(rs) - 1}: {wins} of {rs[0]['episodes']} ({total}/{n})")
+    from learning.checkpoint import write_text_atomic
+
+    write_text_atomic(out / "prior_spread.json", json.dumps(result, indent=1))
     return result
