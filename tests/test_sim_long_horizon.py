@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from retarget.errors import ConfigError
-from teleop.action import ACTION_DIM, ARM_POS, ARM_ROT, HAND, rotvec_to_matrix
+from teleop.action import ACTION_DIM, ARM_POS, ARM_ROT, HAND
 from teleop.episode import Outcome
 from teleop.mux import PolicyOutput, Transition
 from teleop.sim.long_horizon import (
@@ -325,22 +325,10 @@ class LongHorizonExpertPolicy:
         self.expert.reset()
 
     def plan(self, obs: np.ndarray) -> np.ndarray:
-        from retarget.glove import GloveSample
-        from teleop.interfaces import ArmState, HandState
+        from expert_policy import expert_action
 
         self.t += 0.05
-        T_base_ee = np.eye(4)
-        T_base_ee[:3, :3] = TASK.R_reset @ rotvec_to_matrix(obs[17:20])
-        T_base_ee[:3, 3] = obs[14:17]
-        arm = ArmState(self.t, obs[0:7], obs[7:14], T_base_ee)
-        hand = HandState(self.t, obs[20:36], np.zeros(16), np.zeros(16))
-        cmd = self.expert(obs[36 : 36 + TASK_STATE_DIM], arm, hand)
-        res = self.retargeter.retarget(GloveSample(self.t, cmd.ergonomics, self.human.fingertips(cmd.ergonomics)))
-        a = np.empty(ACTION_DIM)
-        a[ARM_POS] = cmd.p_target
-        a[ARM_ROT] = 0.0
-        a[HAND] = res.q if res.ok else obs[20:36]
-        return a
+        return expert_action(self.expert, self.retargeter, self.human, self.t, obs, TASK.R_reset, TASK_STATE_DIM)
 
     def __call__(self, obs: np.ndarray) -> PolicyOutput:
         a = self.plan(obs)

@@ -140,23 +140,10 @@ class ExpertPolicy:
         self.expert.reset()
 
     def plan(self, obs: np.ndarray) -> np.ndarray:
-        from retarget.glove import GloveSample
-        from teleop.action import rotvec_to_matrix
-        from teleop.interfaces import ArmState, HandState
+        from expert_policy import expert_action
 
         self.t += 0.05
-        T = np.eye(4)
-        T[:3, :3] = self.spec.R_reset @ rotvec_to_matrix(obs[17:20])
-        T[:3, 3] = obs[14:17]
-        arm = ArmState(self.t, obs[0:7], obs[7:14], T)
-        hand = HandState(self.t, obs[20:36], np.zeros(16), np.zeros(16))
-        cmd = self.expert(obs[36:43], arm, hand)
-        res = self.retargeter.retarget(GloveSample(self.t, cmd.ergonomics, self.human.fingertips(cmd.ergonomics)))
-        a = np.empty(ACTION_DIM)
-        a[ARM_POS] = cmd.p_target
-        a[ARM_ROT] = 0.0
-        a[HAND] = res.q if res.ok else obs[20:36]
-        return a
+        return expert_action(self.expert, self.retargeter, self.human, self.t, obs, self.spec.R_reset, 7)
 
     def __call__(self, obs: np.ndarray) -> PolicyOutput:
         a = self.plan(obs)
