@@ -386,6 +386,14 @@ def _log(msg: str) -> None:
 RESUME_FREE = ("seeds", "first_seed", "methods", "ablations", "jobs")
 
 
+def load_ladder_config(out: str | Path) -> LadderConfig:
+    """The config a ladder run in `out` recorded (config.json; JSON lists back to tuples)."""
+    raw: dict[str, Any] = json.loads((Path(out) / "config.json").read_text())
+    if raw.get("methods"):
+        raw["methods"] = tuple(raw["methods"])
+    return LadderConfig(**raw)
+
+
 def _check_resume(cfg: LadderConfig, out: Path) -> None:
     """A folder holding another ladder's cells is not resumed with settings that would mix their results."""
     old = _read_json(out / "config.json")

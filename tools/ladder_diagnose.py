@@ -32,12 +32,9 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
 
     from learning.arm_carry import arm_carry
     from learning.replay import prior_actions
-    from tools.experiment import LadderConfig, _cell_agent
+    from tools.experiment import _cell_agent, load_ladder_config
 
-    raw: dict[str, Any] = json.loads((out / "config.json").read_text())
-    if raw.get("methods"):
-        raw["methods"] = tuple(raw["methods"])
-    cfg = LadderConfig(**raw)
+    cfg = load_ladder_config(out)
     cell = json.loads((out / "cells" / f"{method}_seed{seed}.json").read_text())
     agent, demos = _cell_agent(cfg, seed, method, str(out))  # (the cell's config, penalties and anneal included)
     agent.load(out / "cells" / f"{method}_seed{seed}.pt")

@@ -22,15 +22,6 @@ from typing import Any
 from retarget.errors import ConfigError
 
 
-def _ladder_config(out: Path) -> Any:
-    from tools.experiment import LadderConfig
-
-    raw: dict[str, Any] = json.loads((out / "config.json").read_text())
-    if raw.get("methods"):
-        raw["methods"] = tuple(raw["methods"])
-    return LadderConfig(**raw)
-
-
 def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     """Refit seed `seed`'s prior with `fit_seed` and evaluate it as the ladder's bc cell."""
     import torch
@@ -40,10 +31,10 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     from learning.prior import fit_prior
     from learning.synergy import SynergyBasis
     from teleop.record.reader import load_transitions
-    from tools.experiment import _evaluate, _worker_init
+    from tools.experiment import _evaluate, _worker_init, load_ladder_config
 
     _worker_init()
-    cfg, sdir = _ladder_config(Path(out)), Path(out) / f"seed{seed}"
+    cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
     demos = load_transitions(sdir / "demos", outcomes=("success",))
     torch.manual_seed(fit_seed)  # (as the ladder's preparation does, with fit seed = seed)
     pcfg = dataclasses.replace(LearnerConfig().prior, steps=cfg.prior_steps)
