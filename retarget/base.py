@@ -88,7 +88,8 @@ class Retargeter(ABC):
 
     def warm_up(self) -> None:
         """Run every code path once (JIT compilation, caches) on a synthetic sample, then forget it.
-        Call before a real-time loop starts: the first call in a process can take ~0.3 s."""
+        Call before a real-time loop starts: the first call in a process takes ~0.3 s with numba's cache,
+        and 8 s or more on a fresh install, which compiles the kernels (`retarget/kernels.py`)."""
         from retarget.synthetic_glove import SyntheticGlove
 
         s = SyntheticGlove(seed=0).hold("half", seconds=0.05).sample(0)

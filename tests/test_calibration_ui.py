@@ -203,7 +203,8 @@ def test_app_wizard_through_state(tmp_path: Path) -> None:
     from calibration.ui.app import CalibrationApp, CalibrationAppConfig
 
     with CalibrationApp(CalibrationAppConfig(port=0, output_dir=tmp_path, capture=FAST)) as app:
-        assert app.wait_until_ticking()
+        # start() compiled the retargeter, so the worker ticks at once even on a fresh clone (no numba cache)
+        assert app.wait_until_ticking(), f"no tick within 10 s; worker error: {app.worker_error}"
         st = app.state
         st.request("fit")  # too early: says what is missing, does not raise
         _wait(lambda: "capture open" in st.snapshot().message, what="fit refusal")

@@ -483,7 +483,8 @@ class CalibrationApp:
         return self._thread is not None and self._thread.is_alive()
 
     def start(self) -> CalibrationApp:
-        """Open the glove, serve the page and start the worker (returns once the page is served)."""
+        """Open the glove, compile the retargeter, serve the page and start the worker (returns once the
+        page is served)."""
         if self._server is not None:
             return self
         try:
@@ -496,6 +497,9 @@ class CalibrationApp:
                 self._live_cal = Calibration.load(self.config.load)
                 self.state.update(live_name=f"{self.config.load.stem} (loaded)", message=f"loaded {self.config.load}")
             self._retargeter = make_retargeter(self.config.method, self._live_cal, self._hand_model)
+            # JIT-compile the retargeter's kernels here, not in the worker's first tick: on a fresh install
+            # (no numba cache yet) that takes seconds, during which the page would show a frozen hand.
+            self._retargeter.warm_up()
             try:
                 with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner; the CLI prints the URL
                     self._server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
