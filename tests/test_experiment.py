@@ -80,7 +80,7 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     # The prior's fit-to-fit spread: fit seed 0 is the ladder's own prior (seed 0), so it reproduces the bc cell.
     from tools.prior_spread import prior_spread
 
-    spread = prior_spread(tmp_path, fits=2, jobs=1)["0"]
+    spread = prior_spread(tmp_path, fits=2, jobs=2)["0"]
     bc_eval = json.loads((tmp_path / "cells" / "bc_seed0.json").read_text())["eval"]
     assert [r["fit_seed"] for r in spread] == [0, 1] and spread[0]["successes"] == bc_eval["successes"]
     assert spread[0]["final_loss"] == pytest.approx(json.loads(prepared_file.read_text())["prior_final_loss"])
@@ -97,9 +97,11 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         prior_spread(tmp_path / "cells")
     # Damage after the fact (writes are atomic, so only outside hands truncate): an unreadable cell file or
     # saved agent is trained again, an unreadable seed preparation redone, with the seeded, same results.
-    (tmp_path / "cells" / "resfit_seed0.json").write_text('{"seed": 0, "meth')
-    cell.write_text(json.dumps({k: v for k, v in new.items() if k != "residual_usage"}))
-    pt = cell.with_suffix(".pt")
+    # (resfit and bc, the cheapest cells to train again; whirl's file stays as it is)
+    (tmp_path / "cells" / "bc_seed0.json").write_text('{"seed": 0, "meth')
+    resfit_cell = tmp_path / "cells" / "resfit_seed0.json"
+    resfit_cell.write_text(json.dumps({k: v for k, v in resfit.items() if k != "residual_usage"}))
+    pt = resfit_cell.with_suffix(".pt")
     pt.write_bytes(pt.read_bytes()[:1000])
     prepared = tmp_path / "seed0" / "prepared.json"
     before = json.loads(prepared.read_text())
