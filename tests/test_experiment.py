@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from retarget.errors import ConfigError
+from teleop.sim.stage import STAGES
 from tools.experiment import LadderConfig, quick, run_ladder
 
 
@@ -44,6 +45,11 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         0, abs=1e-9
     )
     assert "Residual use in the evaluation" in (tmp_path / "report.md").read_text()
+    # every evaluation rollout says how far it got; the report counts where the failures stopped
+    assert all(e["stage"] in STAGES for e in bc["eval_episodes"])
+    for m, counts in report["failure_stages"].items():
+        cell_eps = json.loads((tmp_path / "cells" / f"{m}_seed0.json").read_text())["eval_episodes"]
+        assert counts["failed"] == sum(e["outcome"] != "success" for e in cell_eps) == sum(counts[s] for s in STAGES)
     resfit = json.loads((tmp_path / "cells" / "resfit_seed0.json").read_text())
     assert resfit["train"]["human_transitions"] == 0  # ResFiT trains without the pedal
     for fig in ("rho_k.png", "raw_traces.png"):

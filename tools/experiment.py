@@ -132,9 +132,7 @@ class LadderConfig:
 def quick(config: LadderConfig) -> LadderConfig:
     """A tiny budget for CI smoke tests: one seed, 2 demos, 64 prior steps, 120 online steps, 2 evaluations
     (the cells still run in `config.jobs` workers)."""
-    return dataclasses.replace(
-        config, seeds=1, demos=2, prior_steps=64, steps=120, eval_episodes=2, min_rows=32
-    )
+    return dataclasses.replace(config, seeds=1, demos=2, prior_steps=64, steps=120, eval_episodes=2, min_rows=32)
 
 
 # -- the work of one seed / one cell (run in worker processes) ---------------------------------------------

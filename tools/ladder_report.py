@@ -215,6 +215,7 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
         if a0 is not None and w["final_rho_k_mean"] is not None and b["final_rho_k_mean"]:
             targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= b["final_rho_k_mean"])
     report = {
+        "failure_stages": failure_stages(cells, methods),
         "task": cfg.task,
         "config": dataclasses.asdict(cfg),
         "command": command or sys.argv,
@@ -239,6 +240,22 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+def failure_stages(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> dict[str, dict[str, int]]:
+    """Per method, pooled over seeds: how many failed evaluation rollouts stopped at each stage
+    (`teleop.sim.stage`), and how many of those lifted the object and lost it. Cells evaluated before the
+    stage was recorded are left out (no rows for them)."""
+    from teleop.sim.stage import STAGES
+
+    out: dict[str, dict[str, int]] = {}
+    for m in methods:
+        episodes = [e for c in cells[m].values() for e in c.get("eval_episodes", [])]
+        failed = [e for e in episodes if e["outcome"] != "success" and e.get("stage")]
+        if failed:
+            counts = {st: sum(e["stage"] == st for e in failed) for st in STAGES}
+            out[m] = counts | {"lost": sum(bool(e.get("lost")) for e in failed), "failed": len(failed)}
+    return out
 
 
 def _markdown(r: dict[str, Any]) -> str:
@@ -283,6 +300,24 @@ def _markdown(r: dict[str, Any]) -> str:
                 arm = ", ".join(f"{u['arm_mean']:.3f}" for u in per_seed.values())
                 syn = ", ".join(f"{u['synergy_mean']:.3f}" for u in per_seed.values())
                 lines.append(f"| {LABELS.get(m, m)} | {arm} | {syn} |")
+    stages = r.get("failure_stages") or {}
+    if stages:
+        from teleop.sim.stage import STAGES
+
+        lines += [
+            "",
+            "## Where the failed evaluation rollouts stopped (furthest stage reached, pooled over seeds)",
+            "",
+            "far: no hand link within 10 cm of the object; near: but never touching; touched: but never held "
+            "(>= 2 links); held: but never off its rest (pick: lifted 1.5 cm; drawer: opened 1 cm); lifted: "
+            "held up, then a timeout or a drop (lost).",
+            "",
+            "| method | failed | " + " | ".join(STAGES) + " | lost |",
+            "|---|---|" + "---|" * len(STAGES) + "---|",
+        ]
+        for m, c in stages.items():
+            row = " | ".join(str(c[st]) for st in STAGES)
+            lines.append(f"| {LABELS.get(m, m)} | {c['failed']} | {row} | {c['lost']} |")
     if r["targets"]:
         lines += ["", "## The issue's targets", ""]
         lines += [f"- {k}: {'met' if v else 'NOT met' if v is not None else 'n/a'}" for k, v in r["targets"].items()]

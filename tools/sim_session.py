@@ -33,6 +33,7 @@ from teleop.record.recorder import SessionMetadata, SessionRecorder, session_pat
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
 from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task
 from teleop.sim.rig import SimRig
+from teleop.sim.stage import StageProbe
 from teleop.sink import LoopSink, TeeSink
 from teleop.workspace import task_spec
 
@@ -56,6 +57,10 @@ class EpisodeRecord:
     steps: int  # T_i
     human_steps: int  # u_i
     takeovers: int
+    # how far it got, from the simulator state (`teleop.sim.stage`): far | near | touched | held | lifted
+    stage: str = ""
+    stage_steps: dict[str, int] = field(default_factory=dict)  # the step each stage was first reached
+    lost: bool = False  # held up at some step, no longer at the last (a drop)
 
 
 class EpisodeLog(LoopSink):
@@ -73,16 +78,26 @@ class EpisodeLog(LoopSink):
         self._pressed_before = False
         self._takeovers = 0
         self.loop: TeleopLoop | None = None
+        self.probe: StageProbe | None = None
 
     def transition(self, tr: Transition) -> None:
         self.transitions += 1
+        if self.probe is not None:
+            self.probe.step()
         self._u += tr.label
         if tr.label and not self._pressed_before:
             self._takeovers += 1
         self._pressed_before = bool(tr.label)
 
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
-        self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers))
+        st = self.probe.finish(outcome is Outcome.SUCCESS) if self.probe is not None else None
+        self.records.append(
+            EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers)
+            if st is None
+            else EpisodeRecord(
+                episode, outcome.value, steps, self._u, self._takeovers, st.furthest, st.first_step, st.lost
+            )
+        )
         self._u, self._takeovers, self._pressed_before = 0, 0, False
         if self.on_episode is not None:
             self.on_episode(self)
@@ -177,6 +192,7 @@ def run_sim_session(
         reset()
         expert = sim_expert(spec, seed=config.seed + 1000, noisy=config.expert_noise)
         hooks = operator_hooks(rig, spec, task)
+        log.probe = StageProbe(hooks.watch, hooks.lifted)
         operator = SimulatedOperator(
             d, rig, spec, task.state, expert, hooks.watch, role=config.role, config=config.operator_config,
             seed=config.seed + 2000, mirror_postures=hooks.mirror_postures,
