@@ -89,6 +89,9 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     spread = prior_spread(tmp_path, fits=2, jobs=2)["0"]
     bc_eval = json.loads((tmp_path / "cells" / "bc_seed0.json").read_text())["eval"]
     assert [r["fit_seed"] for r in spread] == [0, 1] and spread[0]["successes"] == bc_eval["successes"]
+    for r in spread:  # where each fit's failures stopped, as the report counts them for the bc cell
+        assert (r["failure_stages"] or {"failed": 0})["failed"] == r["episodes"] - r["successes"]
+    assert spread[0]["failure_stages"] == report["failure_stages"].get("bc")
     assert spread[0]["final_loss"] == pytest.approx(json.loads(prepared_file.read_text())["prior_final_loss"])
     assert json.loads((tmp_path / "prior_spread.json").read_text())["0"][1]["episodes"] == cfg.n_eval
     import tools.prior_spread as ps

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from teleop.sim.stage import STAGES, StageProbe
+from teleop.sim.stage import STAGES, StageProbe, count_failure_stages
 from tools.ladder_report import failure_stages
 
 
@@ -75,6 +75,7 @@ def test_failure_stages_pools_failed_rollouts_over_seeds() -> None:
     out = failure_stages(cells, ["bc", "whirl"])
     assert out == {"bc": {"far": 1, "near": 0, "touched": 2, "held": 0, "lifted": 1, "lost": 1, "failed": 4}}
     assert set(out["bc"]) == {*STAGES, "lost", "failed"}
+    assert count_failure_stages([]) is None and count_failure_stages([ep("success", "lifted")]) is None
 
 
 @pytest.mark.parametrize("task", ["pick_cube", "pull_drawer"])

@@ -246,15 +246,13 @@ def failure_stages(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> 
     """Per method, pooled over seeds: how many failed evaluation rollouts stopped at each stage
     (`teleop.sim.stage`), and how many of those lifted the object and lost it. Cells evaluated before the
     stage was recorded are left out (no rows for them)."""
-    from teleop.sim.stage import STAGES
+    from teleop.sim.stage import count_failure_stages
 
     out: dict[str, dict[str, int]] = {}
     for m in methods:
-        episodes = [e for c in cells[m].values() for e in c.get("eval_episodes", [])]
-        failed = [e for e in episodes if e["outcome"] != "success" and e.get("stage")]
-        if failed:
-            counts = {st: sum(e["stage"] == st for e in failed) for st in STAGES}
-            out[m] = counts | {"lost": sum(bool(e.get("lost")) for e in failed), "failed": len(failed)}
+        counts = count_failure_stages(e for c in cells[m].values() for e in c.get("eval_episodes", []))
+        if counts is not None:
+            out[m] = counts
     return out
 
 

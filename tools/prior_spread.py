@@ -6,7 +6,8 @@ the seed), and each fit is evaluated exactly as the ladder evaluates `bc`: the s
 20000 + 100 seed), pedal disabled. Only the fit's randomness (initialisation, minibatch order) differs between
 the rows of a seed: same demonstrations, synergy basis, steps and evaluation.
 
-Written to DIR/prior_spread.json ({seed: [{fit_seed, final_loss, successes, episodes}]}); one line per seed on
+Written to DIR/prior_spread.json ({seed: [{fit_seed, final_loss, successes, episodes, failure_stages}]}, the
+last as in the ladder report: where the failed rollouts stopped, `teleop.sim.stage`); one line per seed on
 stdout with the successes of each fit.
 """
 
@@ -42,7 +43,10 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     agent = WhirlAgent(method_config("bc"), demos.obs.shape[1], SynergyBasis.load(sdir / "synergy.npz"), prior)
     ev, _, wall = _evaluate(cfg, seed, "bc", agent)
     s = ev["summary"]
+    from teleop.sim.stage import count_failure_stages
+
     return {
+        "failure_stages": count_failure_stages(ev["episodes"]),
         "fit_seed": fit_seed,
         "final_loss": losses[-1] if losses else float("nan"),
         "successes": int(s["successes"]),

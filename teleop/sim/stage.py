@@ -9,8 +9,9 @@ never from the policy.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from teleop.sim.operator import GraspWatch
 
@@ -59,3 +60,13 @@ class StageProbe:
         out = EpisodeStage(furthest, dict(self._first), lost)
         self._k, self._first, self._up_now = 0, {}, False
         return out
+
+
+def count_failure_stages(episodes: Iterable[Mapping[str, Any]]) -> dict[str, int] | None:
+    """Episode records (as dicts) -> how many failures stopped at each stage, how many were lost, and how
+    many failed; None when no failure has a stage (none failed, or recorded before stages were)."""
+    failed = [e for e in episodes if e["outcome"] != "success" and e.get("stage")]
+    if not failed:
+        return None
+    counts = {st: sum(e["stage"] == st for e in failed) for st in STAGES}
+    return counts | {"lost": sum(bool(e.get("lost")) for e in failed), "failed": len(failed)}
