@@ -110,11 +110,31 @@ def test_truncated_files_read_and_recover(recorded, tmp_path) -> None:
     assert counts == sorted(counts) and counts[0] > 0
 
 
+def _byte_inside_middle_chunk(data: bytes) -> int:
+    """The offset of the middle byte of the records of the MCAP chunk nearest the middle of `data` (walks the
+    record framing: opcode u8, length u64; a chunk's body: start, end, uncompressed size u64, crc u32,
+    compression string (u32 length + bytes), records (u64 length + bytes))."""
+    pos, middles = 8, []
+    while pos + 9 <= len(data):
+        opcode, length = data[pos], int.from_bytes(data[pos + 1 : pos + 9], "little")
+        if opcode == 0x06:  # Chunk
+            body = pos + 9
+            clen = int.from_bytes(data[body + 28 : body + 32], "little")
+            rec = body + 32 + clen + 8
+            rlen = int.from_bytes(data[rec - 8 : rec], "little")
+            middles.append(rec + rlen // 2)
+        pos += 9 + length
+    assert middles, "no chunk in the recording"
+    return min(middles, key=lambda k: abs(k - len(data) // 2))
+
+
 def test_corrupt_byte_is_reported_not_crashed_on(recorded, tmp_path) -> None:
     path, _, _ = recorded
     data = bytearray(path.read_bytes())
     total = sum(len(v) for v in read_session(path).messages.values())
-    data[len(data) // 2] ^= 0xFF
+    # One byte inside the compressed records of the chunk nearest the file's middle. (A byte anywhere in the
+    # middle may land in a message index instead, which a sequential read rightly does not need.)
+    data[_byte_inside_middle_chunk(bytes(data))] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     s = read_session(bad)
