@@ -231,6 +231,27 @@ def test_app_wizard_through_state(tmp_path: Path) -> None:
 
 
 @needs_viser
+def test_app_compiles_the_retargeter_before_its_worker_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a fresh install the first retarget call JIT-compiles for seconds: start() pays it, not the first tick."""
+    import threading
+
+    from calibration.ui.app import CalibrationApp, CalibrationAppConfig
+    from retarget.base import Retargeter
+
+    calls: list[bool] = []  # per warm_up call: was the worker thread already running?
+    real = Retargeter.warm_up
+
+    def spy(self: Retargeter) -> None:
+        calls.append(any(t.name == "whirl-calibrate" for t in threading.enumerate()))
+        real(self)
+
+    monkeypatch.setattr(Retargeter, "warm_up", spy)
+    with CalibrationApp(CalibrationAppConfig(port=0, output_dir=tmp_path)) as app:
+        assert calls == [False]
+        assert app.wait_until_ticking()
+
+
+@needs_viser
 def test_app_reads_a_real_glove_endpoint(tmp_path: Path) -> None:
     """`glove="real"` is the ManusZmqGlove driver at an address (here a publisher standing in for the bridge)."""
     from calibration.ui.app import CalibrationApp, CalibrationAppConfig
