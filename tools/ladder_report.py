@@ -300,15 +300,17 @@ def _markdown(r: dict[str, Any]) -> str:
                 lines.append(f"| {LABELS.get(m, m)} | {arm} | {syn} |")
     stages = r.get("failure_stages") or {}
     if stages:
+        from teleop.sim.operator import OperatorConfig
         from teleop.sim.stage import STAGES
 
+        op = OperatorConfig()  # (the thresholds the stages are judged by, `teleop.sim.stage.StageProbe`)
         lines += [
             "",
             "## Where the failed evaluation rollouts stopped (furthest stage reached, pooled over seeds)",
             "",
-            "far: no hand link within 10 cm of the object; near: but never touching; touched: but never held "
-            "(>= 2 links); held: but never off its rest (pick: lifted 1.5 cm; drawer: opened 1 cm); lifted: "
-            "held up, then a timeout or a drop (lost).",
+            f"far: no hand link within {100 * op.miss_near_m:.0f} cm of the object; near: but never touching; "
+            f"touched: but never held (>= {op.held_links} links); held: but never off its rest (pick: lifted "
+            "1.5 cm; drawer: opened 1 cm); lifted: held up, then a timeout or a drop (lost).",
             "",
             "| method | failed | " + " | ".join(STAGES) + " | lost |",
             "|---|---|" + "---|" * len(STAGES) + "---|",

@@ -91,13 +91,8 @@ class EpisodeLog(LoopSink):
 
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
         st = self.probe.finish(outcome is Outcome.SUCCESS) if self.probe is not None else None
-        self.records.append(
-            EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers)
-            if st is None
-            else EpisodeRecord(
-                episode, outcome.value, steps, self._u, self._takeovers, st.furthest, st.first_step, st.lost
-            )
-        )
+        stage = () if st is None else (st.furthest, st.first_step, st.lost)
+        self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers, *stage))
         self._u, self._takeovers, self._pressed_before = 0, 0, False
         if self.on_episode is not None:
             self.on_episode(self)
@@ -192,7 +187,7 @@ def run_sim_session(
         reset()
         expert = sim_expert(spec, seed=config.seed + 1000, noisy=config.expert_noise)
         hooks = operator_hooks(rig, spec, task)
-        log.probe = StageProbe(hooks.watch, hooks.lifted)
+        log.probe = StageProbe(hooks.watch, hooks.lifted, config.operator_config)
         operator = SimulatedOperator(
             d, rig, spec, task.state, expert, hooks.watch, role=config.role, config=config.operator_config,
             seed=config.seed + 2000, mirror_postures=hooks.mirror_postures,

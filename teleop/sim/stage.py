@@ -13,17 +13,10 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from teleop.sim.operator import GraspWatch
+from teleop.sim.operator import GraspWatch, OperatorConfig
 
 # In order: an episode's stage is the last of these it reached.
 STAGES = ("far", "near", "touched", "held", "lifted")
-
-
-@dataclass(frozen=True)
-class StageConfig:
-    near_m: float = 0.10  # near: a hand link (body origin) this close to the object (the operator's
-    # `miss_near_m`), or any hand link touching it
-    held_links: int = 2  # held: at least this many hand links touch the object (the operator's `held_links`)
 
 
 @dataclass(frozen=True)
@@ -34,20 +27,25 @@ class EpisodeStage:
 
 
 class StageProbe:
-    """Call `step()` once per 20 Hz transition and `finish()` at each episode end."""
+    """Call `step()` once per 20 Hz transition and `finish()` at each episode end. The thresholds are the
+    simulated operator's own: near, a hand link (body origin) within `miss_near_m` of the object or any hand
+    link touching it; held, at least `held_links` links on it."""
 
-    def __init__(self, watch: GraspWatch, lifted: Callable[[], bool] | None, config: StageConfig | None = None) -> None:
-        self.watch, self.lifted, self.config = watch, lifted, config or StageConfig()
+    def __init__(
+        self, watch: GraspWatch, lifted: Callable[[], bool] | None, operator: OperatorConfig | None = None
+    ) -> None:
+        self.watch, self.lifted = watch, lifted
+        c = operator or OperatorConfig()
+        self.near_m, self.held_links = c.miss_near_m, c.held_links
         self._k = 0
         self._first: dict[str, int] = {}
         self._up_now = False
 
     def step(self) -> None:
-        c = self.config
         touching = self.watch.links_touching()
         # (body origins: a large object's origin, the drawer's handle, may stay far from a hand touching it)
-        near = touching > 0 or self.watch.nearest_link_m() <= c.near_m
-        held = touching >= c.held_links
+        near = touching > 0 or self.watch.nearest_link_m() <= self.near_m
+        held = touching >= self.held_links
         self._up_now = held and (self.lifted is None or self.lifted())
         for stage, seen in (("near", near), ("touched", touching > 0), ("held", held), ("lifted", self._up_now)):
             if seen and stage not in self._first:
