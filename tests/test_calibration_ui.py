@@ -312,7 +312,7 @@ def test_browser_walks_the_wizard_with_two_tabs(tmp_path: Path) -> None:
             page = ctx.new_page()
             t0 = time.monotonic()
             page.goto(app.url)
-            page.wait_for_selector("canvas")
+            page.locator("canvas >> visible=true").first.wait_for()
             button = page.get_by_role("button", name="Capture open", exact=True)
             button.wait_for()
             load_s = time.monotonic() - t0

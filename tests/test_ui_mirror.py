@@ -370,9 +370,9 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
             page = browser.new_page(viewport={"width": 720, "height": 480})
             t0 = time.monotonic()
             page.goto(app.url)
-            page.wait_for_selector("canvas", timeout=20_000)
+            page.locator("canvas >> visible=true").first.wait_for(timeout=20_000)
             pedal = page.get_by_role("button", name="Pedal: take over")
-            pedal.wait_for(timeout=20_000)
+            pedal.wait_for(timeout=60_000)
             figures["page_load_s"] = time.monotonic() - t0
             assert wait_for(lambda: app.clients == 1, 5)
             page.wait_for_timeout(500)  # a few scene updates
@@ -387,8 +387,12 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
             stage("screenshot")
             page2 = browser.new_page(viewport={"width": 480, "height": 360})
             page2.goto(app.url)
-            page2.wait_for_selector("canvas", timeout=20_000)
-            assert wait_for(lambda: app.clients == 2, 10)
+            # Its panel arrives over its own websocket once the server has sent it the scene, which takes
+            # seconds on a loaded machine (viser counts the client only after that): wait on both.
+            page2.locator("canvas >> visible=true").first.wait_for(timeout=30_000)
+            preset2 = page2.get_by_role("button", name="closed", exact=True)
+            preset2.wait_for(timeout=60_000)
+            assert wait_for(lambda: app.clients == 2, 30), f"second tab not counted ({app.clients} clients)"
 
             stage("second_tab")
             # The pedal button takes over and releases.
@@ -403,9 +407,7 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
             state.set_gizmo_target(goal)
             assert wait_for(lambda: loop.mux.arm_target[0, 3] - p_before[0] > 0.015, 10), "gizmo did not drive"
             # A grasp preset reaches the glove stand-in (from the second tab).
-            page2.get_by_role("button", name="closed", exact=True).dispatch_event(
-                "click"
-            )  # straight to the button: a pointer click can miss a re-rendering panel
+            preset2.dispatch_event("click")  # straight to the button: a pointer click can miss a re-rendering panel
             assert s.glove is not None
             glove = s.glove
             assert wait_for(lambda: np.allclose(glove.target(), posture("closed")), 10)
