@@ -133,6 +133,9 @@ class PriorConfig:
     batch_size: int = 256
     steps: int = 2000
     ensemble_m: float = 0.01  # temporal-ensembling weights exp(-m * i), i = 0 the oldest prediction (ACT)
+    # True: the chunk's flange positions are predicted relative to the flange at issue time, and the net also
+    # sees the object's offset from the flange (task state [0:3] minus flange position); see `learning.prior`
+    relative: bool = False
 
 
 @dataclass(frozen=True)

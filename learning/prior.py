@@ -5,6 +5,14 @@ Choice: an MLP over the chunk (no transformer, no CVAE): normalised o_t (D,) -> 
 end are padding and masked out). At run time `act` keeps the chunks of the last H steps and executes ACT's
 temporal ensemble: the H predictions for the current step, oldest first, weighted w_i = exp(-m i) (i = 0 the
 oldest, m = `PriorConfig.ensemble_m` = 0.01), normalised. `reset()` per episode.
+
+`PriorConfig.relative` (flange-relative arm targets): the net predicts each chunk step's flange position as an
+offset from the flange position at issue time (`obs[14:17]`, `teleop.observation`) and sees one more input, the
+object's offset from the flange (task state `obs[36:39]` minus `obs[14:17]`, when the observation has a task
+state). A grasp then reads "go to the object plus a fixed offset" wherever the object was placed, which a net
+fit to a few demonstrations learns more easily than the absolute map object pose -> flange target. Orientation
+and hand targets stay absolute; `actions` returns absolute targets either way (the offsets plus the issuing
+flange position), so the temporal ensemble and everything downstream see the same action space.
 """
 
 from __future__ import annotations
@@ -23,31 +31,53 @@ from learning.checkpoint import load_torch, save_torch
 from learning.config import PriorConfig
 from learning.networks import ACTION_DIM, Normalizer
 from retarget.errors import CheckpointError, InvalidInputError
+from teleop.observation import ROBOT_OBS_DIM
 from teleop.record.reader import TransitionBatch
+
+FLANGE = slice(14, 17)  # flange position in the observation (`teleop.observation`) [m]
+OBJECT = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # the task state's first three entries: the object's position [m]
 
 
 class ChunkPolicy(nn.Module):
-    """o (B, D) -> normalised action chunk (B, H, 22)."""
+    """o (B, D) -> normalised target chunk (B, H, 22); `actions` -> absolute action chunk (B, H, 22)."""
 
     def __init__(self, obs_dim: int, config: PriorConfig) -> None:
         super().__init__()
-        self.obs_dim, self.chunk = obs_dim, config.chunk
+        self.obs_dim, self.chunk, self.relative = obs_dim, config.chunk, config.relative
+        self.sees_object = config.relative and obs_dim >= OBJECT.stop
         self.obs_norm = Normalizer(obs_dim)
-        self.act_norm = Normalizer(ACTION_DIM)
+        self.act_norm = Normalizer(ACTION_DIM)  # the demonstrations' absolute actions (the agent's a_bc scale)
+        self.target_norm = Normalizer(ACTION_DIM)  # what the net predicts (= act_norm unless relative)
+        self.object_norm = Normalizer(3)  # object minus flange (used when `sees_object`)
         layers: list[nn.Module] = []
-        d = obs_dim
+        d = obs_dim + (3 if self.sees_object else 0)
         for _ in range(config.depth):
             layers += [nn.Linear(d, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU()]
             d = config.hidden
         layers.append(nn.Linear(d, config.chunk * ACTION_DIM))
         self.net = nn.Sequential(*layers)
 
+    def features(self, obs: Tensor) -> Tensor:
+        x = self.obs_norm(obs)
+        if self.sees_object:
+            x = torch.cat([x, self.object_norm(obs[:, OBJECT] - obs[:, FLANGE])], dim=1)
+        return x
+
     def forward(self, obs: Tensor) -> Tensor:
-        return self.net(self.obs_norm(obs)).view(-1, self.chunk, ACTION_DIM)
+        return self.net(self.features(obs)).view(-1, self.chunk, ACTION_DIM)
 
     def actions(self, obs: Tensor) -> Tensor:
-        """Denormalised chunk (B, H, 22)."""
-        return self(obs) * self.act_norm.std + self.act_norm.mean
+        """Denormalised absolute chunk (B, H, 22)."""
+        out = self(obs) * self.target_norm.std + self.target_norm.mean
+        if self.relative:
+            out = torch.cat([out[..., :3] + obs[:, None, FLANGE], out[..., 3:]], dim=-1)
+        return out
+
+    def to_targets(self, obs: Tensor, chunk: Tensor) -> Tensor:
+        """Absolute action chunks (N, H, 22) -> what the net predicts (flange offsets when relative), unnormalised."""
+        if not self.relative:
+            return chunk
+        return torch.cat([chunk[..., :3] - obs[:, None, FLANGE], chunk[..., 3:]], dim=-1)
 
 
 def chunk_targets(batch: TransitionBatch, chunk: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -107,9 +137,13 @@ class BehaviourPrior:
         """A saved prior; a missing, truncated or foreign file -> `CheckpointError`."""
         blob = load_torch(path, "behaviour prior")
         try:
-            config = PriorConfig(**blob["config"])
+            config = PriorConfig(**{"relative": False, **blob["config"]})  # (files from before `relative`)
             policy = ChunkPolicy(int(blob["obs_dim"]), config)
-            policy.load_state_dict(blob["state_dict"])
+            state = dict(blob["state_dict"])
+            for k in ("mean", "std"):  # (files from before `relative`: the targets were the absolute actions)
+                state.setdefault(f"target_norm.{k}", state[f"act_norm.{k}"])
+                state.setdefault(f"object_norm.{k}", getattr(policy.object_norm, k))
+            policy.load_state_dict(state)
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
             raise CheckpointError(f"not a behaviour prior file: {type(e).__name__}: {e}", str(path)) from e
         return cls(policy, config)
@@ -129,9 +163,19 @@ def fit_prior(
     act = torch.as_tensor(batch.action, dtype=torch.float32)
     policy.obs_norm.set(obs.mean(0), obs.std(0, correction=0))
     policy.act_norm.set(act.mean(0), act.std(0, correction=0))
+    if policy.sees_object:
+        rel = obs[:, OBJECT] - obs[:, FLANGE]
+        policy.object_norm.set(rel.mean(0), rel.std(0, correction=0))
     tgt_np, valid_np = chunk_targets(batch, config.chunk)
-    tgt = policy.act_norm(torch.as_tensor(tgt_np, dtype=torch.float32))  # (N, H, 22)
     valid = torch.as_tensor(valid_np, dtype=torch.float32).unsqueeze(-1)  # (N, H, 1)
+    tgt = policy.to_targets(obs, torch.as_tensor(tgt_np, dtype=torch.float32))  # (N, H, 22)
+    if config.relative:  # the statistics of the valid offsets
+        n_valid = valid.sum().clamp_min(1.0)
+        t_mean = (tgt * valid).sum((0, 1)) / n_valid
+        policy.target_norm.set(t_mean, (((tgt - t_mean) ** 2 * valid).sum((0, 1)) / n_valid).sqrt())
+    else:
+        policy.target_norm.load_state_dict(policy.act_norm.state_dict())
+    tgt = policy.target_norm(tgt)
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     losses: list[float] = []
     policy.train()

@@ -443,6 +443,55 @@ def test_prior_fits_ensembles_and_round_trips(data, tmp_path):
     assert not any(p.requires_grad for p in p2.policy.parameters())
 
 
+def test_relative_prior_predicts_flange_offsets_and_round_trips(data, tmp_path):
+    cfg = replace(small_config().prior, relative=True)
+    prior, losses = fit_prior(data, cfg, seed=0)
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+    net = prior.policy
+    assert net.sees_object and net.net[0].in_features == OBS_DIM + 3
+    obs = torch.as_tensor(data.obs[:5], dtype=torch.float32)
+    with torch.no_grad():
+        rel = (obs[:, 36:39] - obs[:, 14:17] - net.object_norm.mean) / net.object_norm.std
+        assert torch.allclose(net.features(obs)[:, OBS_DIM:], rel)
+        out = net(obs) * net.target_norm.std + net.target_norm.mean  # (5, H, 22): offsets | absolute
+        chunk = net.actions(obs)
+    assert torch.allclose(chunk[..., :3], out[..., :3] + obs[:, None, 14:17], atol=1e-6)
+    assert torch.allclose(chunk[..., 3:], out[..., 3:])
+    assert torch.allclose(net.to_targets(obs, chunk), out, atol=1e-6)
+    # the target statistics are the offsets': the arm's mean offset is small against the flange position itself
+    assert net.target_norm.mean[:3].abs().max() < 0.1 < float(net.act_norm.mean[:3].abs().max())
+    prior.save(tmp_path / "prior.pt")
+    p2 = BehaviourPrior.load(tmp_path / "prior.pt")
+    assert p2.config.relative and np.allclose(p2.predict_chunk(data.obs[0]), prior.predict_chunk(data.obs[0]))
+
+
+def test_relative_prior_generalises_a_reach_to_new_goals():
+    """The synthetic reach's target is x + 0.15 (goal - x): linear in the object's offset from the flange, which
+    the relative prior sees, so on goals it was not fit on it lands closer than the absolute prior."""
+    train_set, test_set = synthetic_batch(episodes=4, steps=30, seed=3), synthetic_batch(episodes=8, steps=30, seed=4)
+    errs = {}
+    for relative in (False, True):
+        prior, _ = fit_prior(train_set, replace(small_config().prior, relative=relative, steps=400), seed=0)
+        pred = np.stack([prior.predict_chunk(o)[0, :3] for o in test_set.obs])
+        errs[relative] = float(np.median(np.linalg.norm(pred - test_set.action[:, :3], axis=1)))
+    assert errs[True] < 0.5 * errs[False], errs
+
+
+def test_prior_file_from_before_relative_loads(data, tmp_path):
+    from learning.checkpoint import load_torch, save_torch
+
+    prior, _ = fit_prior(data, replace(small_config().prior, steps=5), seed=0)
+    assert torch.equal(prior.policy.target_norm.std, prior.policy.act_norm.std)  # absolute: the actions' scale
+    prior.save(tmp_path / "new.pt")
+    blob = load_torch(tmp_path / "new.pt")
+    del blob["config"]["relative"]
+    blob["state_dict"] = {k: v for k, v in blob["state_dict"].items() if not k.startswith(("target_", "object_"))}
+    save_torch(blob, tmp_path / "old.pt")
+    old = BehaviourPrior.load(tmp_path / "old.pt")
+    assert not old.config.relative
+    assert np.allclose(old.predict_chunk(data.obs[0]), prior.predict_chunk(data.obs[0]))
+
+
 def test_missing_prior_actions_filled_by_the_prior(data):
     prior, _ = fit_prior(data, replace(small_config().prior, steps=5), seed=0)
     nan_batch = replace(data, prior_action=np.full_like(data.prior_action, np.nan))
