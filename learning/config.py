@@ -135,7 +135,7 @@ class PriorConfig:
     ensemble_m: float = 0.01  # temporal-ensembling weights exp(-m * i), i = 0 the oldest prediction (ACT)
     # True: the chunk's flange positions are predicted relative to the flange at issue time, and the net also
     # sees the object's offset from the flange (task state [0:3] minus flange position); see `learning.prior`
-    relative: bool = False
+    relative: bool = True
 
 
 @dataclass(frozen=True)

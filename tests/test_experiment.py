@@ -133,6 +133,15 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     with pytest.raises(ConfigError, match=r"steps: 120 -> 121.*only seeds, first_seed, methods"):
         run_ladder(dataclasses.replace(cfg, steps=121), tmp_path)
     assert run_ladder(dataclasses.replace(cfg, methods=("bc",)), tmp_path)["success"][0]["method"] == "bc"
+    # A config.json from before `prior_relative` is read as what those runs did (absolute prior targets), so a
+    # resume with today's default is refused.
+    from tools.experiment import load_ladder_config
+
+    conf = tmp_path / "config.json"
+    conf.write_text(json.dumps({k: v for k, v in json.loads(conf.read_text()).items() if k != "prior_relative"}))
+    assert load_ladder_config(tmp_path).prior_relative is False
+    with pytest.raises(ConfigError, match=r"prior_relative: False -> True"):
+        run_ladder(cfg, tmp_path)
 
 
 def test_ladder_config_errors() -> None:

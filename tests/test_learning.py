@@ -444,7 +444,8 @@ def test_prior_fits_ensembles_and_round_trips(data, tmp_path):
 
 
 def test_relative_prior_predicts_flange_offsets_and_round_trips(data, tmp_path):
-    cfg = replace(small_config().prior, relative=True)
+    cfg = small_config().prior
+    assert cfg.relative  # (the default)
     prior, losses = fit_prior(data, cfg, seed=0)
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
     net = prior.policy
@@ -480,7 +481,7 @@ def test_relative_prior_generalises_a_reach_to_new_goals():
 def test_prior_file_from_before_relative_loads(data, tmp_path):
     from learning.checkpoint import load_torch, save_torch
 
-    prior, _ = fit_prior(data, replace(small_config().prior, steps=5), seed=0)
+    prior, _ = fit_prior(data, replace(small_config().prior, steps=5, relative=False), seed=0)
     assert torch.equal(prior.policy.target_norm.std, prior.policy.act_norm.std)  # absolute: the actions' scale
     prior.save(tmp_path / "new.pt")
     blob = load_torch(tmp_path / "new.pt")

@@ -296,7 +296,7 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
         methods=tuple(a.methods) if a.methods else None, bf16=resolve_bf16("fp32" if a.fp32 else a.precision),
         alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale,
-        arm_mode=a.arm_mode, carry_keep=a.carry_keep,
+        arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -515,6 +515,11 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument(
         "--carry-keep", type=float, help="increment arm residual: share of the carried offset kept per step (default 1)"
     )
+    la.add_argument(
+        "--prior-targets", choices=["flange", "absolute"], default="flange",
+        help="the behaviour prior's arm targets: relative to the flange, seeing the object's offset from it "
+        "(default), or absolute (the ladders before 2026-12-17)",
+    )  # fmt: skip
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)
     la.set_defaults(func=_cmd_experiment_ladder)

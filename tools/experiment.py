@@ -58,6 +58,9 @@ class LadderConfig:
     steps: int = 8000  # online transitions per (seed, method) [paper app:protocol: ~8,000 for pick and drawer]
     demos: int | None = None  # successful demonstrations per seed [paper: 15-30]; None: `default_demos(task)`
     prior_steps: int = 2000
+    # the prior's arm targets: relative to the flange, seeing the object's offset (`PriorConfig.relative`), or
+    # absolute (every ladder before 2026-12-17; a config.json without this field is read as absolute)
+    prior_relative: bool = True
     eval_episodes: int | None = None  # None: 30 for pick tasks, 20 for the drawer [paper]
     ablations: bool = False
     jobs: int = 2
@@ -176,7 +179,9 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     synergy = fit_synergies(batch, lc.residual.synergies)
     synergy.save(sdir / "synergy.npz")
     torch.manual_seed(seed)
-    prior, losses = fit_prior(batch, dataclasses.replace(lc.prior, steps=cfg.prior_steps), seed)
+    prior, losses = fit_prior(
+        batch, dataclasses.replace(lc.prior, steps=cfg.prior_steps, relative=cfg.prior_relative), seed
+    )
     prior.save(sdir / "prior.pt")
     info = {
         "seed": seed,
@@ -385,9 +390,17 @@ def _log(msg: str) -> None:
 RESUME_FREE = ("seeds", "first_seed", "methods", "ablations", "jobs")
 
 
+#: Fields added to LadderConfig since the first ladders, and what the runs before them did.
+_OLD_DEFAULTS: dict[str, Any] = {"prior_relative": False}
+
+
+def _with_old_defaults(raw: dict[str, Any]) -> dict[str, Any]:
+    return {**_OLD_DEFAULTS, **raw}
+
+
 def load_ladder_config(out: str | Path) -> LadderConfig:
     """The config a ladder run in `out` recorded (config.json; JSON lists back to tuples)."""
-    raw: dict[str, Any] = json.loads((Path(out) / "config.json").read_text())
+    raw: dict[str, Any] = _with_old_defaults(json.loads((Path(out) / "config.json").read_text()))
     if raw.get("methods"):
         raw["methods"] = tuple(raw["methods"])
     return LadderConfig(**raw)
@@ -398,6 +411,7 @@ def _check_resume(cfg: LadderConfig, out: Path) -> None:
     old = _read_json(out / "config.json")
     if old is None or not (any((out / "cells").glob("*.json")) or any(out.glob("seed*/prepared.json"))):
         return
+    old = _with_old_defaults(old)
     new = dataclasses.asdict(cfg)
     changed = {k: (old.get(k), v) for k, v in new.items() if k not in RESUME_FREE and k in old and old[k] != v}
     if changed:

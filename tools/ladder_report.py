@@ -264,7 +264,8 @@ def _markdown(r: dict[str, Any]) -> str:
         f"Command: `{' '.join(r['command'])}`",
         "",
         f"Seeds {cfg['seeds']} (from {cfg['first_seed']}), {cfg['steps']} online transitions per cell, "
-        f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps, "
+        f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps "
+        f"({'flange-relative' if cfg.get('prior_relative') else 'absolute'} arm targets), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
         f"rollouts per cell (pedal disabled). Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
         "",
