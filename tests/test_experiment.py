@@ -157,6 +157,25 @@ def test_ladder_config_errors() -> None:
         LadderConfig(arm_scale=0.0)
 
 
+def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import tools.experiment as ex
+    from tools.cli import main
+
+    seen: list[LadderConfig] = []
+
+    def fake_run(cfg: LadderConfig, out, command=None):  # type: ignore[no-untyped-def]
+        seen.append(cfg)
+        (Path(out) / "report.md").write_text("")
+        return {"success": []}
+
+    monkeypatch.setattr(ex, "run_ladder", fake_run)
+    for flag, relative in ((["--prior-targets", "absolute"], False), ([], True)):
+        assert main(["experiment", "ladder", "--task", "pick_cube", *flag, "--output", str(tmp_path)]) == 1
+        assert seen[-1].prior_relative is relative
+    with pytest.raises(SystemExit):  # argparse names the valid choices
+        main(["experiment", "ladder", "--prior-targets", "object", "--output", str(tmp_path)])
+
+
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]
     from types import SimpleNamespace
 
