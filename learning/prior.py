@@ -31,10 +31,9 @@ from learning.checkpoint import load_torch, save_torch
 from learning.config import PriorConfig
 from learning.networks import ACTION_DIM, Normalizer
 from retarget.errors import CheckpointError, InvalidInputError
-from teleop.observation import ROBOT_OBS_DIM
+from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
 from teleop.record.reader import TransitionBatch
 
-FLANGE = slice(14, 17)  # flange position in the observation (`teleop.observation`) [m]
 OBJECT = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # the task state's first three entries: the object's position [m]
 
 
@@ -60,7 +59,7 @@ class ChunkPolicy(nn.Module):
     def features(self, obs: Tensor) -> Tensor:
         x = self.obs_norm(obs)
         if self.sees_object:
-            x = torch.cat([x, self.object_norm(obs[:, OBJECT] - obs[:, FLANGE])], dim=1)
+            x = torch.cat([x, self.object_norm(obs[:, OBJECT] - obs[:, FLANGE_POS])], dim=1)
         return x
 
     def forward(self, obs: Tensor) -> Tensor:
@@ -70,14 +69,14 @@ class ChunkPolicy(nn.Module):
         """Denormalised absolute chunk (B, H, 22)."""
         out = self(obs) * self.target_norm.std + self.target_norm.mean
         if self.relative:
-            out = torch.cat([out[..., :3] + obs[:, None, FLANGE], out[..., 3:]], dim=-1)
+            out = torch.cat([out[..., :3] + obs[:, None, FLANGE_POS], out[..., 3:]], dim=-1)
         return out
 
     def to_targets(self, obs: Tensor, chunk: Tensor) -> Tensor:
         """Absolute action chunks (N, H, 22) -> what the net predicts (flange offsets when relative), unnormalised."""
         if not self.relative:
             return chunk
-        return torch.cat([chunk[..., :3] - obs[:, None, FLANGE], chunk[..., 3:]], dim=-1)
+        return torch.cat([chunk[..., :3] - obs[:, None, FLANGE_POS], chunk[..., 3:]], dim=-1)
 
 
 def chunk_targets(batch: TransitionBatch, chunk: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -164,7 +163,7 @@ def fit_prior(
     policy.obs_norm.set(obs.mean(0), obs.std(0, correction=0))
     policy.act_norm.set(act.mean(0), act.std(0, correction=0))
     if policy.sees_object:
-        rel = obs[:, OBJECT] - obs[:, FLANGE]
+        rel = obs[:, OBJECT] - obs[:, FLANGE_POS]
         policy.object_norm.set(rel.mean(0), rel.std(0, correction=0))
     tgt_np, valid_np = chunk_targets(batch, config.chunk)
     valid = torch.as_tensor(valid_np, dtype=torch.float32).unsqueeze(-1)  # (N, H, 1)

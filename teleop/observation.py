@@ -17,6 +17,7 @@ from teleop.action import matrix_to_rotvec
 from teleop.interfaces import ArmState, HandState
 
 ROBOT_OBS_DIM = 36
+FLANGE_POS = slice(14, 17)  # the flange position's entries [m]
 
 
 def build_observation(
@@ -26,7 +27,7 @@ def build_observation(
     obs = np.empty(ROBOT_OBS_DIM + k)
     obs[0:7] = arm.q
     obs[7:14] = arm.dq
-    obs[14:17] = arm.T_base_ee[:3, 3]
+    obs[FLANGE_POS] = arm.T_base_ee[:3, 3]
     obs[17:20] = matrix_to_rotvec(R_reset.T @ arm.T_base_ee[:3, :3])
     obs[20:36] = hand.q
     if task_state is not None:
