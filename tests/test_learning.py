@@ -466,6 +466,15 @@ def test_relative_prior_predicts_flange_offsets_and_round_trips(data, tmp_path):
     assert p2.config.relative and np.allclose(p2.predict_chunk(data.obs[0]), prior.predict_chunk(data.obs[0]))
 
 
+def test_relative_prior_without_a_task_state(data):
+    """A robot-only observation (36,): offsets from the flange, no object input."""
+    robot_only = replace(data, obs=data.obs[:, :36], next_obs=data.next_obs[:, :36])
+    prior, _ = fit_prior(robot_only, replace(small_config().prior, steps=20), seed=0)
+    assert not prior.policy.sees_object and prior.policy.net[0].in_features == 36
+    chunk = prior.predict_chunk(robot_only.obs[0])
+    assert chunk.shape == (prior.config.chunk, 22) and np.isfinite(chunk).all()
+
+
 def test_relative_prior_generalises_a_reach_to_new_goals():
     """The synthetic reach's target is x + 0.15 (goal - x): linear in the object's offset from the flange, which
     the relative prior sees, so on goals it was not fit on it lands closer than the absolute prior."""
