@@ -70,6 +70,8 @@ class LoopConfig:
             raise ConfigError(f"duration_s must be > 0, got {self.duration_s}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise ConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {self.realtime_priority}")
+        if self.horizon is not None and self.horizon < 1:
+            raise ConfigError(f"horizon must be >= 1 step (20 Hz) or None for the task's, got {self.horizon}")
 
 
 class TeleopLoop:

@@ -11,8 +11,10 @@ import pytest
 from retarget.convention import Q_MAX, Q_MIN
 from retarget.errors import ConfigError
 from teleop.devices import DevicesConfig
+from teleop.episode import Outcome
 from teleop.errors import DeviceConnectionError
 from teleop.franka import FrankyArm
+from teleop.loop import LoopConfig
 from teleop.scripted_operator import OperatorSchedule
 from teleop.sink import ListSink
 from tools.cli import main
@@ -41,6 +43,24 @@ def test_scripted_run_takes_over_and_labels() -> None:
     human = [tr for tr in sink.transitions if tr.label == 1]
     assert all(tr.policy_action is not None for tr in human)
     assert any(not np.allclose(tr.action, tr.policy_action) for tr in human)
+
+
+def test_horizon_override_ends_episodes() -> None:
+    """`TeleopRunConfig.horizon` (CLI --horizon) replaces the task's episode length: 10 steps = 0.5 s."""
+    sink = ListSink()
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=1.6, horizon=10), sink)
+    ends = [e[3] for e in sink.episodes if e[0] == "end"]
+    assert len(ends) >= 3 and set(ends[:-1]) == {Outcome.TIMEOUT.value}, ends
+    assert ends[-1] in (Outcome.TIMEOUT.value, Outcome.ABORTED.value)  # the run's end cut the last one short
+    steps = np.bincount([tr.episode for tr in sink.transitions])
+    assert list(steps[:-1]) == [10] * (len(steps) - 1) and 0 < steps[-1] <= 10, steps
+    assert [tr.truncated for tr in sink.transitions if tr.episode == 0] == [False] * 9 + [True]
+    assert report.outcomes["timeout"] == ends.count(Outcome.TIMEOUT.value)
+    for bad in (0, -5):
+        with pytest.raises(ConfigError, match="horizon must be >= 1"):
+            TeleopRunConfig(horizon=bad)
+        with pytest.raises(ConfigError, match="horizon must be >= 1"):
+            LoopConfig(horizon=bad)
 
 
 def test_cli_teleop_and_bench_loop(tmp_path, capsys) -> None:

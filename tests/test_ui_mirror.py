@@ -337,7 +337,10 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
     from tools.bench_ui import timing_window
     from tools.teleop_run import TeleopRunConfig
 
-    ui = BackgroundUI(TeleopRunConfig(duration_s=None, record=str(tmp_path)), UIRunConfig(mirror=MirrorConfig(port=0)))
+    # An episode horizon longer than the test: on a loaded machine a click can take seconds to reach the
+    # server, and an episode timing out in between would add an episode to the recording.
+    run_config = TeleopRunConfig(duration_s=None, record=str(tmp_path), horizon=100_000)
+    ui = BackgroundUI(run_config, UIRunConfig(mirror=MirrorConfig(port=0)))
     running = contextlib.ExitStack()  # (closed in the finally below, around the whole browser session)
     s = running.enter_context(ui)
     loop, app, state = s.loop, s.app, s.state

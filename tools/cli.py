@@ -110,6 +110,7 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
         calibration=a.calibration,
         scripted=a.scripted,
         duration_s=duration,
+        horizon=a.horizon,
         realtime_priority=a.rt_priority,
         cpu_affinity=None if a.cpu is None else (a.cpu,),
         record=a.record,
@@ -412,6 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--calibration", help="operator calibration JSON (default: nominal)")
     t.add_argument("--scripted", action="store_true", help="a scripted operator works the stand-ins")
     t.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    t.add_argument("--horizon", type=int, help="episode length in 20 Hz steps (default: the task's, tab:workspace)")
     t.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority for the loop thread (root/CAP_SYS_NICE)")
     t.add_argument("--cpu", type=int, help="pin the loop thread to this CPU (keep the browser on the others)")
     t.add_argument("--policy", metavar="RUN", help="a `whirl train` run folder drives AUTONOMOUS (default: scripted)")

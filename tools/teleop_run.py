@@ -35,6 +35,7 @@ class TeleopRunConfig:
     scripted: bool = False  # scripted operator on the stand-ins (needs every device a stand-in)
     schedule: OperatorSchedule = field(default_factory=OperatorSchedule)
     duration_s: float | None = None
+    horizon: int | None = None  # episode length in 20 Hz steps (None: the task's, tab:workspace)
     realtime_priority: int | None = None
     cpu_affinity: tuple[int, ...] | None = None  # pin the loop thread, e.g. (0,)
     record: str | None = None  # directory: one MCAP session file per run
@@ -45,6 +46,8 @@ class TeleopRunConfig:
 
     def __post_init__(self) -> None:
         task_spec(self.task)
+        if self.horizon is not None and self.horizon < 1:
+            raise ConfigError(f"horizon must be >= 1 step (20 Hz) or None for the task's, got {self.horizon}")
         if self.scripted and self.devices.replay is not None:
             raise ConfigError("--scripted and --replay both drive the loop: choose one")
         if self.scripted and "real" in (self.devices.glove, self.devices.spacemouse, self.devices.pedal):
@@ -119,6 +122,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
             mux_config=config.mux,
             config=LoopConfig(
                 duration_s=config.duration_s,
+                horizon=config.horizon,
                 realtime_priority=config.realtime_priority,
                 cpu_affinity=config.cpu_affinity,
             ),

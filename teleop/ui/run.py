@@ -211,6 +211,7 @@ def run_with_ui(
             mux_config=run_config.mux,
             config=LoopConfig(
                 duration_s=run_config.duration_s,
+                horizon=run_config.horizon,
                 realtime_priority=run_config.realtime_priority,
                 cpu_affinity=run_config.cpu_affinity,
             ),
