@@ -17,7 +17,12 @@ from teleop.action import matrix_to_rotvec
 from teleop.interfaces import ArmState, HandState
 
 ROBOT_OBS_DIM = 36
-FLANGE_POS = slice(14, 17)  # the flange position's entries [m]
+ARM_Q = slice(0, 7)  # arm joint positions [rad]
+ARM_DQ = slice(7, 14)  # arm joint velocities [rad/s]
+FLANGE_POS = slice(14, 17)  # the flange position [m]
+FLANGE_ROT = slice(17, 20)  # the flange orientation, rotation vector from the reset orientation [rad]
+HAND_Q = slice(20, 36)  # hand joint positions [rad]
+TASK_STATE = slice(ROBOT_OBS_DIM, None)
 
 
 def build_observation(
@@ -25,11 +30,11 @@ def build_observation(
 ) -> NDArray[np.float64]:
     k = 0 if task_state is None else len(task_state)
     obs = np.empty(ROBOT_OBS_DIM + k)
-    obs[0:7] = arm.q
-    obs[7:14] = arm.dq
+    obs[ARM_Q] = arm.q
+    obs[ARM_DQ] = arm.dq
     obs[FLANGE_POS] = arm.T_base_ee[:3, 3]
-    obs[17:20] = matrix_to_rotvec(R_reset.T @ arm.T_base_ee[:3, :3])
-    obs[20:36] = hand.q
+    obs[FLANGE_ROT] = matrix_to_rotvec(R_reset.T @ arm.T_base_ee[:3, :3])
+    obs[HAND_Q] = hand.q
     if task_state is not None:
-        obs[36:] = task_state
+        obs[TASK_STATE] = task_state
     return obs

@@ -29,6 +29,7 @@ from teleop.devices import DevicesConfig, open_devices
 from teleop.episode import Outcome
 from teleop.loop import LoopConfig, TeleopLoop
 from teleop.mux import Policy, PolicyOutput, Transition
+from teleop.observation import FLANGE_POS, FLANGE_ROT, HAND_Q
 from teleop.record.recorder import SessionMetadata, SessionRecorder, session_path
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
 from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task
@@ -44,9 +45,9 @@ class HoldPolicy:
 
     def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
         a = np.empty(ACTION_DIM)
-        a[ARM_POS] = obs[14:17]
-        a[ARM_ROT] = obs[17:20]
-        a[HAND] = obs[20:36]
+        a[ARM_POS] = obs[FLANGE_POS]
+        a[ARM_ROT] = obs[FLANGE_ROT]
+        a[HAND] = obs[HAND_Q]
         return PolicyOutput(a, prior_action=None)
 
 
