@@ -134,8 +134,16 @@ class PriorConfig:
     steps: int = 2000
     ensemble_m: float = 0.01  # temporal-ensembling weights exp(-m * i), i = 0 the oldest prediction (ACT)
     # True: the chunk's flange positions are predicted relative to the flange at issue time, and the net also
-    # sees the object's offset from the flange (task state [0:3] minus flange position); see `learning.prior`
+    # sees the offsets from the flange of the task state's 3-D positions starting at `objects`; see `learning.prior`
     relative: bool = True
+    # where those positions start in the task state (`teleop.observation.TASK_STATE_POSITIONS`: the
+    # long-horizon task's handle and cube are (0, 4)); ignored without a task state or when not relative
+    objects: tuple[int, ...] = (0,)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "objects", tuple(int(i) for i in self.objects))  # (a JSON list back to a tuple)
+        if any(i < 0 for i in self.objects) or len(set(self.objects)) != len(self.objects):
+            raise ConfigError(f"objects must be distinct task-state indices >= 0, got {self.objects}")
 
 
 @dataclass(frozen=True)

@@ -7,11 +7,12 @@ temporal ensemble: the H predictions for the current step, oldest first, weighte
 oldest, m = `PriorConfig.ensemble_m` = 0.01), normalised. `reset()` per episode.
 
 `PriorConfig.relative` (flange-relative arm targets): the net predicts each chunk step's flange position as an
-offset from the flange position at issue time (`obs[14:17]`, `teleop.observation`) and sees one more input, the
-object's offset from the flange (task state `obs[36:39]` minus `obs[14:17]`, when the observation has a task
-state). A grasp then reads "go to the object plus a fixed offset" wherever the object was placed, which a net
-fit to a few demonstrations learns more easily than the absolute map object pose -> flange target. Orientation
-and hand targets stay absolute; `actions` returns absolute targets either way (the offsets plus the issuing
+offset from the flange position at issue time (`obs[14:17]`, `teleop.observation`) and sees, as more inputs,
+each task-state position's offset from the flange (`PriorConfig.objects`: the object's `obs[36:39]` minus
+`obs[14:17]`; the long-horizon task's handle and cube), when the observation has a task state. A grasp then
+reads "go to the object plus a fixed offset" wherever the object was placed, which a net fit to a few
+demonstrations learns more easily than the absolute map object pose -> flange target. Orientation and hand
+targets stay absolute; `actions` returns absolute targets either way (the offsets plus the issuing
 flange position), so the temporal ensemble and everything downstream see the same action space.
 """
 
@@ -30,11 +31,9 @@ from torch import Tensor, nn
 from learning.checkpoint import load_torch, save_torch
 from learning.config import PriorConfig
 from learning.networks import ACTION_DIM, Normalizer
-from retarget.errors import CheckpointError, InvalidInputError
+from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
 from teleop.record.reader import TransitionBatch
-
-OBJECT = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # the task state's first three entries: the object's position [m]
 
 
 class ChunkPolicy(nn.Module):
@@ -43,23 +42,40 @@ class ChunkPolicy(nn.Module):
     def __init__(self, obs_dim: int, config: PriorConfig) -> None:
         super().__init__()
         self.obs_dim, self.chunk, self.relative = obs_dim, config.chunk, config.relative
-        self.sees_object = config.relative and obs_dim >= OBJECT.stop
+        # the task-state positions it measures from the flange: none without a task state (a robot-only obs)
+        self.objects = config.objects if config.relative and obs_dim > ROBOT_OBS_DIM else ()
+        beyond = [i for i in self.objects if ROBOT_OBS_DIM + i + 3 > obs_dim]
+        if beyond:
+            raise ConfigError(
+                f"prior objects {beyond} reach past the task state ({obs_dim - ROBOT_OBS_DIM} entries); "
+                f"valid starts: 0..{obs_dim - ROBOT_OBS_DIM - 3}"
+            )
+        self._object_idx = torch.tensor([[ROBOT_OBS_DIM + i + j for j in range(3)] for i in self.objects]).view(-1)
         self.obs_norm = Normalizer(obs_dim)
         self.act_norm = Normalizer(ACTION_DIM)  # the demonstrations' absolute actions (the agent's a_bc scale)
         self.target_norm = Normalizer(ACTION_DIM)  # what the net predicts (= act_norm unless relative)
-        self.object_norm = Normalizer(3)  # object minus flange (used when `sees_object`)
+        self.object_norm = Normalizer(3 * max(1, len(self.objects)))  # positions minus flange (with `objects`)
         layers: list[nn.Module] = []
-        d = obs_dim + (3 if self.sees_object else 0)
+        d = obs_dim + 3 * len(self.objects)
         for _ in range(config.depth):
             layers += [nn.Linear(d, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU()]
             d = config.hidden
         layers.append(nn.Linear(d, config.chunk * ACTION_DIM))
         self.net = nn.Sequential(*layers)
 
+    @property
+    def sees_object(self) -> bool:
+        return bool(self.objects)
+
+    def object_offsets(self, obs: Tensor) -> Tensor:
+        """(B, 3 n): each of the n task-state positions minus the flange position [m]."""
+        flange = obs[:, FLANGE_POS].repeat(1, len(self.objects))
+        return obs[:, self._object_idx] - flange
+
     def features(self, obs: Tensor) -> Tensor:
         x = self.obs_norm(obs)
-        if self.sees_object:
-            x = torch.cat([x, self.object_norm(obs[:, OBJECT] - obs[:, FLANGE_POS])], dim=1)
+        if self.objects:
+            x = torch.cat([x, self.object_norm(self.object_offsets(obs))], dim=1)
         return x
 
     def forward(self, obs: Tensor) -> Tensor:
@@ -162,8 +178,8 @@ def fit_prior(
     act = torch.as_tensor(batch.action, dtype=torch.float32)
     policy.obs_norm.set(obs.mean(0), obs.std(0, correction=0))
     policy.act_norm.set(act.mean(0), act.std(0, correction=0))
-    if policy.sees_object:
-        rel = obs[:, OBJECT] - obs[:, FLANGE_POS]
+    if policy.objects:
+        rel = policy.object_offsets(obs)
         policy.object_norm.set(rel.mean(0), rel.std(0, correction=0))
     tgt_np, valid_np = chunk_targets(batch, config.chunk)
     valid = torch.as_tensor(valid_np, dtype=torch.float32).unsqueeze(-1)  # (N, H, 1)

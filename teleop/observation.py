@@ -5,7 +5,8 @@
 - `[14:17]` flange position, base frame [m];  `[17:20]` flange orientation, rotation vector relative to
   the task's reset orientation [rad] (the same parameterisation as the action);
 - `[20:36]` hand joint positions `q_leap` [rad];
-- `[36:]`   task state (object poses, drawer opening ...), from the task when there is one.
+- `[36:]`   task state (object poses, drawer opening ...), from the task when there is one; where in it the
+  3-D positions lie (object, handle), per task: `TASK_STATE_POSITIONS`.
 """
 
 from __future__ import annotations
@@ -23,6 +24,17 @@ FLANGE_POS = slice(14, 17)  # the flange position [m]
 FLANGE_ROT = slice(17, 20)  # the flange orientation, rotation vector from the reset orientation [rad]
 HAND_Q = slice(20, 36)  # hand joint positions [rad]
 TASK_STATE = slice(ROBOT_OBS_DIM, None)
+
+#: Per task, where in its task state a 3-D position [m] (base frame) starts: pick tasks the object (pose (7,),
+#: position first), the drawer its handle (then the opening), the long-horizon task the handle and, at 4,
+#: the cube (`teleop.sim`: each task's `state()`; a test checks them against the simulator).
+TASK_STATE_POSITIONS: dict[str, tuple[int, ...]] = {
+    "pick_cube": (0,),
+    "pick_lego": (0,),
+    "pick_place": (0,),
+    "pull_drawer": (0,),
+    "long_horizon": (0, 4),
+}
 
 
 def build_observation(

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from learning.config import PriorConfig
 from retarget.errors import ConfigError
 from teleop.sim.stage import STAGES
 from tools.experiment import LadderConfig, quick, run_ladder
@@ -142,6 +143,11 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert load_ladder_config(tmp_path).prior_relative is False
     with pytest.raises(ConfigError, match=r"prior_relative: False -> True"):
         run_ladder(cfg, tmp_path)
+    # Likewise `prior_objects`: read as (0,), which is pick_cube's own, so it alone does not block a resume.
+    conf.write_text(json.dumps({k: v for k, v in json.loads(conf.read_text()).items() if k != "prior_objects"}))
+    assert load_ladder_config(tmp_path).prior_objects == (0,)
+    with pytest.raises(ConfigError, match=r"holds a ladder run with other settings \(prior_relative: False -> True\);"):
+        run_ladder(cfg, tmp_path)
 
 
 def test_ladder_config_errors() -> None:
@@ -174,6 +180,18 @@ def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         assert seen[-1].prior_relative is relative
     with pytest.raises(SystemExit):  # argparse names the valid choices
         main(["experiment", "ladder", "--prior-targets", "object", "--output", str(tmp_path)])
+    # The positions the prior measures from the flange: the task's by default, or as given.
+    for task, flag, objects in (
+        ("long_horizon", [], (0, 4)), ("pull_drawer", [], (0,)), ("long_horizon", ["--prior-objects", "0"], (0,)),
+        ("pick_cube", ["--prior-objects", "0,4"], (0, 4)),
+    ):  # fmt: skip
+        assert main(["experiment", "ladder", "--task", task, *flag, "--output", str(tmp_path)]) == 1
+        assert seen[-1].prior_objects == objects
+        assert seen[-1].prior_config(PriorConfig()).objects == objects
+    with pytest.raises(SystemExit):
+        main(["experiment", "ladder", "--prior-objects", "0,x", "--output", str(tmp_path)])
+    with pytest.raises(ConfigError, match="objects must be distinct task-state indices >= 0"):
+        LadderConfig(prior_objects=(0, 0))
 
 
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]

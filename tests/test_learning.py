@@ -31,6 +31,7 @@ from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay, mix_counts, prior_actions
 from learning.synergy import SynergyBasis, fit_synergies, fit_synergies_from_postures
 from learning.synthetic import OBS_DIM, synthetic_batch
+from retarget.errors import ConfigError
 
 T = torch.tensor
 
@@ -473,6 +474,36 @@ def test_relative_prior_without_a_task_state(data):
     assert not prior.policy.sees_object and prior.policy.net[0].in_features == 36
     chunk = prior.predict_chunk(robot_only.obs[0])
     assert chunk.shape == (prior.config.chunk, 22) and np.isfinite(chunk).all()
+
+
+def test_relative_prior_sees_several_task_state_positions(data, tmp_path):
+    """`PriorConfig.objects` (0, 4): the offsets from the flange of task-state positions [0:3] and [4:7] (the
+    long-horizon task's handle and cube), normalised each; kept by save/load; a start past the state is refused."""
+    extra = data.obs[:, 36:39] + np.array([0.1, -0.2, 0.05])  # a second "object", at task state [4:7]
+    obs7 = np.concatenate([data.obs, np.full((len(data), 1), 0.3), extra], axis=1)  # task state (7,)
+    nxt7 = np.concatenate([data.next_obs, np.full((len(data), 1), 0.3), extra], axis=1)
+    batch = replace(data, obs=obs7, next_obs=nxt7)
+    cfg = replace(small_config().prior, steps=30, objects=(0, 4))
+    prior, _ = fit_prior(batch, cfg, seed=0)
+    net = prior.policy
+    assert net.objects == (0, 4) and net.net[0].in_features == 36 + 7 + 6
+    o = torch.as_tensor(obs7[:5], dtype=torch.float32)
+    want = torch.cat([o[:, 36:39] - o[:, 14:17], o[:, 40:43] - o[:, 14:17]], dim=1)  # by hand: (5, 6)
+    assert torch.allclose(net.object_offsets(o), want)
+    with torch.no_grad():
+        assert torch.allclose(net.features(o)[:, 43:], (want - net.object_norm.mean) / net.object_norm.std)
+    assert torch.allclose(net.object_norm.mean, want.new_tensor((obs7[:, [36, 37, 38, 40, 41, 42]] - np.tile(
+        obs7[:, 14:17], 2)).mean(0)), atol=1e-5)  # fmt: skip
+    prior.save(tmp_path / "prior.pt")
+    p2 = BehaviourPrior.load(tmp_path / "prior.pt")
+    assert p2.config.objects == (0, 4) and np.allclose(p2.predict_chunk(obs7[0]), prior.predict_chunk(obs7[0]))
+    with pytest.raises(
+        ConfigError, match=r"prior objects \[5\] reach past the task state \(7 entries\); valid starts: 0..4"
+    ):
+        fit_prior(batch, replace(cfg, objects=(0, 5)), seed=0)
+    for bad in ((-1,), (0, 0)):
+        with pytest.raises(ConfigError, match="objects must be distinct task-state indices >= 0"):
+            PriorConfig(objects=bad)
 
 
 def test_relative_prior_generalises_a_reach_to_new_goals():

@@ -8,6 +8,7 @@ import pytest
 
 from retarget.errors import ConfigError
 from teleop.episode import Outcome
+from teleop.observation import TASK_STATE_POSITIONS
 from teleop.record import schema as S
 from teleop.record.reader import read_session
 from teleop.sim.pick_expert import (
@@ -20,6 +21,7 @@ from teleop.sim.pick_expert import (
     evaluate_expert,
     run_episode,
 )
+from teleop.sim.registry import SIMULATED_TASKS, sim_scene, sim_task
 from teleop.sim.rig import SimRig
 from teleop.sim.tasks import GRASP_OFFSET_M, TASK_STATE_DIM, PickCube
 from teleop.workspace import task_spec
@@ -126,3 +128,20 @@ def test_expert_commands_and_config() -> None:
     for bad in ({"speed_scale": 0.0}, {"approach_noise_m": -0.01}, {"grasp_blend": 1.5}, {"close_steps": 0}):
         with pytest.raises(ConfigError):
             PickExpertConfig(**bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", SIMULATED_TASKS)
+def test_task_state_positions_are_simulator_positions(name: str) -> None:
+    """`TASK_STATE_POSITIONS` (what the relative prior measures from the flange): each names three entries of the
+    task's state that are, in the arm's base frame, the position of a body or a site of the simulator."""
+    rig = SimRig(sim_scene(name))
+    task = sim_task(rig, task_spec(name), seed=1)
+    assert task is not None
+    task.reset()
+    mujoco.mj_forward(rig.model, rig.data)
+    state = task.state()
+    T = rig.arm._T_base_world
+    points = np.concatenate([rig.data.xpos, rig.data.site_xpos]) @ T[:3, :3].T + T[:3, 3]  # (bodies + sites, 3)
+    for i in TASK_STATE_POSITIONS[name]:
+        gap = np.linalg.norm(points - state[i : i + 3], axis=1).min()
+        assert gap < 1e-9, (name, i, state)

@@ -44,6 +44,24 @@ def test_synergies_prior_train_resume(sessions, tmp_path, capsys) -> None:
     assert json.loads((run / "config.json").read_text())["learner"]["bf16"] is native_bf16()  # --precision auto
 
 
+def test_prior_measures_the_sessions_task_positions(sessions, tmp_path) -> None:
+    """The relative prior sees the positions of the recorded task (`TASK_STATE_POSITIONS`): the cube's for
+    pick_cube, the handle's and the cube's for long_horizon."""
+    from learning.prior import BehaviourPrior
+
+    lh = tmp_path / "lh"
+    run_teleop(TeleopRunConfig(scripted=True, duration_s=1.5, task="long_horizon", record=str(lh)))
+    for d, objects, task_dim in ((sessions, (0,), 7), (lh, (0, 4), 11)):
+        out = tmp_path / f"{d.name}.pt"
+        assert main(["train", "prior", "--sessions", str(d), "--output", str(out), "--steps", "3"]) == 0
+        net = BehaviourPrior.load(out).policy
+        assert net.objects == objects and net.net[0].in_features == 36 + task_dim + 3 * len(objects)
+    run = tmp_path / "run"
+    assert main(["train", "--sessions", str(lh), "--method", "bc", "--prior-steps", "3", "--steps", "1",
+                 "--output", str(run)]) == 0  # fmt: skip
+    assert json.loads((run / "config.json").read_text())["learner"]["prior"]["objects"] == [0, 4]
+
+
 def test_train_precision_is_recorded_and_checked(sessions, tmp_path) -> None:
     args = ["train", "--sessions", str(sessions), "--method", "resfit", "--prior-steps", "5", "--steps", "2"]
     assert main([*args, "--precision", "bf16", "--output", str(tmp_path / "b")]) == 0

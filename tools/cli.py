@@ -288,6 +288,13 @@ def _cmd_demos(a: argparse.Namespace) -> int:
     return 0 if rep.successes >= a.n else 1
 
 
+def _int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, e.g. 0,4; got {text!r}") from None
+
+
 def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
     from learning.precision import resolve_bf16
     from tools.experiment import LadderConfig, quick, run_ladder
@@ -298,6 +305,7 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         methods=tuple(a.methods) if a.methods else None, bf16=resolve_bf16("fp32" if a.fp32 else a.precision),
         alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale,
         arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
+        prior_objects=a.prior_objects,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -521,6 +529,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--prior-targets", choices=["flange", "absolute"], default="flange",
         help="the behaviour prior's arm targets: relative to the flange, seeing the object's offset from it "
         "(default), or absolute (the ladders before 2026-12-17)",
+    )  # fmt: skip
+    la.add_argument(
+        "--prior-objects", type=_int_tuple, metavar="I[,I...]",
+        help="with flange targets: where in the task state the positions the prior measures from the flange "
+        "start (default: the task's, e.g. long_horizon 0,4: handle and cube; the ladders before 2026-12-18: 0)",
     )  # fmt: skip
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)

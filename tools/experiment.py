@@ -37,6 +37,7 @@ from learning.checkpoint import write_text_atomic
 from retarget.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
+    from learning.config import PriorConfig
     from tools.sim_session import EpisodeLog
 
 LADDER = ("bc", "resfit", "residual_rl", "whirl")
@@ -61,6 +62,9 @@ class LadderConfig:
     # the prior's arm targets: relative to the flange, seeing the object's offset (`PriorConfig.relative`), or
     # absolute (every ladder before 2026-12-17; a config.json without this field is read as absolute)
     prior_relative: bool = True
+    # with prior_relative: where in the task state the positions it measures from the flange start (None: the
+    # task's, `teleop.observation.TASK_STATE_POSITIONS`; the ladders before 2026-12-18 used (0,) for every task)
+    prior_objects: tuple[int, ...] | None = None
     eval_episodes: int | None = None  # None: 30 for pick tasks, 20 for the drawer [paper]
     ablations: bool = False
     jobs: int = 2
@@ -85,6 +89,12 @@ class LadderConfig:
             raise ConfigError(f"task {self.task!r} is not simulated; choose one of {SIMULATED_TASKS}")
         if self.demos is None:  # resolved here, so the run's config.json records the number used
             object.__setattr__(self, "demos", default_demos(self.task))
+        from teleop.observation import TASK_STATE_POSITIONS
+
+        objects = TASK_STATE_POSITIONS[self.task] if self.prior_objects is None else self.prior_objects
+        from learning.config import PriorConfig
+
+        object.__setattr__(self, "prior_objects", PriorConfig(objects=objects).objects)  # validated; a tuple
         if self.bf16 is None:  # (likewise: a resume on a machine that resolves otherwise is refused)
             from learning.precision import native_bf16
 
@@ -114,6 +124,13 @@ class LadderConfig:
     def n_demos(self) -> int:
         assert self.demos is not None  # (resolved in __post_init__)
         return self.demos
+
+    def prior_config(self, base: PriorConfig) -> PriorConfig:
+        """The learner's prior config with this ladder's prior settings (the ladder and `prior-spread` fit so)."""
+        assert self.prior_objects is not None  # (resolved in __post_init__)
+        return dataclasses.replace(
+            base, steps=self.prior_steps, relative=self.prior_relative, objects=self.prior_objects
+        )
 
     @property
     def n_eval(self) -> int:
@@ -179,9 +196,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     synergy = fit_synergies(batch, lc.residual.synergies)
     synergy.save(sdir / "synergy.npz")
     torch.manual_seed(seed)
-    prior, losses = fit_prior(
-        batch, dataclasses.replace(lc.prior, steps=cfg.prior_steps, relative=cfg.prior_relative), seed
-    )
+    prior, losses = fit_prior(batch, cfg.prior_config(lc.prior), seed)
     prior.save(sdir / "prior.pt")
     info = {
         "seed": seed,
@@ -391,7 +406,7 @@ RESUME_FREE = ("seeds", "first_seed", "methods", "ablations", "jobs")
 
 
 #: Fields added to LadderConfig since the first ladders, and what the runs before them did.
-_OLD_DEFAULTS: dict[str, Any] = {"prior_relative": False}
+_OLD_DEFAULTS: dict[str, Any] = {"prior_relative": False, "prior_objects": [0]}
 
 
 def _with_old_defaults(raw: dict[str, Any]) -> dict[str, Any]:
@@ -412,7 +427,7 @@ def _check_resume(cfg: LadderConfig, out: Path) -> None:
     if old is None or not (any((out / "cells").glob("*.json")) or any(out.glob("seed*/prepared.json"))):
         return
     old = _with_old_defaults(old)
-    new = dataclasses.asdict(cfg)
+    new = json.loads(json.dumps(dataclasses.asdict(cfg)))  # (tuples as the JSON lists `old` holds)
     changed = {k: (old.get(k), v) for k, v in new.items() if k not in RESUME_FREE and k in old and old[k] != v}
     if changed:
         diff = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())

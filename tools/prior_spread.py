@@ -13,7 +13,6 @@ stdout with the successes of each fit.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -38,8 +37,7 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
     demos = load_transitions(sdir / "demos", outcomes=("success",))
     torch.manual_seed(fit_seed)  # (as the ladder's preparation does, with fit seed = seed)
-    pcfg = dataclasses.replace(LearnerConfig().prior, steps=cfg.prior_steps, relative=cfg.prior_relative)
-    prior, losses = fit_prior(demos, pcfg, fit_seed)
+    prior, losses = fit_prior(demos, cfg.prior_config(LearnerConfig().prior), fit_seed)
     agent = WhirlAgent(method_config("bc"), demos.obs.shape[1], SynergyBasis.load(sdir / "synergy.npz"), prior)
     ev, _, wall = _evaluate(cfg, seed, "bc", agent)
     s = ev["summary"]

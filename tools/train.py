@@ -20,13 +20,14 @@ import torch
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
-from learning.config import LearnerConfig, method_config
+from learning.config import LearnerConfig, PriorConfig, method_config
 from learning.precision import resolve_bf16
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis, fit_synergies
 from learning.tensorboard import ScalarWriter
 from retarget.errors import ConfigError, InvalidInputError
+from teleop.observation import TASK_STATE_POSITIONS
 from teleop.record.reader import TransitionBatch, load_transitions, session_files, session_metadata
 
 
@@ -40,6 +41,16 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> Transiti
     return batch
 
 
+def _task_objects(paths: list[str], prior: PriorConfig) -> PriorConfig:
+    """`prior` measuring the positions of the sessions' task (`TASK_STATE_POSITIONS`) from the flange; unchanged
+    when the sessions name no known task, or several."""
+    tasks = {session_metadata(f).get("task") for f in session_files(paths)}
+    task = tasks.pop() if len(tasks) == 1 else None
+    if task not in TASK_STATE_POSITIONS:
+        return prior
+    return dataclasses.replace(prior, objects=TASK_STATE_POSITIONS[task])
+
+
 def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
     basis = fit_synergies(_load(sessions), k)
     basis.save(output)
@@ -47,7 +58,7 @@ def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
 
 
 def train_prior(sessions: list[str], output: str, steps: int | None, seed: int) -> tuple[BehaviourPrior, list[float]]:
-    cfg = LearnerConfig().prior
+    cfg = _task_objects(sessions, LearnerConfig().prior)
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
     prior, losses = fit_prior(_load(sessions), cfg, seed)
@@ -86,6 +97,7 @@ def train(
             only_successes = ("success",)
     data = _load(sessions)
     demo_batch = _load(demos, only_successes) if demos else data
+    config = dataclasses.replace(config, prior=_task_objects(demos or sessions, config.prior))
     resolved = {"method": method, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)}
     write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"
