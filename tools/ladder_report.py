@@ -309,6 +309,7 @@ def _markdown(r: dict[str, Any]) -> str:
     stages = r.get("failure_stages") or {}
     if stages:
         from teleop.sim.operator import OperatorConfig
+        from teleop.sim.registry import LIFTED_M, OPENED_M
         from teleop.sim.stage import STAGES
 
         op = OperatorConfig()  # (the thresholds the stages are judged by, `teleop.sim.stage.StageProbe`)
@@ -318,7 +319,8 @@ def _markdown(r: dict[str, Any]) -> str:
             "",
             f"far: no hand link within {100 * op.miss_near_m:.0f} cm of the object; near: but never touching; "
             f"touched: but never held (>= {op.held_links} links); held: but never off its rest (pick: lifted "
-            "1.5 cm; drawer: opened 1 cm); lifted: held up, then a timeout or a drop (lost).",
+            f"{100 * LIFTED_M:.1f} cm; drawer: opened {100 * OPENED_M:.0f} cm); lifted: held up, then a timeout "
+            "or a drop (lost).",
             "",
             "| method | failed | " + " | ".join(STAGES) + " | lost |",
             "|---|---|" + "---|" * len(STAGES) + "---|",

@@ -161,6 +161,12 @@ def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
     raise ConfigError(f"no scripted expert for task {spec.name!r}; simulated: {SIMULATED_TASKS}")
 
 
+#: When the operator (and the stage probe) counts an object as off its rest: a pick's object lifted this far
+#: above its rest [m], a drawer opened this far [m].
+LIFTED_M = 0.015
+OPENED_M = 0.01
+
+
 def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
     from teleop.sim.operator import GraspWatch
 
@@ -174,7 +180,7 @@ def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
         lo, hi = task.placement_region()
 
         def lifted() -> bool:
-            return bool(task.state()[2] > rest_z + 0.015)
+            return bool(task.state()[2] > rest_z + LIFTED_M)
 
         def graspable() -> bool:  # on the table, where the hand can reach it (and, pick_place, not placed)
             p = task.state()[:3]
@@ -196,7 +202,7 @@ def operator_hooks(rig: SimRig, spec: TaskSpec, task: SimTask) -> OperatorHooks:
         handle = tuple(n for n in names if "handle" in n) or tuple(n for n in names if "drawer" in n)
 
         def opened() -> bool:
-            return bool(task.state()[3] > 0.01)
+            return bool(task.state()[3] > OPENED_M)
 
         return OperatorHooks(GraspWatch(rig, handle), de.MIRROR_POSTURES, opened, None)
     if spec.name == "long_horizon":
@@ -226,8 +232,8 @@ def _long_horizon_hooks(rig: SimRig, task: SimTask) -> OperatorHooks:
     def lifted() -> bool:
         if task.cube_in_drawer():
             return False
-        carried = float(task.cube_pos[2]) > task.riser_rest_z + 0.015
-        return carried or (task.stage == "pull" and task.opening > 0.01)
+        carried = float(task.cube_pos[2]) > task.riser_rest_z + LIFTED_M
+        return carried or (task.stage == "pull" and task.opening > OPENED_M)
 
     riser_xy, riser_half_xy = np.asarray(task.riser.center_xy), np.asarray(task.riser.size[:2]) / 2
 
