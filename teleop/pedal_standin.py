@@ -15,6 +15,7 @@ from __future__ import annotations
 import errno
 import heapq
 import itertools
+import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 
@@ -30,7 +31,10 @@ class InjectedInputDevice:
 
     `press`/`release`/`tap`/`repeat` schedule events (default: now); `bounces=n` adds n chatter cycles
     `bounce_interval_s` apart before the contact settles (press: down, up, down, ...; release: up, down, up, ...)
-    and the methods return the time the contact settles. `overflow()` drops everything pending and queues
+    and the methods return the time the contact settles. An edge asked for while the key's previous edge is
+    still bouncing starts once that one has settled (a foot cannot lift off a switch that is still closing:
+    otherwise a release asked for in the same instant as a press would settle first and leave the key down).
+    `overflow()` drops everything pending and queues
     SYN_DROPPED (as a kernel buffer overrun does); `active_keys()` then tells the truth. `unplug()` makes reads
     (and grab/ungrab) fail with ENODEV from its time on.
     """
@@ -53,6 +57,7 @@ class InjectedInputDevice:
         self._queue: list[tuple[float, int, int, int, int]] = []  # (t, seq, type, code, value)
         self._seq = itertools.count()
         self._level: dict[int, bool] = {}  # key state as of the events already due (what EVIOCGKEY reports)
+        self._edge: dict[int, tuple[float, float]] = {}  # per key, the (start, settle) times of the last edge
         self._unplug_t: float | None = None
         self.grabbed = False
         self.closed = False
@@ -76,11 +81,16 @@ class InjectedInputDevice:
         self, level: int, t: float | None, key: str | None, bounces: int, bounce_interval_s: float
     ) -> float:
         t = self._now(t)
+        code = self.key if key is None else key_code(key)
+        start, settled = self._edge.get(code, (math.inf, -math.inf))
+        if start <= t < settled:
+            t = settled
         for i in range(bounces):
             self.key_event(level, t + 2 * i * bounce_interval_s, key=key)
             self.key_event(1 - level, t + (2 * i + 1) * bounce_interval_s, key=key)
         settle = t + 2 * bounces * bounce_interval_s
         self.key_event(level, settle, key=key)
+        self._edge[code] = (t, settle)
         return settle
 
     def press(

@@ -76,6 +76,20 @@ def test_bounce_burst_counts_one_press():
         assert sum(1 for a, b in itertools.pairwise(states) if b.pressed != a.pressed) == 2
 
 
+def test_release_in_the_instant_of_a_bouncing_press_ends_up():
+    """A release asked for while the press still bounces (the simulated operator pressed on the tick an episode
+    ended, and let go at its end) starts once the press settled, so the pedal ends up, not stuck down."""
+    clock, dev, pedal = make("momentary")
+    with pedal:
+        settled = dev.press(0.1, bounces=2)
+        assert dev.release(0.1, bounces=1) == pytest.approx(settled + 0.004)
+        clock.t = 0.5
+        s = pedal.read()
+        assert dev.active_keys() == [] and not s.pressed and not s.engaged
+        dev.press(0.6)  # edges after a settled one keep their times
+        assert dev.release(0.7) == 0.7
+
+
 def test_bounce_burst_drained_in_one_read_counts_one_press():
     clock, dev, pedal = make("toggle")
     with pedal:
