@@ -39,6 +39,10 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     # the evaluation measured how much of its range each learned residual used; bc's is the prior (none)
     usage = report["residual_usage"]
     assert set(usage) == {"resfit", "residual_rl", "whirl"} and usage["whirl"]["0"]["steps"] > 0
+    check = report["pedal_check"]
+    assert set(check) <= {"residual_rl", "whirl"}  # the methods with an operator at the pedal (if it pressed)
+    assert all(c["label_runs"] <= c["operator_presses"] for per in check.values() for c in per.values())
+    assert not check or "every run of labelled steps had a press." in (tmp_path / "report.md").read_text()
     assert 0.0 <= usage["whirl"]["0"]["arm_mean"] <= 1.0 and 0.0 <= usage["whirl"]["0"]["synergy_mean"] <= 1.5
     prepared_file = tmp_path / "seed0" / "prepared.json"
     bc = json.loads((tmp_path / "cells" / "bc_seed0.json").read_text())
@@ -148,6 +152,25 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert load_ladder_config(tmp_path).prior_objects == (0,)
     with pytest.raises(ConfigError, match=r"holds a ladder run with other settings \(prior_relative: False -> True\);"):
         run_ladder(cfg, tmp_path)
+
+
+def test_pedal_check_flags_label_runs_without_presses() -> None:
+    from tools.ladder_report import pedal_check
+
+    def cell(runs: list[int], presses: dict[str, int]) -> dict[str, object]:
+        return {"train": {"operator_takeovers": presses}, "train_episodes": [{"takeovers": n} for n in runs]}
+
+    cells = {
+        "resfit": {0: cell([0, 0], {"workspace": 0, "drop": 0, "miss": 0, "demo": 0})},  # operator off: not checked
+        "bc": {0: {"train": {}, "train_episodes": []}},  # not trained
+        "whirl": {
+            0: cell([1, 0, 2], {"workspace": 2, "drop": 1, "miss": 1, "demo": 0}),  # a press left no label: fine
+            1: cell([1, 1, 1, 1], {"workspace": 1, "drop": 0, "miss": 0, "demo": 0}),  # the pedal stayed down
+        },
+    }
+    assert pedal_check(cells, ["bc", "resfit", "whirl"]) == {
+        "whirl": {"0": {"label_runs": 3, "operator_presses": 4}, "1": {"label_runs": 4, "operator_presses": 1}}
+    }
 
 
 def test_ladder_config_errors() -> None:

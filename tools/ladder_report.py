@@ -216,6 +216,7 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
             targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= b["final_rho_k_mean"])
     report = {
         "failure_stages": failure_stages(cells, methods),
+        "pedal_check": pedal_check(cells, methods),
         "task": cfg.task,
         "config": dataclasses.asdict(cfg),
         "command": command or sys.argv,
@@ -240,6 +241,25 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+def pedal_check(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
+    """Per method and seed, training runs of human-labelled steps (takeovers as the recorded labels show them)
+    against the simulated operator's presses. Runs <= presses (a press shorter than a 20 Hz step leaves no
+    label; a release and a press inside one step merge two). More runs than presses: the pedal was down
+    without a press (the stand-in fault fixed in e78f8f8 left it down for the rest of a run)."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for m in methods:
+        for seed, c in sorted(cells[m].items()):
+            presses = c.get("train", {}).get("operator_takeovers")
+            if not presses:
+                continue
+            n_press = sum(v for k, v in presses.items() if k != "demo")
+            runs = sum(int(e.get("takeovers", 0)) for e in c.get("train_episodes", []))
+            if n_press == runs == 0:
+                continue  # nobody at the pedal (resfit), or nothing to do
+            out.setdefault(m, {})[str(seed)] = {"label_runs": runs, "operator_presses": n_press}
+    return out
 
 
 def failure_stages(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> dict[str, dict[str, int]]:
@@ -328,6 +348,19 @@ def _markdown(r: dict[str, Any]) -> str:
         for m, c in stages.items():
             row = " | ".join(str(c[st]) for st in STAGES)
             lines.append(f"| {LABELS.get(m, m)} | {c['failed']} | {row} | {c['lost']} |")
+    pedal = r.get("pedal_check") or {}
+    if pedal:
+        bad = [
+            f"{LABELS.get(m, m)} seed {s} ({c['label_runs']} runs, {c['operator_presses']} presses)"
+            for m, per in pedal.items()
+            for s, c in per.items()
+            if c["label_runs"] > c["operator_presses"]
+        ]
+        lines += [
+            "",
+            "Pedal check (training takeovers in the labels against the simulated operator's presses): "
+            + ("every run of labelled steps had a press." if not bad else "MORE RUNS THAN PRESSES: " + "; ".join(bad)),
+        ]
     if r["targets"]:
         lines += ["", "## The issue's targets", ""]
         lines += [f"- {k}: {'met' if v else 'NOT met' if v is not None else 'n/a'}" for k, v in r["targets"].items()]
