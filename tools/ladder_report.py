@@ -278,9 +278,10 @@ def failure_stages(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> 
 
 def _prior_targets(cfg: dict[str, Any]) -> str:
     if not cfg.get("prior_relative"):
-        return "absolute"
+        return "absolute arm targets"
     objects = cfg.get("prior_objects") or [0]  # (a config.json from before `prior_objects`: the object at 0)
-    return f"flange-relative, seeing task-state position(s) {', '.join(map(str, objects))} from the flange"
+    at = ", ".join(map(str, objects))
+    return f"flange-relative arm targets, the task-state positions at {at} seen from the flange"
 
 
 def _markdown(r: dict[str, Any]) -> str:
@@ -292,7 +293,7 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         f"Seeds {cfg['seeds']} (from {cfg['first_seed']}), {cfg['steps']} online transitions per cell, "
         f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps "
-        f"({_prior_targets(cfg)} arm targets), "
+        f"({_prior_targets(cfg)}), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
         f"rollouts per cell (pedal disabled). Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
         "",
