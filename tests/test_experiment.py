@@ -173,6 +173,20 @@ def test_pedal_check_flags_label_runs_without_presses() -> None:
     }
 
 
+def test_failure_phases_tally_the_failed_rollouts_by_task_stage() -> None:
+    from tools.ladder_report import failure_phases
+
+    def ep(outcome: str, phase: str = "") -> dict[str, str]:
+        return {"outcome": outcome, "phase": phase}
+
+    cells = {
+        "bc": {0: {"eval_episodes": [ep("success", "done"), ep("timeout", "place"), ep("failure", "pull")]},
+               1: {"eval_episodes": [ep("timeout", "place"), ep("timeout", "close")]}},
+        "whirl": {0: {"eval_episodes": [ep("timeout")]}},  # a task without stages: nothing to tally
+    }  # fmt: skip
+    assert failure_phases(cells, ["bc", "whirl"]) == {"bc": {"place": 2, "pull": 1, "close": 1}}
+
+
 def test_ladder_config_errors() -> None:
     with pytest.raises(Exception, match="not simulated"):
         LadderConfig(task="open_door")  # not a task of the paper: not simulated

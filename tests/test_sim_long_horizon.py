@@ -408,6 +408,7 @@ def test_operator_rescues_a_cube_dropped_back_onto_the_riser_and_releases_once_i
     first, last = _one_takeover(labels)
     ep = rep.episodes[0]
     assert ep.takeovers == 1 and ep.human_steps == last - first + 1
+    assert ep.phase in ("place", "close", "done")  # the task's own stage at the end: past the pull
     z = np.array([t.obs[_CUBE][2] for t in items])
     rest, tol = policy.rest_z, LongHorizonConfig().rest_tol_m
     # The policy had opened the drawer and lifted the cube before it let go; nobody stepped in meanwhile.

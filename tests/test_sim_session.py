@@ -84,6 +84,7 @@ def test_autonomous_session_is_faster_than_real_time_and_deterministic() -> None
     H = task_spec("pick_cube").horizon
     assert [e.steps for e in rep.episodes] == [H] and rep.episodes[0].outcome == "timeout"
     assert rep.transitions == H and rep.episodes[0].human_steps == 0
+    assert rep.episodes[0].phase == ""  # a pick task has no stages of its own
     assert rep.sim_s == pytest.approx(H / 20.0, abs=0.1)
     assert rep.sim_s / rep.wall_s > 1.0  # faster than the 20 Hz robot
     assert all(not t.label_available for t in items)  # the pedal is not read: labels unavailable

@@ -217,6 +217,7 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
     report = {
         "failure_stages": failure_stages(cells, methods),
         "pedal_check": pedal_check(cells, methods),
+        "failure_phases": failure_phases(cells, methods),
         "task": cfg.task,
         "config": dataclasses.asdict(cfg),
         "command": command or sys.argv,
@@ -241,6 +242,19 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+def failure_phases(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> dict[str, dict[str, int]]:
+    """Per method, pooled over seeds: the failed evaluation rollouts by the task's own stage at their end
+    (`EpisodeRecord.phase`: long_horizon's pull | place | close), for tasks that have stages."""
+    out: dict[str, dict[str, int]] = {}
+    for m in methods:
+        for c in cells[m].values():
+            for e in c.get("eval_episodes", []):
+                if e["outcome"] != "success" and e.get("phase"):
+                    out.setdefault(m, {}).setdefault(e["phase"], 0)
+                    out[m][e["phase"]] += 1
+    return out
 
 
 def pedal_check(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
@@ -349,6 +363,12 @@ def _markdown(r: dict[str, Any]) -> str:
         for m, c in stages.items():
             row = " | ".join(str(c[st]) for st in STAGES)
             lines.append(f"| {LABELS.get(m, m)} | {c['failed']} | {row} | {c['lost']} |")
+    phases = r.get("failure_phases") or {}
+    if phases:
+        per = "; ".join(
+            f"{LABELS.get(m, m)}: " + ", ".join(f"{k} {n}" for k, n in sorted(c.items())) for m, c in phases.items()
+        )
+        lines += ["", f"The failed rollouts by the task's own stage at their end: {per}."]
     pedal = r.get("pedal_check") or {}
     if pedal:
         bad = [

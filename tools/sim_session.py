@@ -32,7 +32,7 @@ from teleop.mux import Policy, PolicyOutput, Transition
 from teleop.observation import FLANGE_POS, FLANGE_ROT, HAND_Q
 from teleop.record.recorder import SessionMetadata, SessionRecorder, session_path
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
-from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task
+from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task, task_phase
 from teleop.sim.rig import SimRig
 from teleop.sim.stage import StageProbe
 from teleop.sink import LoopSink, TeeSink
@@ -62,6 +62,8 @@ class EpisodeRecord:
     stage: str = ""
     stage_steps: dict[str, int] = field(default_factory=dict)  # the step each stage was first reached
     lost: bool = False  # held up at some step, no longer at the last (a drop)
+    # the task's own stage at the episode's end, where it has stages (long_horizon: pull | place | close | done)
+    phase: str = ""
 
 
 class EpisodeLog(LoopSink):
@@ -80,6 +82,7 @@ class EpisodeLog(LoopSink):
         self._takeovers = 0
         self.loop: TeleopLoop | None = None
         self.probe: StageProbe | None = None
+        self.phase: Callable[[], str] | None = None  # the task's stage (read at the episode's end, before the reset)
 
     def transition(self, tr: Transition) -> None:
         self.transitions += 1
@@ -92,8 +95,9 @@ class EpisodeLog(LoopSink):
 
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
         st = self.probe.finish(outcome is Outcome.SUCCESS) if self.probe is not None else None
-        stage = () if st is None else (st.furthest, st.first_step, st.lost)
-        self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers, *stage))
+        stage = ("", {}, False) if st is None else (st.furthest, st.first_step, st.lost)
+        phase = "" if self.phase is None else self.phase()
+        self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers, *stage, phase))
         self._u, self._takeovers, self._pressed_before = 0, 0, False
         if self.on_episode is not None:
             self.on_episode(self)
@@ -189,6 +193,7 @@ def run_sim_session(
         expert = sim_expert(spec, seed=config.seed + 1000, noisy=config.expert_noise)
         hooks = operator_hooks(rig, spec, task)
         log.probe = StageProbe(hooks.watch, hooks.lifted, config.operator_config)
+        log.phase = task_phase(task)
         operator = SimulatedOperator(
             d, rig, spec, task.state, expert, hooks.watch, role=config.role, config=config.operator_config,
             seed=config.seed + 2000, mirror_postures=hooks.mirror_postures,

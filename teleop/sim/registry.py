@@ -161,6 +161,15 @@ def sim_expert(spec: TaskSpec, seed: int = 0, noisy: bool = True) -> Expert:
     raise ConfigError(f"no scripted expert for task {spec.name!r}; simulated: {SIMULATED_TASKS}")
 
 
+def task_phase(task: SimTask) -> Callable[[], str] | None:
+    """The task's own stage, for tasks that have stages (long_horizon: pull | place | close | done), else None."""
+    from teleop.sim.long_horizon import LongHorizon
+
+    if isinstance(task, LongHorizon):
+        return lambda: task.stage
+    return None
+
+
 #: When the operator (and the stage probe) counts an object as off its rest: a pick's object lifted this far
 #: above its rest [m], a drawer opened this far [m].
 LIFTED_M = 0.015
