@@ -34,9 +34,9 @@ class InjectedInputDevice:
     and the methods return the time the contact settles. An edge asked for while the key's previous edge is
     still bouncing starts once that one has settled (a foot cannot lift off a switch that is still closing:
     otherwise a release asked for in the same instant as a press would settle first and leave the key down).
-    `overflow()` drops everything pending and queues
-    SYN_DROPPED (as a kernel buffer overrun does); `active_keys()` then tells the truth. `unplug()` makes reads
-    (and grab/ungrab) fail with ENODEV from its time on.
+    `overflow()` drops everything pending and queues SYN_DROPPED (as a kernel buffer overrun does);
+    `active_keys()` then tells the truth. `unplug()` makes reads (and grab/ungrab) fail with ENODEV from its
+    time on.
     """
 
     def __init__(
