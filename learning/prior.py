@@ -54,7 +54,8 @@ class ChunkPolicy(nn.Module):
         self.obs_norm = Normalizer(obs_dim)
         self.act_norm = Normalizer(ACTION_DIM)  # the demonstrations' absolute actions (the agent's a_bc scale)
         self.target_norm = Normalizer(ACTION_DIM)  # what the net predicts (= act_norm unless relative)
-        self.object_norm = Normalizer(3 * max(1, len(self.objects)))  # positions minus flange (with `objects`)
+        # positions minus flange (with `objects`); 3 entries when unused, the size absolute priors were saved with
+        self.object_norm = Normalizer(3 * max(1, len(self.objects)))
         layers: list[nn.Module] = []
         d = obs_dim + 3 * len(self.objects)
         for _ in range(config.depth):

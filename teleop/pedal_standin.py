@@ -69,10 +69,13 @@ class InjectedInputDevice:
     def _push(self, t: float, type_: int, code: int, value: int) -> None:
         heapq.heappush(self._queue, (t, next(self._seq), type_, code, value))
 
+    def _code(self, key: str | None) -> int:
+        return self.key if key is None else key_code(key)
+
     def key_event(self, value: int, t: float | None = None, *, key: str | None = None) -> None:
         """One key event frame (MSC_SCAN, EV_KEY value, SYN_REPORT) at time `t`."""
         t = self._now(t)
-        code = self.key if key is None else key_code(key)
+        code = self._code(key)
         self._push(t, ecodes.EV_MSC, ecodes.MSC_SCAN, _MSC_SCAN_BASE + code)
         self._push(t, ecodes.EV_KEY, code, value)
         self._push(t, ecodes.EV_SYN, ecodes.SYN_REPORT, 0)
@@ -81,7 +84,7 @@ class InjectedInputDevice:
         self, level: int, t: float | None, key: str | None, bounces: int, bounce_interval_s: float
     ) -> float:
         t = self._now(t)
-        code = self.key if key is None else key_code(key)
+        code = self._code(key)
         start, settled = self._edge.get(code, (math.inf, -math.inf))
         if start <= t < settled:
             t = settled

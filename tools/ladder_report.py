@@ -16,6 +16,7 @@ import json
 import platform
 import subprocess
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -249,11 +250,10 @@ def failure_phases(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> 
     (`EpisodeRecord.phase`: long_horizon's pull | place | close), for tasks that have stages."""
     out: dict[str, dict[str, int]] = {}
     for m in methods:
-        for c in cells[m].values():
-            for e in c.get("eval_episodes", []):
-                if e["outcome"] != "success" and e.get("phase"):
-                    out.setdefault(m, {}).setdefault(e["phase"], 0)
-                    out[m][e["phase"]] += 1
+        eps = (e for c in cells[m].values() for e in c.get("eval_episodes", []))
+        tally = Counter(e["phase"] for e in eps if e["outcome"] != "success" and e.get("phase"))
+        if tally:
+            out[m] = dict(tally)
     return out
 
 
@@ -293,8 +293,7 @@ def failure_stages(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> 
 def _prior_targets(cfg: dict[str, Any]) -> str:
     if not cfg.get("prior_relative"):
         return "absolute arm targets"
-    objects = cfg.get("prior_objects") or [0]  # (a config.json from before `prior_objects`: the object at 0)
-    at = ", ".join(map(str, objects))
+    at = ", ".join(map(str, cfg["prior_objects"]))  # (resolved: `LadderConfig`, old runs via its old defaults)
     return f"flange-relative arm targets, the task-state positions at {at} seen from the flange"
 
 

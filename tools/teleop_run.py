@@ -46,8 +46,7 @@ class TeleopRunConfig:
 
     def __post_init__(self) -> None:
         task_spec(self.task)
-        if self.horizon is not None and self.horizon < 1:
-            raise ConfigError(f"horizon must be >= 1 step (20 Hz) or None for the task's, got {self.horizon}")
+        LoopConfig(horizon=self.horizon)  # (validates it, as the loop will)
         if self.scripted and self.devices.replay is not None:
             raise ConfigError("--scripted and --replay both drive the loop: choose one")
         if self.scripted and "real" in (self.devices.glove, self.devices.spacemouse, self.devices.pedal):
