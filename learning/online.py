@@ -33,6 +33,7 @@ from learning.prior import BehaviourPrior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis
 from retarget.errors import ConfigError
+from teleop.action import ACTION_DIM, ARM, HAND
 from teleop.episode import Outcome
 from teleop.mux import PolicyOutput, Transition
 from teleop.record.reader import load_transitions, session_files
@@ -227,12 +228,29 @@ def add_pairs(replay: Replay, pairs: list[tuple[Transition, Transition]]) -> int
     return len(pairs)
 
 
+#: The parts of the residual an `AgentPolicy` can keep: the arm's 6 and the hand's 16 action dimensions.
+RESIDUAL_PARTS = ("arm", "hand")
+
+
 class AgentPolicy(LoopSink):
     """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks). Also a sink:
-    each step's executed action reaches the agent (`WhirlAgent.observe_executed`)."""
+    each step's executed action reaches the agent (`WhirlAgent.observe_executed`).
 
-    def __init__(self, agent: WhirlAgent, deterministic: bool = False) -> None:
+    `parts` keeps only those parts of the residual (`RESIDUAL_PARTS`) and drops the rest: the action is the base
+    plus the kept dimensions of (a - base), for asking which part of a trained residual helps or hurts."""
+
+    def __init__(self, agent: WhirlAgent, deterministic: bool = False, parts: tuple[str, ...] = RESIDUAL_PARTS) -> None:
+        bad = [p for p in parts if p not in RESIDUAL_PARTS]
+        if bad or len(set(parts)) != len(parts):
+            raise ConfigError(f"residual parts must be distinct names from {RESIDUAL_PARTS}, got {parts}")
         self.agent, self.deterministic = agent, deterministic
+        self.parts = tuple(parts)
+        keep = np.zeros(ACTION_DIM)
+        if "arm" in parts:
+            keep[ARM] = 1.0
+        if "hand" in parts:
+            keep[HAND] = 1.0
+        self._keep = None if keep.all() else keep  # (22,) 1 where the residual is kept; None: all of it
 
     def reset(self) -> None:
         self.agent.reset()
@@ -240,6 +258,8 @@ class AgentPolicy(LoopSink):
     def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
         with torch.no_grad():
             a, a_bc = self.agent.act(obs, deterministic=self.deterministic)
+        if self._keep is not None:
+            a = a_bc + self._keep * (a - a_bc)
         return PolicyOutput(a, a_bc)
 
     def transition(self, tr: Transition) -> None:

@@ -321,6 +321,14 @@ def _cmd_experiment_prior_spread(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
+    from tools.residual_parts import residual_parts
+
+    for r in residual_parts(a.output, tuple(a.methods or ()), a.jobs)["cells"]:
+        print(f"{r['method']} seed {r['seed']} {r['variant']}: {r['successes']}/{r['episodes']}")
+    return 0
+
+
 def _cmd_experiment_diagnose(a: argparse.Namespace) -> int:
     from tools.ladder_diagnose import diagnose
 
@@ -548,6 +556,15 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--fits", type=int, default=6, help="fit seeds 0 .. fits-1 per prepared seed")
     ps.add_argument("--jobs", type=int, default=2, help="worker processes")
     ps.set_defaults(func=_cmd_experiment_prior_spread)
+    rp = exsub.add_parser(
+        "residual-parts",
+        help="evaluate each trained cell with only its arm residual, then only its hand residual (residual_parts.json)",
+    )
+    rp.add_argument("--output", required=True, help="the ladder's output folder")
+    trained = [m for m in LEARN_METHODS if m != "bc"]
+    rp.add_argument("--methods", nargs="+", choices=trained, help="default: every trained method there")
+    rp.add_argument("--jobs", type=int, default=2, help="worker processes")
+    rp.set_defaults(func=_cmd_experiment_residual_parts)
 
     g = sub.add_parser("glove", help="glove utilities")
     gsub = g.add_subparsers(dest="glove_command", required=True)

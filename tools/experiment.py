@@ -313,10 +313,12 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
 
 
-def _evaluate(cfg: LadderConfig, seed: int, method: str, agent: Any) -> tuple[dict[str, Any], dict[str, Any], float]:
+def _evaluate(
+    cfg: LadderConfig, seed: int, method: str, agent: Any, parts: tuple[str, ...] | None = None
+) -> tuple[dict[str, Any], dict[str, Any], float]:
     """The autonomous evaluation (pedal disabled, deterministic policy): ({"summary", "episodes"}, the residual's
-    use, wall time [s])."""
-    from learning.online import AgentPolicy
+    use, wall time [s]). `parts`: keep only those parts of the residual (`learning.online.RESIDUAL_PARTS`)."""
+    from learning.online import RESIDUAL_PARTS, AgentPolicy
     from learning.residual_usage import ResidualUsage
     from tools.sim_session import SimSessionConfig, run_sim_session
 
@@ -325,7 +327,7 @@ def _evaluate(cfg: LadderConfig, seed: int, method: str, agent: Any) -> tuple[di
     t1 = time.perf_counter()
     ev = run_sim_session(
         SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method),
-        AgentPolicy(agent, deterministic=True),
+        AgentPolicy(agent, deterministic=True, parts=RESIDUAL_PARTS if parts is None else parts),
         sinks=(usage,),
     )
     episodes = [dataclasses.asdict(e) for e in ev.episodes]
