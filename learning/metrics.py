@@ -3,7 +3,9 @@
 - per-episode intervention fraction u_i / T_i (u_i operator-controlled steps, T_i episode length);
 - step-weighted rolling-5 fraction rho_k = sum_{i=k-4..k} u_i / sum_{i=k-4..k} T_i; for k < 4 the window holds
   the episodes 0..k available so far;
-- Wilson score 95% interval of a success rate; one-sided Fisher exact p (method A succeeds more often than B).
+- Wilson score 95% interval of a success rate; one-sided Fisher exact p (method A succeeds more often than B);
+- for two policies run on the same rollouts (the same placements): the one-sided exact McNemar p, from the
+  discordant pairs only (A succeeded where B failed, and the reverse).
 """
 
 from __future__ import annotations
@@ -67,3 +69,15 @@ def fisher_one_sided(success_a: int, n_a: int, success_b: int, n_b: int) -> floa
     """One-sided Fisher exact p that A's success rate exceeds B's (H1: odds ratio > 1), uncorrected."""
     table = [[success_a, n_a - success_a], [success_b, n_b - success_b]]
     return float(stats.fisher_exact(table, alternative="greater").pvalue)
+
+
+def mcnemar_one_sided(only_a: int, only_b: int) -> float:
+    """One-sided exact McNemar p that A succeeds more often than B on paired rollouts: only_a rollouts where A
+    succeeded and B failed, only_b the reverse. Under H0 each discordant pair goes either way with probability
+    1/2, so p = P(X >= only_a), X ~ Binomial(only_a + only_b, 1/2); 1 with no discordant pair."""
+    if only_a < 0 or only_b < 0:
+        raise InvalidInputError(f"discordant counts must be >= 0, got {only_a} and {only_b}")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    return float(stats.binom.sf(only_a - 1, n, 0.5))

@@ -161,3 +161,27 @@ def test_arm_mode_errors() -> None:
         ResidualConfig(carry_max_m=0.0)
     with pytest.raises(ConfigError, match="arm_mode must be one of"):
         LadderConfig(arm_mode="delta")
+
+
+def test_agent_policy_keeps_only_the_asked_parts_of_the_residual() -> None:
+    from learning.online import RESIDUAL_PARTS
+    from teleop.action import ARM, HAND
+
+    agent = _agent("offset")
+    with torch.no_grad():  # a residual far from zero on every dimension, so dropping a part shows
+        agent.actor.net[-1].bias[:9].fill_(0.8)
+    obs = synthetic_batch(episodes=1, steps=2, seed=5).obs[0]
+    outs = {}
+    for parts in ((), ("arm",), ("hand",), RESIDUAL_PARTS):
+        agent.reset()
+        outs[parts] = AgentPolicy(agent, deterministic=True, parts=parts)(obs)
+    full, base = outs[RESIDUAL_PARTS].action, outs[RESIDUAL_PARTS].prior_action
+    assert np.abs(full - base)[ARM].min() > 1e-4 and np.abs(full - base)[HAND].max() > 1e-3
+    for parts, out in outs.items():
+        assert np.array_equal(out.prior_action, base)
+        assert np.allclose(out.action[ARM], (full if "arm" in parts else base)[ARM], atol=1e-12)
+        assert np.allclose(out.action[HAND], (full if "hand" in parts else base)[HAND], atol=1e-12)
+    with pytest.raises(ConfigError, match=r"residual parts must be distinct names from \('arm', 'hand'\)"):
+        AgentPolicy(agent, parts=("wrist",))
+    with pytest.raises(ConfigError, match="distinct"):
+        AgentPolicy(agent, parts=("arm", "arm"))

@@ -88,6 +88,43 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         assert r["cos_mean"] is None or -1.0 <= r["cos_mean"] <= 1.0
     with pytest.raises(Exception, match="no trained cells"):
         diagnose(tmp_path / "seed0")
+    # Every method of a seed is evaluated on the same placements, whatever the policy did before: the rollouts
+    # are paired, and the report says so and compares them pair by pair.
+    evals = {m: json.loads((tmp_path / "cells" / f"{m}_seed0.json").read_text())["eval_episodes"] for m in methods}
+    placed = {m: [e["placement"] for e in eps] for m, eps in evals.items()}
+    assert all(len(p) == 7 for p in placed["bc"]) and placed["bc"][0] != placed["bc"][1]  # the cube's pose
+    assert all(placed[m] == placed["bc"] for m in methods)
+    paired = {(c["a"], c["b"]): c for c in report["paired"]}
+    assert set(paired) == {("whirl", "residual_rl"), ("whirl", "bc"), ("residual_rl", "bc"), ("resfit", "bc"),
+                           ("whirl", "resfit")}  # fmt: skip
+    for (a, b), c in paired.items():
+        win = {m: [e["outcome"] == "success" for e in evals[m]] for m in (a, b)}
+        assert c["placements"] == "matched" and c["mismatched"] == 0
+        assert c["only_a"] == sum(x and not y for x, y in zip(win[a], win[b], strict=True))
+        assert c["only_a"] + c["only_b"] + c["both"] + c["neither"] == cfg.n_eval
+    assert "## Paired on the same rollouts" in (tmp_path / "report.md").read_text()
+    # Which part of each trained residual matters: the same rollouts with only the arm's, then only the hand's.
+    from tools.residual_parts import residual_parts
+
+    parts = {(r["method"], r["variant"]): r for r in residual_parts(tmp_path, jobs=2)["cells"]}
+    assert set(parts) == {(m, v) for m in ("resfit", "residual_rl", "whirl") for v in ("arm_only", "hand_only")}
+    for (m, v), r in parts.items():
+        assert r["episodes"] == cfg.n_eval and len(r["outcomes"]) == cfg.n_eval
+        dropped = r["residual_usage"]["synergy_mean" if v == "arm_only" else "arm_mean"]
+        assert dropped == pytest.approx(0.0, abs=1e-6), (m, v)  # the dropped part really is absent
+    with pytest.raises(ConfigError, match=r"no trained cells of \['whirl_ai0'\].*trained methods there"):
+        residual_parts(tmp_path, methods=("whirl_ai0",))
+    # The report rewritten from the cells shows it, keeping the run's command and versions.
+    from tools.ladder_report import rewrite_report
+
+    before_rewrite = json.loads((tmp_path / "report.json").read_text())
+    rewritten = rewrite_report(tmp_path)
+    assert all(rewritten[k] == before_rewrite[k] for k in ("versions", "command", "wall_s"))
+    assert rewritten["report_rewritten"]["git_commit"] and rewritten["success"] == report["success"]
+    assert [r["method"] for r in rewritten["residual_parts"]] == ["resfit", "residual_rl", "whirl"]
+    assert "## Which part of the residual" in (tmp_path / "report.md").read_text()
+    with pytest.raises(ConfigError, match="no report.json to rewrite"):
+        rewrite_report(tmp_path / "seed0")
     # The prior's fit-to-fit spread: fit seed 0 is the ladder's own prior (seed 0), so it reproduces the bc cell.
     from tools.prior_spread import prior_spread
 
@@ -171,6 +208,30 @@ def test_pedal_check_flags_label_runs_without_presses() -> None:
     assert pedal_check(cells, ["bc", "resfit", "whirl"]) == {
         "whirl": {"0": {"label_runs": 3, "operator_presses": 4}, "1": {"label_runs": 4, "operator_presses": 1}}
     }
+
+
+def test_paired_comparison_counts_pairs_and_checks_placements() -> None:
+    from tools.ladder_report import paired_comparison
+
+    def ep(ok: bool, place: list[float] | None = None) -> dict[str, object]:
+        return {"outcome": "success" if ok else "timeout", "placement": place or []}
+
+    cells = {
+        "whirl": {0: {"eval_episodes": [ep(True, [0.1]), ep(True, [0.2]), ep(False, [0.3]), ep(True, [0.4])]},
+                  1: {"eval_episodes": [ep(True), ep(False)]}},
+        "residual_rl": {0: {"eval_episodes": [ep(False, [0.1]), ep(True, [0.2]), ep(False, [0.3]), ep(False, [9.0])]},
+                        1: {"eval_episodes": [ep(False), ep(True)]},
+                        2: {"eval_episodes": [ep(True)]}},  # no whirl cell for seed 2: not paired
+    }  # fmt: skip
+    c = paired_comparison(cells, "whirl", "residual_rl")
+    # seed 0: the last rollouts were put elsewhere, so they are no pair; seed 1 recorded no placements
+    assert (c["only_a"], c["only_b"], c["both"], c["neither"], c["mismatched"]) == (2, 1, 1, 1, 1)
+    assert c["placements"] == "MISMATCHED" and c["mcnemar_one_sided"] == pytest.approx(0.5)  # P(X >= 2 | 3)
+    cells["whirl"][0]["eval_episodes"][3] = ep(True, [9.0])
+    c = paired_comparison(cells, "whirl", "residual_rl")
+    assert c["placements"] == "not recorded" and (c["only_a"], c["mismatched"]) == (3, 0)
+    del cells["whirl"][1], cells["residual_rl"][1]
+    assert paired_comparison(cells, "whirl", "residual_rl")["placements"] == "matched"
 
 
 def test_failure_phases_tally_the_failed_rollouts_by_task_stage() -> None:

@@ -23,6 +23,7 @@ from learning.metrics import (
     episode_counts,
     fisher_one_sided,
     intervention_fraction,
+    mcnemar_one_sided,
     rolling_intervention_fraction,
     wilson_interval,
 )
@@ -31,7 +32,7 @@ from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay, mix_counts, prior_actions
 from learning.synergy import SynergyBasis, fit_synergies, fit_synergies_from_postures
 from learning.synthetic import OBS_DIM, synthetic_batch
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, InvalidInputError
 
 T = torch.tensor
 
@@ -399,6 +400,15 @@ def test_episode_counts(data):
 def test_wilson_matches_paper_table(s, n, lo, hi):
     a, b = wilson_interval(s, n)
     assert (round(100 * a), round(100 * b)) == (lo, hi)
+
+
+def test_mcnemar_one_sided_against_the_binomial_tail():
+    assert mcnemar_one_sided(11, 1) == pytest.approx(13 / 4096)  # (C(12,11) + C(12,12)) / 2^12
+    assert mcnemar_one_sided(3, 0) == pytest.approx(1 / 8)
+    assert mcnemar_one_sided(2, 2) == pytest.approx(11 / 16)  # P(X >= 2 | 4) = (6 + 4 + 1) / 16
+    assert mcnemar_one_sided(0, 5) == 1.0 and mcnemar_one_sided(0, 0) == 1.0
+    with pytest.raises(InvalidInputError, match="discordant counts must be >= 0"):
+        mcnemar_one_sided(-1, 3)
 
 
 def test_fisher_one_sided():

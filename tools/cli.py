@@ -329,6 +329,14 @@ def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment_report(a: argparse.Namespace) -> int:
+    from tools.ladder_report import rewrite_report
+
+    rewrite_report(Path(a.output))
+    print((Path(a.output) / "report.md").read_text())
+    return 0
+
+
 def _cmd_experiment_diagnose(a: argparse.Namespace) -> int:
     from tools.ladder_diagnose import diagnose
 
@@ -565,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--methods", nargs="+", choices=trained, help="default: every trained method there")
     rp.add_argument("--jobs", type=int, default=2, help="worker processes")
     rp.set_defaults(func=_cmd_experiment_residual_parts)
+    rr = exsub.add_parser("report", help="rewrite a ladder's report from its cells (keeps its command and versions)")
+    rr.add_argument("--output", required=True, help="the ladder's output folder")
+    rr.set_defaults(func=_cmd_experiment_report)
 
     g = sub.add_parser("glove", help="glove utilities")
     gsub = g.add_subparsers(dest="glove_command", required=True)

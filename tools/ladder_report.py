@@ -23,7 +23,15 @@ from typing import Any
 
 import numpy as np
 
-from learning.metrics import fisher_one_sided, intervention_fraction, rolling_intervention_fraction, wilson_interval
+from learning.metrics import (
+    fisher_one_sided,
+    intervention_fraction,
+    mcnemar_one_sided,
+    rolling_intervention_fraction,
+    wilson_interval,
+)
+from retarget.errors import ConfigError
+from tools.residual_parts import parts_table
 
 COLORS = {"whirl": "#1f5fbf", "residual_rl": "#c0392b", "whirl_ai0": "#7d3c98", "resfit": "#7f8c8d", "bc": "#2c3e50"}
 LABELS = {
@@ -178,7 +186,26 @@ def _fmt(x: float | None, pct: bool = False) -> str:
     return f"{100 * x:.0f}%" if pct else f"{x:.3f}"
 
 
-def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list[str] | None = None) -> dict[str, Any]:
+def rewrite_report(out: Path) -> dict[str, Any]:
+    """`whirl experiment report`: report.md/json again from the cells as they are (new sections over old runs),
+    keeping the run's command, wall time and versions; `report_rewritten` names the code that rewrote it."""
+    from tools.experiment import load_ladder_config
+
+    out = Path(out)
+    old_file = out / "report.json"
+    if not old_file.is_file():
+        raise ConfigError(f"{out} has no report.json to rewrite: run `whirl experiment ladder --output {out}`")
+    old = json.loads(old_file.read_text())
+    return write_report(
+        out, load_ladder_config(out), old.get("wall_s"), old.get("command"),
+        versions=old.get("versions"), rewritten=_versions(),
+    )  # fmt: skip
+
+
+def write_report(
+    out: Path, cfg: Any, wall_s: float | None = None, command: list[str] | None = None,
+    versions: dict[str, str] | None = None, rewritten: dict[str, str] | None = None,
+) -> dict[str, Any]:  # fmt: skip
     out = Path(out)
     cells = load_cells(out)
     methods = [m for m in ("bc", "resfit", "residual_rl", "whirl", "whirl_ai0") if m in cells]
@@ -216,13 +243,16 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
         if a0 is not None and w["final_rho_k_mean"] is not None and b["final_rho_k_mean"]:
             targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= b["final_rho_k_mean"])
     report = {
+        "paired": [paired_comparison(cells, a, b) for a, b in PAIRS if a in cells and b in cells],
+        "residual_parts": parts_table(out, cells),  # (`whirl experiment residual-parts`, if it was run)
         "failure_stages": failure_stages(cells, methods),
         "pedal_check": pedal_check(cells, methods),
         "failure_phases": failure_phases(cells, methods),
         "task": cfg.task,
         "config": dataclasses.asdict(cfg),
         "command": command or sys.argv,
-        "versions": _versions(),
+        "versions": versions or _versions(),
+        "report_rewritten": rewritten,
         "wall_s": wall_s,
         "seeds": seeds_info,
         "prior_spread": spread,
@@ -243,6 +273,38 @@ def write_report(out: Path, cfg: Any, wall_s: float | None = None, command: list
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+#: The paired comparisons the report makes, (A, B): does A succeed where B fails more often than the reverse?
+PAIRS = (("whirl", "residual_rl"), ("whirl", "bc"), ("residual_rl", "bc"), ("resfit", "bc"), ("whirl", "resfit"))
+
+
+def paired_comparison(cells: dict[str, dict[int, Any]], a: str, b: str) -> dict[str, Any]:
+    """A against B on the same evaluation rollouts, pooled over their common seeds. The ladder evaluates every
+    method of a seed on the same placements (the evaluation's seed and the episode's index decide them), so
+    rollout i of A and of B are a pair; where both recorded their placements (`EpisodeRecord.placement`) they
+    are checked to be the same. -> the four counts, the one-sided exact McNemar p (A better) and the check:
+    "matched", "not recorded" (cells from before placements were recorded: paired by index) or "MISMATCHED"."""
+    only_a = only_b = both = neither = mismatched = unrecorded = 0
+    for seed in sorted(set(cells[a]) & set(cells[b])):
+        ea, eb = cells[a][seed].get("eval_episodes", []), cells[b][seed].get("eval_episodes", [])
+        for x, y in zip(ea, eb, strict=False):
+            pa, pb = x.get("placement"), y.get("placement")
+            if not pa or not pb:
+                unrecorded += 1
+            elif len(pa) != len(pb) or not np.allclose(pa, pb, rtol=0.0, atol=1e-9):
+                mismatched += 1
+                continue  # not a pair
+            sa, sb = x["outcome"] == "success", y["outcome"] == "success"
+            only_a += sa and not sb
+            only_b += sb and not sa
+            both += sa and sb
+            neither += not (sa or sb)
+    check = "MISMATCHED" if mismatched else "not recorded" if unrecorded else "matched"
+    return {
+        "a": a, "b": b, "only_a": only_a, "only_b": only_b, "both": both, "neither": neither,
+        "mismatched": mismatched, "placements": check, "mcnemar_one_sided": mcnemar_one_sided(only_a, only_b),
+    }  # fmt: skip
 
 
 def failure_phases(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> dict[str, dict[str, int]]:
@@ -326,6 +388,23 @@ def _markdown(r: dict[str, Any]) -> str:
     if f:
         per = ", ".join(f"seed {s}: {p:.3f}" for s, p in f["per_seed"].items())
         lines += ["", f"One-sided Fisher exact p, WHIRL vs Residual RL: pooled {f['pooled']:.4f} ({per})."]
+    paired = r.get("paired") or []
+    if paired:
+        lines += [
+            "",
+            "## Paired on the same rollouts (pooled over seeds)",
+            "",
+            "Every method of a seed is evaluated on the same placements, so rollout i of A and of B are a pair; "
+            "the one-sided exact McNemar p asks whether A succeeds where B fails more often than the reverse.",
+            "",
+            "| A vs B | A only | B only | both | neither | McNemar p (A > B) | placements |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for c in paired:
+            lines.append(
+                f"| {LABELS.get(c['a'], c['a'])} vs {LABELS.get(c['b'], c['b'])} | {c['only_a']} | {c['only_b']} "
+                f"| {c['both']} | {c['neither']} | {c['mcnemar_one_sided']:.4f} | {c['placements']} |"
+            )
     usage = r.get("residual_usage") or {}
     if any(usage.values()):
         lines += [
@@ -340,6 +419,20 @@ def _markdown(r: dict[str, Any]) -> str:
                 arm = ", ".join(f"{u['arm_mean']:.3f}" for u in per_seed.values())
                 syn = ", ".join(f"{u['synergy_mean']:.3f}" for u in per_seed.values())
                 lines.append(f"| {LABELS.get(m, m)} | {arm} | {syn} |")
+    parts = r.get("residual_parts") or []
+    if parts:
+        lines += [
+            "",
+            "## Which part of the residual (`whirl experiment residual-parts`: successes per seed, same rollouts)",
+            "",
+            "| method | seeds | none (the prior) | arm only | hand only | both |",
+            "|---|---|---|---|---|---|",
+        ]
+        for row in parts:
+            keys = ("none", "arm_only", "hand_only", "both")
+            cols = [", ".join(map(str, row[k])) + f" ({sum(row[k])})" for k in keys]
+            seeds = ", ".join(map(str, row["seeds"]))
+            lines.append(f"| {LABELS.get(row['method'], row['method'])} | {seeds} | " + " | ".join(cols) + " |")
     stages = r.get("failure_stages") or {}
     if stages:
         from teleop.sim.operator import OperatorConfig
@@ -406,4 +499,8 @@ def _markdown(r: dict[str, Any]) -> str:
     lines += ["", "## Figures", ""] + [f"![{fig}]({fig})" for fig in r["figures"]]
     v = r["versions"]
     lines += ["", "## Versions", "", ", ".join(f"{k} {val}" for k, val in v.items()), ""]
+    if r.get("report_rewritten"):
+        w = r["report_rewritten"]
+        lines += [f"This report was rewritten from the cells by `whirl experiment report` at git_commit "
+                  f"{w.get('git_commit', 'unknown')} (git_dirty {w.get('git_dirty', '?')}).", ""]  # fmt: skip
     return "\n".join(lines)

@@ -64,6 +64,10 @@ class EpisodeRecord:
     lost: bool = False  # held up at some step, no longer at the last (a drop)
     # the task's own stage at the episode's end, where it has stages (long_horizon: pull | place | close | done)
     phase: str = ""
+    # the task state right after the reset that began the episode (`EpisodeReset.placement`): where the object
+    # was put. The evaluation's placements depend on its seed and the episode's index only, so rollouts of two
+    # policies on one seed are paired, and this checks it.
+    placement: list[float] = field(default_factory=list)
 
 
 class EpisodeLog(LoopSink):
@@ -83,6 +87,7 @@ class EpisodeLog(LoopSink):
         self.loop: TeleopLoop | None = None
         self.probe: StageProbe | None = None
         self.phase: Callable[[], str] | None = None  # the task's stage (read at the episode's end, before the reset)
+        self.placement: Callable[[], NDArray[np.float64]] | None = None  # (read there too)
 
     def transition(self, tr: Transition) -> None:
         self.transitions += 1
@@ -97,7 +102,10 @@ class EpisodeLog(LoopSink):
         st = self.probe.finish(outcome is Outcome.SUCCESS) if self.probe is not None else None
         stage = ("", {}, False) if st is None else (st.furthest, st.first_step, st.lost)
         phase = "" if self.phase is None else self.phase()
-        self.records.append(EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers, *stage, phase))
+        placement = [] if self.placement is None else self.placement().tolist()
+        self.records.append(
+            EpisodeRecord(episode, outcome.value, steps, self._u, self._takeovers, *stage, phase, placement)
+        )
         self._u, self._takeovers, self._pressed_before = 0, 0, False
         if self.on_episode is not None:
             self.on_episode(self)
@@ -194,6 +202,7 @@ def run_sim_session(
         hooks = operator_hooks(rig, spec, task)
         log.probe = StageProbe(hooks.watch, hooks.lifted, config.operator_config)
         log.phase = task_phase(task)
+        log.placement = lambda: reset.placement
         operator = SimulatedOperator(
             d, rig, spec, task.state, expert, hooks.watch, role=config.role, config=config.operator_config,
             seed=config.seed + 2000, mirror_postures=hooks.mirror_postures,

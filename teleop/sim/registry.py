@@ -119,11 +119,14 @@ class EpisodeReset:
         # rebase at the start of an episode (paper eq:teleop_rebase) adds no offset for an open glove.
         self.q_hand = np.asarray(REFERENCE_Q["open"], dtype=np.float64)
         self.resets = 0
+        # the task state right after the last reset (the object's placement), before any physics step
+        self.placement: NDArray[np.float64] = np.zeros(0)
 
     def __call__(self) -> None:
         self.rig.reset(self.q_arm, self.q_hand)
         if self.task is not None:
             self.task.reset()
+            self.placement = self.task.state()
         self.resets += 1
 
 
