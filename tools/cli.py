@@ -329,6 +329,14 @@ def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment_placebo(a: argparse.Namespace) -> int:
+    from tools.placebo import placebo
+
+    for r in placebo(a.output, a.draws, a.jobs, a.arm, a.synergy)["draws"]:
+        print(f"placebo seed {r['seed']} draw {r['draw']}: {r['successes']}/{r['episodes']}")
+    return 0
+
+
 def _cmd_experiment_report(a: argparse.Namespace) -> int:
     from tools.ladder_report import rewrite_report
 
@@ -573,6 +581,15 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--methods", nargs="+", choices=trained, help="default: every trained method there")
     rp.add_argument("--jobs", type=int, default=2, help="worker processes")
     rp.set_defaults(func=_cmd_experiment_residual_parts)
+    pl = exsub.add_parser(
+        "placebo", help="each seed's prior plus an untrained random residual of the trained ones' size (placebo.json)"
+    )
+    pl.add_argument("--output", required=True, help="the ladder's output folder")
+    pl.add_argument("--draws", type=int, default=3, help="random residuals (init seeds) per prepared seed")
+    pl.add_argument("--jobs", type=int, default=2, help="worker processes")
+    pl.add_argument("--arm", type=float, help="arm residual use to match, fraction of full scale (default: measured)")
+    pl.add_argument("--synergy", type=float, help="synergy residual use to match (default: measured)")
+    pl.set_defaults(func=_cmd_experiment_placebo)
     rr = exsub.add_parser("report", help="rewrite a ladder's report from its cells (keeps its command and versions)")
     rr.add_argument("--output", required=True, help="the ladder's output folder")
     rr.set_defaults(func=_cmd_experiment_report)
