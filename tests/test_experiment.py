@@ -114,6 +114,27 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         assert dropped == pytest.approx(0.0, abs=1e-6), (m, v)  # the dropped part really is absent
     with pytest.raises(ConfigError, match=r"no trained cells of \['whirl_ai0'\].*trained methods there"):
         residual_parts(tmp_path, methods=("whirl_ai0",))
+    # The placebo: the prior plus an untrained residual scaled to the trained residuals' use (on the demonstration
+    # states; its own use in the evaluation is measured and comes out near it).
+    from tools.placebo import placebo, trained_usage
+
+    arm_use, syn_use = trained_usage(tmp_path)
+    usages = [report["residual_usage"][m]["0"] for m in ("resfit", "residual_rl", "whirl")]
+    assert arm_use == pytest.approx(np.mean([u["arm_mean"] for u in usages]))
+    (draw,) = placebo(tmp_path, draws=1, jobs=1)["draws"]
+    assert draw["episodes"] == cfg.n_eval and draw["target_use"] == {"arm": arm_use, "synergy": syn_use}
+    assert 0.5 * arm_use < draw["residual_usage"]["arm_mean"] < 2.0 * arm_use
+    assert 0.5 * syn_use < draw["residual_usage"]["synergy_mean"] < 2.0 * syn_use
+    import tools.placebo as pl
+
+    def no_rerun(*args):  # type: ignore[no-untyped-def]
+        raise AssertionError(f"evaluated a measured draw again: {args}")
+
+    monkeypatch.setattr(pl, "evaluate_placebo", no_rerun)
+    assert placebo(tmp_path, draws=1, jobs=1)["draws"] == [draw]  # a measured draw is kept
+    monkeypatch.undo()
+    with pytest.raises(ConfigError, match=r"the arm residual use must be in \(0, 1\)"):
+        placebo(tmp_path, draws=2, arm=1.5, synergy=0.1)
     # The report rewritten from the cells shows it, keeping the run's command and versions.
     from tools.ladder_report import rewrite_report
 
@@ -123,6 +144,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert rewritten["report_rewritten"]["git_commit"] and rewritten["success"] == report["success"]
     assert [r["method"] for r in rewritten["residual_parts"]] == ["resfit", "residual_rl", "whirl"]
     assert "## Which part of the residual" in (tmp_path / "report.md").read_text()
+    assert rewritten["placebo"][0]["successes"] == [draw["successes"]]
+    assert "## Placebo" in (tmp_path / "report.md").read_text()
     with pytest.raises(ConfigError, match="no report.json to rewrite"):
         rewrite_report(tmp_path / "seed0")
     # The prior's fit-to-fit spread: fit seed 0 is the ladder's own prior (seed 0), so it reproduces the bc cell.

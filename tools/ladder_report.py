@@ -31,6 +31,7 @@ from learning.metrics import (
     wilson_interval,
 )
 from retarget.errors import ConfigError
+from tools.placebo import placebo_table
 from tools.residual_parts import parts_table
 
 COLORS = {"whirl": "#1f5fbf", "residual_rl": "#c0392b", "whirl_ai0": "#7d3c98", "resfit": "#7f8c8d", "bc": "#2c3e50"}
@@ -245,6 +246,7 @@ def write_report(
     report = {
         "paired": [paired_comparison(cells, a, b) for a, b in PAIRS if a in cells and b in cells],
         "residual_parts": parts_table(out, cells),  # (`whirl experiment residual-parts`, if it was run)
+        "placebo": placebo_table(out),  # (`whirl experiment placebo`, if it was run)
         "failure_stages": failure_stages(cells, methods),
         "pedal_check": pedal_check(cells, methods),
         "failure_phases": failure_phases(cells, methods),
@@ -433,6 +435,26 @@ def _markdown(r: dict[str, Any]) -> str:
             cols = [", ".join(map(str, row[k])) + f" ({sum(row[k])})" for k in keys]
             seeds = ", ".join(map(str, row["seeds"]))
             lines.append(f"| {LABELS.get(row['method'], row['method'])} | {seeds} | " + " | ".join(cols) + " |")
+    placebo = r.get("placebo") or []
+    if placebo:
+        trained = {row["method"]: row["per_seed"] for row in r["success"]}
+        lines += [
+            "",
+            "## Placebo: the prior plus an untrained random residual of the trained ones' size "
+            "(`whirl experiment placebo`)",
+            "",
+            "| seed | placebo successes per draw | mean | arm / synergy use | "
+            + " | ".join(LABELS.get(m, m) for m in trained)
+            + " |",
+            "|---|---|---|---|" + "---|" * len(trained),
+        ]
+        for row in placebo:
+            wins = row["successes"]
+            cols = [trained[m].get(str(row["seed"]), "-") for m in trained]
+            lines.append(
+                f"| {row['seed']} | {', '.join(map(str, wins))} of {row['episodes']} | {np.mean(wins):.1f} "
+                f"| {row['arm_use']:.3f} / {row['synergy_use']:.3f} | " + " | ".join(cols) + " |"
+            )
     stages = r.get("failure_stages") or {}
     if stages:
         from teleop.sim.operator import OperatorConfig
