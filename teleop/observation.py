@@ -36,6 +36,15 @@ TASK_STATE_POSITIONS: dict[str, tuple[int, ...]] = {
     "long_horizon": (0, 4),
 }
 
+#: Per task, the length of its task state (`teleop.sim`: each task's `state()`; the same test checks them).
+TASK_STATE_DIMS: dict[str, int] = {
+    "pick_cube": 7,
+    "pick_lego": 7,
+    "pick_place": 7,
+    "pull_drawer": 4,
+    "long_horizon": 11,
+}
+
 
 def build_observation(
     arm: ArmState, hand: HandState, R_reset: NDArray[np.float64], task_state: NDArray[np.float64] | None = None

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator, Sequence
 
 from evdev import InputEvent, ecodes
 
+from retarget.errors import InvalidInputError
 from teleop.pedal import key_code
 
 _MSC_SCAN_BASE = 0x70000  # HID usage page 7 (keyboard), as USB keyboards report it
@@ -64,7 +65,11 @@ class InjectedInputDevice:
 
     # -- scripting ------------------------------------------------------------------------------------------
     def _now(self, t: float | None) -> float:
-        return self._clock() if t is None else float(t)
+        if t is None:
+            return self._clock()
+        if not math.isfinite(t):  # (a NaN time never comes due: the event would sit in the queue for ever)
+            raise InvalidInputError(f"a scripted event time must be a finite time [s] on the stand-in's clock, got {t}")
+        return float(t)
 
     def _push(self, t: float, type_: int, code: int, value: int) -> None:
         heapq.heappush(self._queue, (t, next(self._seq), type_, code, value))
@@ -83,6 +88,11 @@ class InjectedInputDevice:
     def _edge_with_bounce(
         self, level: int, t: float | None, key: str | None, bounces: int, bounce_interval_s: float
     ) -> float:
+        if bounces < 0 or not (bounce_interval_s > 0 and math.isfinite(bounce_interval_s)):
+            raise InvalidInputError(
+                f"bounces must be >= 0 and bounce_interval_s a finite time > 0 [s], "
+                f"got {bounces} and {bounce_interval_s}"
+            )
         t = self._now(t)
         code = self._code(key)
         start, settled = self._edge.get(code, (math.inf, -math.inf))
@@ -116,6 +126,8 @@ class InjectedInputDevice:
         bounce_interval_s: float = 0.002,
     ) -> float:
         """Press at `t`, release `duration_s` after the press settled; returns the release's settle time."""
+        if not (duration_s >= 0 and math.isfinite(duration_s)):
+            raise InvalidInputError(f"a tap's duration must be a finite time >= 0 [s], got {duration_s}")
         settled = self.press(t, key=key, bounces=bounces, bounce_interval_s=bounce_interval_s)
         return self.release(settled + duration_s, key=key, bounces=bounces, bounce_interval_s=bounce_interval_s)
 

@@ -313,6 +313,13 @@ def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         main(["experiment", "ladder", "--prior-objects", "0,x", "--output", str(tmp_path)])
     with pytest.raises(ConfigError, match="objects must be distinct task-state indices >= 0"):
         LadderConfig(prior_objects=(0, 0))
+    # a position past the task's state is refused at once, not when the prior is fit after the demonstrations
+    with pytest.raises(ConfigError, match=r"pull_drawer's task state has 4 entries, so a position \(3 entries\) "
+                                          r"starts at 0..1; the task's own: \(0,\)"):  # fmt: skip
+        LadderConfig(task="pull_drawer", prior_objects=(0, 4))
+    assert LadderConfig(task="long_horizon", prior_objects=(0, 8)).prior_objects == (0, 8)
+    with pytest.raises(ConfigError, match="long_horizon's task state has 11 entries"):
+        LadderConfig(task="long_horizon", prior_objects=(9,))
 
 
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("evdev")
 
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, InvalidInputError
 from teleop.errors import DeviceConnectionError, NotConnectedError
 from teleop.pedal import EvdevPedal, PedalConfig, key_code
 from teleop.pedal_standin import InjectedInputDevice
@@ -225,3 +225,20 @@ def test_no_matching_device_by_name_raises_with_permission_hint(monkeypatch):
     monkeypatch.setattr(evdev, "list_devices", lambda *a, **k: [])
     with pytest.raises(DeviceConnectionError, match="input"):
         EvdevPedal(PedalConfig(device_name="FootSwitch")).connect()
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda d: d.press(float("nan")), "finite time"),
+        (lambda d: d.tap(float("inf"), 0.0), "finite time"),
+        (lambda d: d.key_event(1, float("nan")), "finite time"),
+        (lambda d: d.press(0.0, bounces=-1), "bounces must be >= 0"),
+        (lambda d: d.release(0.0, bounces=2, bounce_interval_s=0.0), "bounce_interval_s a finite time > 0"),
+    ],
+)
+def test_standin_scripting_refuses_times_that_never_come_due(call, match):
+    dev = InjectedInputDevice(clock=FakeClock())
+    with pytest.raises(InvalidInputError, match=match):
+        call(dev)
+    assert dev.pending == 0  # nothing half-queued

@@ -8,7 +8,7 @@ import pytest
 
 from retarget.errors import ConfigError
 from teleop.episode import Outcome
-from teleop.observation import TASK_STATE_POSITIONS
+from teleop.observation import TASK_STATE_DIMS, TASK_STATE_POSITIONS
 from teleop.record import schema as S
 from teleop.record.reader import read_session
 from teleop.sim.pick_expert import (
@@ -140,6 +140,7 @@ def test_task_state_positions_are_simulator_positions(name: str) -> None:
     task.reset()
     mujoco.mj_forward(rig.model, rig.data)
     state = task.state()
+    assert state.shape == (TASK_STATE_DIMS[name],)
     T = rig.arm._T_base_world
     points = np.concatenate([rig.data.xpos, rig.data.site_xpos]) @ T[:3, :3].T + T[:3, 3]  # (bodies + sites, 3)
     for i in TASK_STATE_POSITIONS[name]:

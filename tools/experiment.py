@@ -89,12 +89,19 @@ class LadderConfig:
             raise ConfigError(f"task {self.task!r} is not simulated; choose one of {SIMULATED_TASKS}")
         if self.demos is None:  # resolved here, so the run's config.json records the number used
             object.__setattr__(self, "demos", default_demos(self.task))
-        from teleop.observation import TASK_STATE_POSITIONS
+        from teleop.observation import TASK_STATE_DIMS, TASK_STATE_POSITIONS
 
         objects = TASK_STATE_POSITIONS[self.task] if self.prior_objects is None else self.prior_objects
         from learning.config import PriorConfig
 
-        object.__setattr__(self, "prior_objects", PriorConfig(objects=objects).objects)  # validated; a tuple
+        objects = PriorConfig(objects=objects).objects  # validated; a tuple
+        object.__setattr__(self, "prior_objects", objects)
+        dim = TASK_STATE_DIMS[self.task]
+        if max(objects) + 3 > dim:
+            raise ConfigError(
+                f"prior_objects {objects}: {self.task}'s task state has {dim} entries, so a position "
+                f"(3 entries) starts at 0..{dim - 3}; the task's own: {TASK_STATE_POSITIONS[self.task]}"
+            )
         if self.bf16 is None:  # (likewise: a resume on a machine that resolves otherwise is refused)
             from learning.precision import native_bf16
 
