@@ -44,7 +44,7 @@ def test_synergies_prior_train_resume(sessions, tmp_path, capsys) -> None:
     assert json.loads((run / "config.json").read_text())["learner"]["bf16"] is native_bf16()  # --precision auto
 
 
-def test_prior_measures_the_sessions_task_positions(sessions, tmp_path) -> None:
+def test_prior_measures_the_sessions_task_positions(sessions, tmp_path, monkeypatch) -> None:
     """The relative prior sees the positions of the recorded task (`TASK_STATE_POSITIONS`): the cube's for
     pick_cube, the handle's and the cube's for long_horizon."""
     from learning.prior import BehaviourPrior
@@ -57,9 +57,15 @@ def test_prior_measures_the_sessions_task_positions(sessions, tmp_path) -> None:
         net = BehaviourPrior.load(out).policy
         assert net.objects == objects and net.net[0].in_features == 36 + task_dim + 3 * len(objects)
     run = tmp_path / "run"
+    import tools.train as train_mod
+
+    reads: list[str] = []
+    real = train_mod.session_metadata
+    monkeypatch.setattr(train_mod, "session_metadata", lambda f: reads.append(str(f)) or real(f))
     assert main(["train", "--sessions", str(lh), "--method", "bc", "--prior-steps", "3", "--steps", "1",
                  "--output", str(run)]) == 0  # fmt: skip
     assert json.loads((run / "config.json").read_text())["learner"]["prior"]["objects"] == [0, 4]
+    assert len(reads) == len(set(reads)) == len(list(lh.glob("*.mcap")))  # each session's metadata read once
 
 
 def test_train_precision_is_recorded_and_checked(sessions, tmp_path) -> None:

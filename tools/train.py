@@ -12,6 +12,7 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +42,10 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> Transiti
     return batch
 
 
-def _task_objects(paths: list[str], prior: PriorConfig) -> PriorConfig:
+def _task_objects(metadata: Iterable[dict[str, Any]], prior: PriorConfig) -> PriorConfig:
     """`prior` measuring the positions of the sessions' task (`TASK_STATE_POSITIONS`) from the flange; unchanged
-    when the sessions name no known task, or several."""
-    tasks = {session_metadata(f).get("task") for f in session_files(paths)}
+    when the sessions (their `session_metadata`) name no known task, or several."""
+    tasks = {m.get("task") for m in metadata}
     task = tasks.pop() if len(tasks) == 1 else None
     if task not in TASK_STATE_POSITIONS:
         return prior
@@ -58,7 +59,7 @@ def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
 
 
 def train_prior(sessions: list[str], output: str, steps: int | None, seed: int) -> tuple[BehaviourPrior, list[float]]:
-    cfg = _task_objects(sessions, LearnerConfig().prior)
+    cfg = _task_objects(map(session_metadata, session_files(sessions)), LearnerConfig().prior)
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
     prior, losses = fit_prior(_load(sessions), cfg, seed)
@@ -87,9 +88,11 @@ def train(
     run.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(method_config(method), seed=seed, bf16=resolve_bf16(precision))
     only_successes: tuple[str, ...] | None = None
+    meta: dict[Path, dict[str, Any]] = {}  # (each file's metadata read once)
     if not demos:
         files = session_files(sessions)
-        marked = [f for f in files if session_metadata(f).get("kind") == "demonstration"]
+        meta = {Path(f): session_metadata(f) for f in files}
+        marked = [f for f in files if meta[Path(f)].get("kind") == "demonstration"]
         if marked:
             demos = [str(f) for f in marked]
             rest = [str(f) for f in files if f not in marked]
@@ -97,7 +100,8 @@ def train(
             only_successes = ("success",)
     data = _load(sessions)
     demo_batch = _load(demos, only_successes) if demos else data
-    config = dataclasses.replace(config, prior=_task_objects(demos or sessions, config.prior))
+    task_meta = (meta[Path(f)] if Path(f) in meta else session_metadata(f) for f in session_files(demos or sessions))
+    config = dataclasses.replace(config, prior=_task_objects(task_meta, config.prior))
     resolved = {"method": method, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)}
     write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"
