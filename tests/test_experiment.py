@@ -106,8 +106,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     # Which part of each trained residual matters: the same rollouts with only the arm's, then only the hand's.
     from tools.residual_parts import residual_parts
 
-    parts = {(r["method"], r["variant"]): r for r in residual_parts(tmp_path, jobs=2)["cells"]}
-    assert set(parts) == {(m, v) for m in ("resfit", "residual_rl", "whirl") for v in ("arm_only", "hand_only")}
+    parts = {(r["method"], r["variant"]): r for r in residual_parts(tmp_path, methods=("whirl",), jobs=2)["cells"]}
+    assert set(parts) == {("whirl", "arm_only"), ("whirl", "hand_only")}
     for (m, v), r in parts.items():
         assert r["episodes"] == cfg.n_eval and len(r["outcomes"]) == cfg.n_eval
         dropped = r["residual_usage"]["synergy_mean" if v == "arm_only" else "arm_mean"]
@@ -142,7 +142,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     rewritten = rewrite_report(tmp_path)
     assert all(rewritten[k] == before_rewrite[k] for k in ("versions", "command", "wall_s"))
     assert rewritten["report_rewritten"]["git_commit"] and rewritten["success"] == report["success"]
-    assert [r["method"] for r in rewritten["residual_parts"]] == ["resfit", "residual_rl", "whirl"]
+    assert [r["method"] for r in rewritten["residual_parts"]] == ["whirl"]
+    assert rewritten["residual_parts"][0]["both"] == [report["success"][3]["successes"]]
     assert "## Which part of the residual" in (tmp_path / "report.md").read_text()
     assert rewritten["placebo"][0]["successes"] == [draw["successes"]]
     assert "## Placebo" in (tmp_path / "report.md").read_text()

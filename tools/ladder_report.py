@@ -455,6 +455,16 @@ def _markdown(r: dict[str, Any]) -> str:
                 f"| {row['seed']} | {', '.join(map(str, wins))} of {row['episodes']} | {np.mean(wins):.1f} "
                 f"| {row['arm_use']:.3f} / {row['synergy_use']:.3f} | " + " | ".join(cols) + " |"
             )
+        draws = min(len(row["successes"]) for row in placebo)
+        pooled = [sum(row["successes"][d] for row in placebo) for d in range(draws)]
+        n = sum(row["episodes"] for row in placebo)
+        placebo_seeds = {str(row["seed"]) for row in placebo}
+
+        def wins_on(row: dict[str, Any]) -> int:  # a method's successes on the placebo's seeds
+            return sum(int(v.split("/")[0]) for s, v in row["per_seed"].items() if s in placebo_seeds)
+
+        methods = "; ".join(f"{LABELS.get(row['method'], row['method'])} {wins_on(row)}" for row in r["success"])
+        lines += ["", f"Pooled over those seeds, of {n}: placebo draws {', '.join(map(str, pooled))}; {methods}."]
     stages = r.get("failure_stages") or {}
     if stages:
         from teleop.sim.operator import OperatorConfig
