@@ -337,6 +337,14 @@ def _cmd_experiment_placebo(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment_squeeze(a: argparse.Namespace) -> int:
+    from tools.squeeze import squeeze
+
+    for r in squeeze(a.output, tuple(a.levels), a.jobs)["rows"]:
+        print(f"squeeze seed {r['seed']} level {r['level']}: {r['successes']}/{r['episodes']}")
+    return 0
+
+
 def _cmd_experiment_report(a: argparse.Namespace) -> int:
     from tools.ladder_report import rewrite_report
 
@@ -590,6 +598,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--arm", type=float, help="arm residual use to match, fraction of full scale (default: measured)")
     pl.add_argument("--synergy", type=float, help="synergy residual use to match (default: measured)")
     pl.set_defaults(func=_cmd_experiment_placebo)
+    sq = exsub.add_parser(
+        "squeeze", help="a pick task's prior with a hand-designed squeeze residual within the paper's scales"
+    )
+    sq.add_argument("--output", required=True, help="the ladder's output folder")
+    sq.add_argument("--levels", type=float, nargs="+", default=[0.5, 1.0], help="fractions of the synergy scale")
+    sq.add_argument("--jobs", type=int, default=2, help="worker processes")
+    sq.set_defaults(func=_cmd_experiment_squeeze)
     rr = exsub.add_parser("report", help="rewrite a ladder's report from its cells (keeps its command and versions)")
     rr.add_argument("--output", required=True, help="the ladder's output folder")
     rr.set_defaults(func=_cmd_experiment_report)

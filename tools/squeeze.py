@@ -1,0 +1,129 @@
+"""`whirl experiment squeeze`: how much a hand residual within the paper's scales could give a pick task's prior.
+
+A hand-designed residual, not a learned one: while the flange is within `near_m` of the object (both in the
+observation; the scripted grasps put the flange 0.185-0.19 m from the object's origin), it adds z_hand along
+the prior's own closing direction (a_bc,hand - q_open projected on the synergy basis W), at `level` of the
+synergy scale (the largest coefficient), through the actor's own map hand = hand_scale tanh(W^T z / hand_scale).
+The arm is the prior's. So the residual is one the actor can represent (a function of o and a_bc), and it
+squeezes harder on what the prior grasps.
+Each seed's prior is evaluated with it as the ladder evaluates a cell (same rollouts); level 0 is the prior.
+A level that lifts the success shows the headroom a learned hand residual had and did not find; none does,
+the residual's scale cannot mend the prior's failures. Written to DIR/squeeze.json (levels there are kept).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from retarget.errors import ConfigError
+from teleop.action import HAND
+from teleop.mux import PolicyOutput, Transition
+from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
+from teleop.sink import LoopSink
+
+OBJECT_POS = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # a pick task's object position [m] (base frame)
+
+
+class SqueezePolicy(LoopSink):
+    """The prior plus the squeeze residual (see the module docstring); a sink like `AgentPolicy`."""
+
+    def __init__(
+        self, prior: Any, synergy: NDArray[np.float64], level: float, synergy_scale: float, hand_scale: float,
+        q_open: NDArray[np.float64], near_m: float = 0.2,
+    ) -> None:  # fmt: skip
+        if not -1.0 <= level <= 1.0:
+            raise ConfigError(f"a squeeze level is a fraction of the synergy scale in [-1, 1], got {level}")
+        self.prior, self.W = prior, np.asarray(synergy, dtype=np.float64)  # (K, 16)
+        self.level, self.synergy_scale, self.hand_scale = level, synergy_scale, hand_scale
+        self.q_open, self.near_m = np.asarray(q_open, dtype=np.float64), near_m
+        self.steps = self.squeezed = 0
+
+    def reset(self) -> None:
+        self.prior.reset()
+
+    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
+        a_bc = np.asarray(self.prior.act(obs), dtype=np.float64)
+        a = a_bc.copy()
+        self.steps += 1
+        closing = a_bc[HAND] - self.q_open  # (16,) [rad]
+        near = np.linalg.norm(obs[FLANGE_POS] - obs[OBJECT_POS]) < self.near_m
+        if self.level and near:
+            z = self.W @ closing
+            z *= self.level * self.synergy_scale / max(np.abs(z).max(), 1e-12)  # (K,) [rad]
+            a[HAND] += self.hand_scale * np.tanh((z @ self.W) / self.hand_scale)
+            self.squeezed += 1
+        return PolicyOutput(a, a_bc)
+
+    def transition(self, tr: Transition) -> None:
+        pass
+
+
+def evaluate_squeeze(out: str, seed: int, level: float) -> dict[str, Any]:
+    from calibration.reference import REFERENCE_Q
+    from learning.prior import BehaviourPrior
+    from learning.residual_usage import ResidualUsage
+    from learning.synergy import SynergyBasis
+    from teleop.sim.stage import count_failure_stages
+    from tools.experiment import _worker_init, load_ladder_config
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    _worker_init()
+    cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
+    from learning.config import ResidualConfig
+
+    res = ResidualConfig()
+    W = SynergyBasis.load(sdir / "synergy.npz").components
+    policy = SqueezePolicy(
+        BehaviourPrior.load(sdir / "prior.pt"), W, level, res.synergy_scale, res.hand_scale, REFERENCE_Q["open"]
+    )
+    usage = ResidualUsage(W, res.arm_scale, res.synergy_scale, res.hand_scale)
+    ev = run_sim_session(
+        SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed,
+                         method=f"squeeze {level}"),
+        policy, sinks=(usage,),
+    )  # fmt: skip
+    eps = [dataclasses.asdict(e) for e in ev.episodes]
+    print(f"squeeze seed {seed} level {level}: {ev.successes}/{len(eps)} ({ev.wall_s:.0f} s)", flush=True)
+    return {
+        "seed": seed, "level": level, "successes": ev.successes, "episodes": len(eps),
+        "outcomes": [e["outcome"] for e in eps], "failure_stages": count_failure_stages(eps),
+        "squeezed_share": policy.squeezed / max(1, policy.steps), "residual_usage": usage.summary(),
+    }  # fmt: skip
+
+
+def squeeze(output: str | Path, levels: tuple[float, ...] = (0.5, 1.0), jobs: int = 2) -> dict[str, Any]:
+    out = Path(output)
+    if jobs < 1 or not levels:
+        raise ConfigError(f"need levels and jobs >= 1, got levels={levels}, jobs={jobs}")
+    if not (out / "config.json").is_file():
+        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+    from teleop.sim.registry import PICK_TASKS
+    from tools.experiment import load_ladder_config
+
+    if (task := load_ladder_config(out).task) not in PICK_TASKS:
+        raise ConfigError(f"the squeeze is for a pick task's grasp ({PICK_TASKS}), not {task}")
+    seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prior.pt"))
+    if not seeds:
+        raise ConfigError(f"{out} has no prepared seeds with a prior (seed*/prior.pt): run `whirl experiment ladder`")
+    path = out / "squeeze.json"
+    done = {(r["seed"], r["level"]): r for r in json.loads(path.read_text())["rows"]} if path.is_file() else {}
+    todo = [(s, float(v)) for s in seeds for v in levels if (s, float(v)) not in done]
+    if jobs == 1 or len(todo) <= 1:
+        rows = [evaluate_squeeze(str(out), s, v) for s, v in todo]
+    else:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+            rows = list(pool.map(evaluate_squeeze, [str(out)] * len(todo), *zip(*todo, strict=True)))
+    done |= {(r["seed"], r["level"]): r for r in rows}
+    result = {"rows": [done[k] for k in sorted(done)]}
+    from learning.checkpoint import write_text_atomic
+
+    write_text_atomic(path, json.dumps(result, indent=1))
+    return result
