@@ -58,3 +58,18 @@ def test_squeeze_refuses_what_it_cannot_run(tmp_path) -> None:
         squeeze(tmp_path)
     with pytest.raises(ConfigError, match="need levels and jobs >= 1"):
         squeeze(tmp_path, levels=())
+
+
+def test_squeeze_table_reads_the_rows(tmp_path) -> None:
+    import json
+
+    from tools.squeeze import squeeze_table
+
+    assert squeeze_table(tmp_path) == []
+    rows = [{"seed": 1, "level": 1.0, "successes": 3, "episodes": 30}, {"seed": 0, "level": -1.0, "successes": 21,
+            "episodes": 30}, {"seed": 0, "level": 1.0, "successes": 26, "episodes": 30}]  # fmt: skip
+    (tmp_path / "squeeze.json").write_text(json.dumps({"rows": rows}))
+    assert squeeze_table(tmp_path) == [
+        {"seed": 0, "episodes": 30, "levels": {"-1.0": 21, "1.0": 26}},
+        {"seed": 1, "episodes": 30, "levels": {"1.0": 3}},
+    ]

@@ -33,6 +33,7 @@ from learning.metrics import (
 from retarget.errors import ConfigError
 from tools.placebo import placebo_table
 from tools.residual_parts import parts_table
+from tools.squeeze import squeeze_table
 
 COLORS = {"whirl": "#1f5fbf", "residual_rl": "#c0392b", "whirl_ai0": "#7d3c98", "resfit": "#7f8c8d", "bc": "#2c3e50"}
 LABELS = {
@@ -247,6 +248,7 @@ def write_report(
         "paired": [paired_comparison(cells, a, b) for a, b in PAIRS if a in cells and b in cells],
         "residual_parts": parts_table(out, cells),  # (`whirl experiment residual-parts`, if it was run)
         "placebo": placebo_table(out),  # (`whirl experiment placebo`, if it was run)
+        "squeeze": squeeze_table(out),  # (`whirl experiment squeeze`, if it was run)
         "failure_stages": failure_stages(cells, methods),
         "pedal_check": pedal_check(cells, methods),
         "failure_phases": failure_phases(cells, methods),
@@ -465,6 +467,23 @@ def _markdown(r: dict[str, Any]) -> str:
 
         methods = "; ".join(f"{LABELS.get(row['method'], row['method'])} {wins_on(row)}" for row in r["success"])
         lines += ["", f"Pooled over those seeds, of {n}: placebo draws {', '.join(map(str, pooled))}; {methods}."]
+    squeezed = r.get("squeeze") or []
+    if squeezed:
+        levels = sorted({lv for row in squeezed for lv in row["levels"]}, key=float)
+        bc: dict[str, str] = next((row["per_seed"] for row in r["success"] if row["method"] == "bc"), {})
+        lines += [
+            "",
+            "## Squeeze: the prior plus a hand-designed hand residual (`whirl experiment squeeze`)",
+            "",
+            "Near the object, z_hand along the prior's own closing direction at a level of the synergy scale "
+            "(1: the largest coefficient at full scale; -1: opening instead). Successes per seed, same rollouts.",
+            "",
+            "| seed | prior | " + " | ".join(f"level {lv}" for lv in levels) + " |",
+            "|---|---|" + "---|" * len(levels),
+        ]
+        for row in squeezed:
+            cols = [f"{row['levels'][lv]}/{row['episodes']}" if lv in row["levels"] else "-" for lv in levels]
+            lines.append(f"| {row['seed']} | {bc.get(str(row['seed']), '-')} | " + " | ".join(cols) + " |")
     stages = r.get("failure_stages") or {}
     if stages:
         from teleop.sim.operator import OperatorConfig

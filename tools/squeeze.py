@@ -127,3 +127,15 @@ def squeeze(output: str | Path, levels: tuple[float, ...] = (0.5, 1.0), jobs: in
 
     write_text_atomic(path, json.dumps(result, indent=1))
     return result
+
+
+def squeeze_table(out: Path) -> list[dict[str, Any]]:
+    """Per seed: {level: successes} and the episodes per level; [] when squeeze.json is absent."""
+    path = Path(out) / "squeeze.json"
+    if not path.is_file():
+        return []
+    rows: dict[int, dict[str, Any]] = {}
+    for r in json.loads(path.read_text())["rows"]:
+        row = rows.setdefault(int(r["seed"]), {"seed": int(r["seed"]), "episodes": r["episodes"], "levels": {}})
+        row["levels"][str(r["level"])] = r["successes"]
+    return [rows[s] for s in sorted(rows)]
