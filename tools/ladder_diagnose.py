@@ -11,7 +11,11 @@ On the seed's demonstration states, with the prior's action a_bc there (temporal
 - `cos_mean`, `cos_pos_frac`: the cosine between that gradient and the demonstrator's correction of the prior,
   (a_demo - a_bc)[0:3], where it exceeds `min_correction_m`: > 0 when the critic points the residual toward what
   the demonstrator did;
-- `correction_p50_m`: the median size of that correction [m], to compare with the residual's full scale.
+- `correction_p50_m`: the median size of that correction [m], to compare with the residual's full scale;
+- `use_init`, `use_trained`: the deterministic residual's mean |.| as a fraction of full scale ({"arm",
+  "synergy"}) before training (the cell's own initialisation: the agent is seeded by the cell's seed) and after;
+  `init_trained_corr`: per residual dimension (6 arm, then K synergies) the correlation over those states
+  between the two, so how much of the trained residual is its initialisation.
 
 Written to DIR/diagnose.json; one line per cell on stdout.
 """
@@ -24,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from learning.networks import ARM_DIM
 from retarget.errors import ConfigError
 
 
@@ -51,6 +56,11 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
     g_norm, d_norm = np.linalg.norm(g_u, axis=1), np.linalg.norm(d, axis=1)
     sel = d_norm > min_correction_m
     cos = (g_u[sel] * d[sel]).sum(1) / (g_norm[sel] * d_norm[sel] + 1e-12)
+    from learning.agent import WhirlAgent
+
+    start = WhirlAgent(agent.config, agent.obs_dim, agent.actor.synergy, prior)  # (seeded: the cell's start)
+    r0, r1 = (_residual_units(x, demos.obs, a_bc) for x in (start, agent))
+    corr = [float(np.corrcoef(r0[:, j], r1[:, j])[0, 1]) for j in range(r0.shape[1])]
     n_anneal, updates = res.penalty_anneal_updates, int(cell.get("learner", {}).get("updates", 0))
     k = 1.0 if n_anneal <= 0 else max(0.0, 1.0 - updates / n_anneal)  # the anneal's factor at the end of training
     pen = 2.0 * k * res.alpha_arm * res.arm_scale**2
@@ -67,7 +77,21 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
         "correction_p50_m": float(np.median(d_norm)),
         "arm_scale_m": res.arm_scale,
         "eval_residual_arm_mean": cell.get("residual_usage", {}).get("arm_mean"),
+        "use_init": {"arm": float(np.abs(r0[:, :ARM_DIM]).mean()), "synergy": float(np.abs(r0[:, ARM_DIM:]).mean())},
+        "use_trained": {"arm": float(np.abs(r1[:, :ARM_DIM]).mean()), "synergy": float(np.abs(r1[:, ARM_DIM:]).mean())},
+        "init_trained_corr": corr,
     }
+
+
+def _residual_units(agent: Any, obs: np.ndarray, a_bc: Any) -> np.ndarray:
+    """(N, 6 + K) the deterministic residual [delta_arm / arm_scale, z_hand / synergy_scale] on those states."""
+    import torch
+
+    res = agent.config.residual
+    with torch.no_grad():
+        s = agent.actor(agent.encode(torch.as_tensor(obs, dtype=torch.float32)), a_bc, deterministic=True)
+    arm, syn = s.delta_arm.double().numpy() / res.arm_scale, s.z_hand.double().numpy() / res.synergy_scale
+    return np.concatenate([arm, syn], axis=1)
 
 
 def diagnose(output: str | Path) -> list[dict[str, Any]]:
@@ -85,7 +109,10 @@ def diagnose(output: str | Path) -> list[dict[str, Any]]:
         print(
             f"{method:12s} seed {seed}: |dQ/du| p50 {r['grad_p50']:.4f} vs penalty {r['penalty_grad_full']:.3f} at "
             f"full scale (balance at {bal} of scale); cos(dQ/du, demo - prior) {cos}; "
-            f"|demo - prior| p50 {1e3 * r['correction_p50_m']:.1f} mm vs full scale {1e3 * r['arm_scale_m']:.1f} mm"
+            f"|demo - prior| p50 {1e3 * r['correction_p50_m']:.1f} mm vs full scale {1e3 * r['arm_scale_m']:.1f} mm; "
+            f"residual use arm {r['use_init']['arm']:.3f} -> {r['use_trained']['arm']:.3f}, synergies "
+            f"{r['use_init']['synergy']:.3f} -> {r['use_trained']['synergy']:.3f} (init-trained correlation "
+            f"{min(r['init_trained_corr']):+.2f} .. {max(r['init_trained_corr']):+.2f})"
         )
     (out / "diagnose.json").write_text(json.dumps(rows, indent=1))
     return rows
