@@ -8,7 +8,7 @@ import pytest
 
 from retarget.errors import ConfigError
 from teleop.action import ARM, HAND
-from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
+from teleop.observation import FLANGE_POS, HAND_Q, ROBOT_OBS_DIM
 from tools.squeeze import SqueezePolicy, squeeze
 
 
@@ -20,6 +20,7 @@ class _Prior:
         self.resets += 1
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        self.seen = obs.copy()
         return np.concatenate([[0.4, 0.0, 0.3, 0.0, 0.0, 0.0], self.hand])
 
 
@@ -49,6 +50,18 @@ def test_squeeze_closes_along_the_priors_direction_near_the_object_only() -> Non
     assert policy.squeezed == 1 and policy.steps == 2
     policy.reset()
     assert policy.prior.resets == 1
+    # hidden: the prior sees the observed hand less the last squeeze, and its own observation otherwise
+    hidden = SqueezePolicy(_Prior(grasp), W, 1.0, 0.25, 0.15, q_open, hidden=True)
+    o = _obs(0.19)
+    o[HAND_Q] = 0.5
+    first = hidden(o)
+    assert np.array_equal(hidden.prior.seen, o)  # nothing squeezed yet
+    hidden(o)
+    assert np.allclose(hidden.prior.seen[HAND_Q], 0.5 - (first.action - first.prior_action)[HAND])
+    assert np.array_equal(np.delete(hidden.prior.seen, np.r_[HAND_Q]), np.delete(o, np.r_[HAND_Q]))
+    hidden.reset()
+    hidden(o)
+    assert np.array_equal(hidden.prior.seen, o)  # a new episode: nothing carried over
     with pytest.raises(ConfigError, match=r"fraction of the synergy scale in \[-1, 1\]"):
         SqueezePolicy(_Prior(grasp), W, 1.5, 0.25, 0.15, q_open)
 
@@ -67,9 +80,10 @@ def test_squeeze_table_reads_the_rows(tmp_path) -> None:
 
     assert squeeze_table(tmp_path) == []
     rows = [{"seed": 1, "level": 1.0, "successes": 3, "episodes": 30}, {"seed": 0, "level": -1.0, "successes": 21,
-            "episodes": 30}, {"seed": 0, "level": 1.0, "successes": 26, "episodes": 30}]  # fmt: skip
+            "episodes": 30}, {"seed": 0, "level": 1.0, "successes": 26, "episodes": 30},
+            {"seed": 0, "level": 1.0, "hidden": True, "successes": 28, "episodes": 30}]  # fmt: skip
     (tmp_path / "squeeze.json").write_text(json.dumps({"rows": rows}))
     assert squeeze_table(tmp_path) == [
-        {"seed": 0, "episodes": 30, "levels": {"-1.0": 21, "1.0": 26}},
+        {"seed": 0, "episodes": 30, "levels": {"-1.0": 21, "1.0": 26, "1.0 hidden": 28}},
         {"seed": 1, "episodes": 30, "levels": {"1.0": 3}},
     ]

@@ -340,8 +340,9 @@ def _cmd_experiment_placebo(a: argparse.Namespace) -> int:
 def _cmd_experiment_squeeze(a: argparse.Namespace) -> int:
     from tools.squeeze import squeeze
 
-    for r in squeeze(a.output, tuple(a.levels), a.jobs)["rows"]:
-        print(f"squeeze seed {r['seed']} level {r['level']}: {r['successes']}/{r['episodes']}")
+    for r in squeeze(a.output, tuple(a.levels), a.jobs, a.hidden)["rows"]:
+        tag = " hidden" if r.get("hidden") else ""
+        print(f"squeeze seed {r['seed']} level {r['level']}{tag}: {r['successes']}/{r['episodes']}")
     return 0
 
 
@@ -604,6 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
     sq.add_argument("--output", required=True, help="the ladder's output folder")
     sq.add_argument("--levels", type=float, nargs="+", default=[0.5, 1.0], help="fractions of the synergy scale")
     sq.add_argument("--jobs", type=int, default=2, help="worker processes")
+    sq.add_argument("--hidden", action="store_true", help="show the prior the hand as it would be without the squeeze")
     sq.set_defaults(func=_cmd_experiment_squeeze)
     rr = exsub.add_parser("report", help="rewrite a ladder's report from its cells (keeps its command and versions)")
     rr.add_argument("--output", required=True, help="the ladder's output folder")

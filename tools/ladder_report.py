@@ -469,14 +469,15 @@ def _markdown(r: dict[str, Any]) -> str:
         lines += ["", f"Pooled over those seeds, of {n}: placebo draws {', '.join(map(str, pooled))}; {methods}."]
     squeezed = r.get("squeeze") or []
     if squeezed:
-        levels = sorted({lv for row in squeezed for lv in row["levels"]}, key=float)
+        levels = sorted({lv for row in squeezed for lv in row["levels"]}, key=lambda lv: (float(lv.split()[0]), lv))
         bc: dict[str, str] = next((row["per_seed"] for row in r["success"] if row["method"] == "bc"), {})
         lines += [
             "",
             "## Squeeze: the prior plus a hand-designed hand residual (`whirl experiment squeeze`)",
             "",
             "Near the object, z_hand along the prior's own closing direction at a level of the synergy scale "
-            "(1: the largest coefficient at full scale; -1: opening instead). Successes per seed, same rollouts.",
+            "(1: the largest coefficient at full scale; -1: opening instead; hidden: the prior shown the hand as it "
+            "would be without the squeeze). Successes per seed, same rollouts.",
             "",
             "| seed | prior | " + " | ".join(f"level {lv}" for lv in levels) + " |",
             "|---|---|" + "---|" * len(levels),

@@ -9,6 +9,9 @@ squeezes harder on what the prior grasps.
 Each seed's prior is evaluated with it as the ladder evaluates a cell (same rollouts); level 0 is the prior.
 A level that lifts the success shows the headroom a learned hand residual had and did not find; none does,
 the residual's scale cannot mend the prior's failures. Written to DIR/squeeze.json (levels there are kept).
+
+`hidden`: the prior is shown the hand as it would be without the squeeze (its observed hand joints less the
+last squeeze applied; a tracking error aside), to ask whether a squeezed hand changes what the prior does next.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from numpy.typing import NDArray
 from retarget.errors import ConfigError
 from teleop.action import HAND
 from teleop.mux import PolicyOutput, Transition
-from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
+from teleop.observation import FLANGE_POS, HAND_Q, ROBOT_OBS_DIM
 from teleop.sink import LoopSink
 
 OBJECT_POS = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # a pick task's object position [m] (base frame)
@@ -37,20 +40,27 @@ class SqueezePolicy(LoopSink):
 
     def __init__(
         self, prior: Any, synergy: NDArray[np.float64], level: float, synergy_scale: float, hand_scale: float,
-        q_open: NDArray[np.float64], near_m: float = 0.2,
+        q_open: NDArray[np.float64], near_m: float = 0.2, hidden: bool = False,
     ) -> None:  # fmt: skip
         if not -1.0 <= level <= 1.0:
             raise ConfigError(f"a squeeze level is a fraction of the synergy scale in [-1, 1], got {level}")
         self.prior, self.W = prior, np.asarray(synergy, dtype=np.float64)  # (K, 16)
         self.level, self.synergy_scale, self.hand_scale = level, synergy_scale, hand_scale
         self.q_open, self.near_m = np.asarray(q_open, dtype=np.float64), near_m
+        self.hidden = hidden
         self.steps = self.squeezed = 0
+        self._last = np.zeros(16)  # (16,) [rad] the hand residual of the last step
 
     def reset(self) -> None:
         self.prior.reset()
+        self._last[:] = 0.0
 
     def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
-        a_bc = np.asarray(self.prior.act(obs), dtype=np.float64)
+        seen = obs
+        if self.hidden and self._last.any():
+            seen = obs.copy()
+            seen[HAND_Q] -= self._last
+        a_bc = np.asarray(self.prior.act(seen), dtype=np.float64)
         a = a_bc.copy()
         self.steps += 1
         closing = a_bc[HAND] - self.q_open  # (16,) [rad]
@@ -60,13 +70,14 @@ class SqueezePolicy(LoopSink):
             z *= self.level * self.synergy_scale / max(np.abs(z).max(), 1e-12)  # (K,) [rad]
             a[HAND] += self.hand_scale * np.tanh((z @ self.W) / self.hand_scale)
             self.squeezed += 1
+        self._last = a[HAND] - a_bc[HAND]
         return PolicyOutput(a, a_bc)
 
     def transition(self, tr: Transition) -> None:
         pass
 
 
-def evaluate_squeeze(out: str, seed: int, level: float) -> dict[str, Any]:
+def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) -> dict[str, Any]:
     from calibration.reference import REFERENCE_Q
     from learning.prior import BehaviourPrior
     from learning.residual_usage import ResidualUsage
@@ -82,24 +93,37 @@ def evaluate_squeeze(out: str, seed: int, level: float) -> dict[str, Any]:
     res = ResidualConfig()
     W = SynergyBasis.load(sdir / "synergy.npz").components
     policy = SqueezePolicy(
-        BehaviourPrior.load(sdir / "prior.pt"), W, level, res.synergy_scale, res.hand_scale, REFERENCE_Q["open"]
+        BehaviourPrior.load(sdir / "prior.pt"),
+        W,
+        level,
+        res.synergy_scale,
+        res.hand_scale,
+        REFERENCE_Q["open"],
+        hidden=hidden,
     )
     usage = ResidualUsage(W, res.arm_scale, res.synergy_scale, res.hand_scale)
     ev = run_sim_session(
         SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed,
-                         method=f"squeeze {level}"),
+                         method=f"squeeze {level}{' hidden' if hidden else ''}"),
         policy, sinks=(usage,),
     )  # fmt: skip
     eps = [dataclasses.asdict(e) for e in ev.episodes]
-    print(f"squeeze seed {seed} level {level}: {ev.successes}/{len(eps)} ({ev.wall_s:.0f} s)", flush=True)
+    tag = f"{level}{' hidden' if hidden else ''}"
+    print(f"squeeze seed {seed} level {tag}: {ev.successes}/{len(eps)} ({ev.wall_s:.0f} s)", flush=True)
     return {
-        "seed": seed, "level": level, "successes": ev.successes, "episodes": len(eps),
+        "seed": seed, "level": level, "hidden": hidden, "successes": ev.successes, "episodes": len(eps),
         "outcomes": [e["outcome"] for e in eps], "failure_stages": count_failure_stages(eps),
         "squeezed_share": policy.squeezed / max(1, policy.steps), "residual_usage": usage.summary(),
     }  # fmt: skip
 
 
-def squeeze(output: str | Path, levels: tuple[float, ...] = (0.5, 1.0), jobs: int = 2) -> dict[str, Any]:
+def _key(r: dict[str, Any]) -> tuple[int, float, bool]:
+    return int(r["seed"]), float(r["level"]), bool(r.get("hidden", False))
+
+
+def squeeze(
+    output: str | Path, levels: tuple[float, ...] = (0.5, 1.0), jobs: int = 2, hidden: bool = False
+) -> dict[str, Any]:
     out = Path(output)
     if jobs < 1 or not levels:
         raise ConfigError(f"need levels and jobs >= 1, got levels={levels}, jobs={jobs}")
@@ -114,14 +138,15 @@ def squeeze(output: str | Path, levels: tuple[float, ...] = (0.5, 1.0), jobs: in
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds with a prior (seed*/prior.pt): run `whirl experiment ladder`")
     path = out / "squeeze.json"
-    done = {(r["seed"], r["level"]): r for r in json.loads(path.read_text())["rows"]} if path.is_file() else {}
-    todo = [(s, float(v)) for s in seeds for v in levels if (s, float(v)) not in done]
+    done = {_key(r): r for r in json.loads(path.read_text())["rows"]} if path.is_file() else {}
+    todo = [(s, float(v)) for s in seeds for v in levels if (s, float(v), hidden) not in done]
     if jobs == 1 or len(todo) <= 1:
-        rows = [evaluate_squeeze(str(out), s, v) for s, v in todo]
+        rows = [evaluate_squeeze(str(out), s, v, hidden) for s, v in todo]
     else:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            rows = list(pool.map(evaluate_squeeze, [str(out)] * len(todo), *zip(*todo, strict=True)))
-    done |= {(r["seed"], r["level"]): r for r in rows}
+            n = len(todo)
+            rows = list(pool.map(evaluate_squeeze, [str(out)] * n, *zip(*todo, strict=True), [hidden] * n))
+    done |= {_key(r): r for r in rows}
     result = {"rows": [done[k] for k in sorted(done)]}
     from learning.checkpoint import write_text_atomic
 
@@ -137,5 +162,5 @@ def squeeze_table(out: Path) -> list[dict[str, Any]]:
     rows: dict[int, dict[str, Any]] = {}
     for r in json.loads(path.read_text())["rows"]:
         row = rows.setdefault(int(r["seed"]), {"seed": int(r["seed"]), "episodes": r["episodes"], "levels": {}})
-        row["levels"][str(r["level"])] = r["successes"]
+        row["levels"][f"{float(r['level'])}{' hidden' if r.get('hidden') else ''}"] = r["successes"]
     return [rows[s] for s in sorted(rows)]
