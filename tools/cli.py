@@ -305,7 +305,7 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         methods=tuple(a.methods) if a.methods else None, bf16=resolve_bf16("fp32" if a.fp32 else a.precision),
         alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale,
         arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
-        prior_objects=a.prior_objects,
+        prior_objects=a.prior_objects, object_mass_scale=a.object_mass,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -567,6 +567,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--prior-objects", type=_int_tuple, metavar="I[,I...]",
         help="with flange targets: where in the task state the positions the prior measures from the flange "
         "start (default: the task's, e.g. long_horizon 0,4: handle and cube; the ladders before 2026-12-18: 0)",
+    )  # fmt: skip
+    la.add_argument(
+        "--object-mass", type=float, default=1.0, metavar="X",
+        help="pick tasks: the object in training and evaluation weighs X times the demonstrations' one "
+        "(a deployment shift the residual has to make up; default 1)",
     )  # fmt: skip
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)

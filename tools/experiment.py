@@ -38,6 +38,7 @@ from retarget.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
     from learning.config import PriorConfig
+    from teleop.sim.shift import ObjectShift
     from tools.sim_session import EpisodeLog
 
 LADDER = ("bc", "resfit", "residual_rl", "whirl")
@@ -81,6 +82,9 @@ class LadderConfig:
     arm_scale: float | None = None  # override the arm residual's full scale [m | rad] (None: the paper's 1.5e-3)
     arm_mode: str | None = None  # "offset" | "increment" (`learning/arm_carry.py`; None: the learner's default)
     carry_keep: float | None = None  # the increment's lambda (None: the learner's default, 1)
+    # pick tasks: the object in the training and evaluation sessions weighs this many times the demonstrations'
+    # (a deployment shift, `teleop/sim/shift.py`; 1: none)
+    object_mass_scale: float = 1.0
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -109,6 +113,11 @@ class LadderConfig:
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        from teleop.sim.shift import SHIFT_BODIES, ObjectShift
+
+        ObjectShift(self.object_mass_scale)  # (validates it)
+        if self.object_mass_scale != 1.0 and self.task not in SHIFT_BODIES:
+            raise ConfigError(f"object_mass_scale is for a pick task ({tuple(SHIFT_BODIES)}), not {self.task!r}")
         from learning.config import ARM_MODES
 
         if self.arm_mode is not None and self.arm_mode not in ARM_MODES:
@@ -138,6 +147,13 @@ class LadderConfig:
         return dataclasses.replace(
             base, steps=self.prior_steps, relative=self.prior_relative, objects=self.prior_objects
         )
+
+    @property
+    def shift(self) -> ObjectShift:
+        """The object as the training and evaluation sessions meet it (never the demonstrations)."""
+        from teleop.sim.shift import ObjectShift
+
+        return ObjectShift(self.object_mass_scale)
 
     @property
     def n_eval(self) -> int:
@@ -274,7 +290,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         hil = method in HIL_METHODS
         train = run_sim_session(
             SimSessionConfig(task=cfg.task, episodes=10**6, steps=cfg.steps, role="intervene", operator=hil,
-                             seed=10_000 + 100 * seed, method=method),
+                             seed=10_000 + 100 * seed, method=method, shift=cfg.shift),
             AgentPolicy(agent, deterministic=False),
             sinks=(learner,),
             on_episode=progress,
@@ -333,7 +349,9 @@ def _evaluate(
     usage = ResidualUsage(agent.actor.synergy.numpy(), res.arm_scale, res.synergy_scale, res.hand_scale)
     t1 = time.perf_counter()
     ev = run_sim_session(
-        SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method),
+        SimSessionConfig(
+            task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method, shift=cfg.shift
+        ),
         AgentPolicy(agent, deterministic=True, parts=RESIDUAL_PARTS if parts is None else parts),
         sinks=(usage,),
     )

@@ -204,6 +204,11 @@ def rewrite_report(out: Path) -> dict[str, Any]:
     )  # fmt: skip
 
 
+def _shift_text(cfg: dict[str, Any]) -> str:
+    m = float(cfg.get("object_mass_scale", 1.0))
+    return "" if m == 1.0 else f"; training and evaluation with the object {m:g} times the demonstrations' mass"
+
+
 def write_report(
     out: Path, cfg: Any, wall_s: float | None = None, command: list[str] | None = None,
     versions: dict[str, str] | None = None, rewritten: dict[str, str] | None = None,
@@ -374,7 +379,7 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps "
         f"({_prior_targets(cfg)}), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
-        f"rollouts per cell (pedal disabled). Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
+        f"rollouts per cell (pedal disabled){_shift_text(cfg)}. Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
         "",
         "## Success (autonomous evaluation, pooled over seeds)",
         "",

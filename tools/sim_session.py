@@ -34,6 +34,7 @@ from teleop.record.recorder import SessionMetadata, SessionRecorder, session_pat
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
 from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task, task_phase
 from teleop.sim.rig import SimRig
+from teleop.sim.shift import SHIFT_BODIES, ObjectShift
 from teleop.sim.stage import StageProbe
 from teleop.sink import LoopSink, TeeSink
 from teleop.workspace import task_spec
@@ -139,6 +140,7 @@ class SimSessionConfig:
     kind: str = "training"  # metadata: demonstration | training | evaluation
     operator_config: OperatorConfig = field(default_factory=OperatorConfig)
     expert_noise: bool = True  # demonstrations vary (approach offset, speed, grasp posture)
+    shift: ObjectShift = field(default_factory=ObjectShift)  # the object as deployed (`teleop/sim/shift.py`)
 
     def __post_init__(self) -> None:
         if self.task not in SIMULATED_TASKS:
@@ -147,6 +149,8 @@ class SimSessionConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.role == "demonstrate" and not self.operator:
             raise ConfigError("a demonstration needs the operator (operator=True)")
+        if not self.shift.nominal and self.task not in SHIFT_BODIES:
+            raise ConfigError(f"an object shift is for {tuple(SHIFT_BODIES)}, not {self.task!r}")
 
 
 @dataclass(frozen=True)
@@ -194,6 +198,7 @@ def run_sim_session(
         d = open_devices(DevicesConfig(glove_seed=config.seed), stack, clock=clock, task=config.task)
         rig = d.robot
         assert isinstance(rig, SimRig)
+        config.shift.apply(rig.model, config.task)
         task = sim_task(rig, spec, seed=config.seed)
         assert task is not None
         reset = EpisodeReset(rig, spec, task)
@@ -219,7 +224,8 @@ def run_sim_session(
                 robot="sim",
                 devices={"glove": "standin", "spacemouse": "standin", "pedal": "standin", "operator": config.role},
                 calibration=cal.to_json(),
-                notes=f"simulated session, policy {config.method}",
+                notes=f"simulated session, policy {config.method}"
+                + ("" if config.shift.nominal else f", object mass x{config.shift.mass_scale:g}"),
                 kind=config.kind,
             )
             rec = stack.enter_context(SessionRecorder(session_path(config.record, config.task), meta))

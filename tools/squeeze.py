@@ -104,7 +104,7 @@ def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) ->
     usage = ResidualUsage(W, res.arm_scale, res.synergy_scale, res.hand_scale)
     ev = run_sim_session(
         SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed,
-                         method=f"squeeze {level}{' hidden' if hidden else ''}"),
+                         method=f"squeeze {level}{' hidden' if hidden else ''}", shift=cfg.shift),
         policy, sinks=(usage,),
     )  # fmt: skip
     eps = [dataclasses.asdict(e) for e in ev.episodes]
