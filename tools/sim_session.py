@@ -198,7 +198,8 @@ def run_sim_session(
         d = open_devices(DevicesConfig(glove_seed=config.seed), stack, clock=clock, task=config.task)
         rig = d.robot
         assert isinstance(rig, SimRig)
-        config.shift.apply(rig.model, config.task)
+        mass_kg = config.shift.apply(rig.model, config.task)  # [kg] the object as deployed
+        shifted = "" if config.shift.nominal else f", object mass {1000 * mass_kg:.0f} g (x{config.shift.mass_scale:g})"
         task = sim_task(rig, spec, seed=config.seed)
         assert task is not None
         reset = EpisodeReset(rig, spec, task)
@@ -224,8 +225,7 @@ def run_sim_session(
                 robot="sim",
                 devices={"glove": "standin", "spacemouse": "standin", "pedal": "standin", "operator": config.role},
                 calibration=cal.to_json(),
-                notes=f"simulated session, policy {config.method}"
-                + ("" if config.shift.nominal else f", object mass x{config.shift.mass_scale:g}"),
+                notes=f"simulated session, policy {config.method}{shifted}",
                 kind=config.kind,
             )
             rec = stack.enter_context(SessionRecorder(session_path(config.record, config.task), meta))

@@ -30,7 +30,7 @@ class ObjectShift:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.mass_scale) and 0.1 <= self.mass_scale <= 10.0):
-            raise ConfigError(f"mass_scale is a factor on the nominal object's mass in [0.1, 10], got {self.mass_scale}")
+            raise ConfigError(f"mass_scale is a factor on the nominal mass in [0.1, 10], got {self.mass_scale}")
 
     @property
     def nominal(self) -> bool:
