@@ -88,6 +88,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         assert r["cos_mean"] is None or -1.0 <= r["cos_mean"] <= 1.0
         assert all(0.0 <= r[k][p] <= 1.0 for k in ("use_init", "use_trained") for p in ("arm", "synergy"))
         assert len(r["init_trained_corr"]) == 6 + 3
+        assert np.isfinite(r["hand_grad_p50"]) and r["hand_penalty_grad_full"] == pytest.approx(2 * 5.0 * 0.25**2)
+        assert r["hand_cos_close"] is None or -1.0 <= r["hand_cos_close"] <= 1.0
     # every method of a seed starts from the same actor (seeded by the seed), so from the same residual
     assert rows[0]["use_init"] == rows[1]["use_init"] == rows[2]["use_init"]
     with pytest.raises(Exception, match="no trained cells"):

@@ -15,7 +15,13 @@ On the seed's demonstration states, with the prior's action a_bc there (temporal
 - `use_init`, `use_trained`: the deterministic residual's mean |.| as a fraction of full scale ({"arm",
   "synergy"}) before training (the cell's own initialisation: the agent is seeded by the cell's seed) and after;
   `init_trained_corr`: per residual dimension (6 arm, then K synergies) the correlation over those states
-  between the two, so how much of the trained residual is its initialisation.
+  between the two, so how much of the trained residual is its initialisation;
+- the hand, likewise: `hand_grad_p50`, the median norm of dQ/dv w.r.t. the synergy residual at zero, per unit v
+  of its full scale (z_hand = synergy_scale * v, so d hand / dv = synergy_scale W^T there), against
+  `hand_penalty_grad_full` = 2 alpha_hand synergy_scale^2 (`hand_balance_fraction`); and on a pick task, on the
+  states with the flange within `near_m` of the object (where the grasp is made), `hand_cos_close`: the mean
+  cosine between dQ/dv and the prior's own closing direction W (a_bc,hand - q_open) (the squeeze of `whirl
+  experiment squeeze`): > 0 when the critic asks for a firmer grip than the prior's.
 
 Written to DIR/diagnose.json; one line per cell on stdout.
 """
@@ -32,12 +38,19 @@ from learning.networks import ARM_DIM
 from retarget.errors import ConfigError
 
 
-def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2e-3) -> dict[str, Any]:
+def diagnose_cell(
+    out: Path, method: str, seed: int, min_correction_m: float = 2e-3, near_m: float = 0.2
+) -> dict[str, Any]:
     import torch
 
+    from calibration.reference import REFERENCE_Q
     from learning.arm_carry import arm_carry
     from learning.replay import prior_actions
+    from teleop.action import HAND
+    from teleop.observation import FLANGE_POS
+    from teleop.sim.registry import PICK_TASKS
     from tools.experiment import _cell_agent, load_ladder_config
+    from tools.squeeze import OBJECT_POS
 
     cfg = load_ladder_config(out)
     cell = json.loads((out / "cells" / f"{method}_seed{seed}.json").read_text())
@@ -64,6 +77,17 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
     n_anneal, updates = res.penalty_anneal_updates, int(cell.get("learner", {}).get("updates", 0))
     k = 1.0 if n_anneal <= 0 else max(0.0, 1.0 - updates / n_anneal)  # the anneal's factor at the end of training
     pen = 2.0 * k * res.alpha_arm * res.arm_scale**2
+    W = agent.actor.synergy.double().numpy()  # (K, 16)
+    g_v = res.synergy_scale * g[:, HAND].double().numpy() @ W.T  # (N, K) dQ per unit of full-scale synergy residual
+    pen_hand = 2.0 * k * res.alpha_hand * res.synergy_scale**2
+    gv_norm = np.linalg.norm(g_v, axis=1)
+    close = (a_bc_np[:, HAND] - np.asarray(REFERENCE_Q["open"])) @ W.T  # (N, K) the prior's closing, in synergies
+    cos_close = None
+    if cfg.task in PICK_TASKS:
+        near = np.linalg.norm(demos.obs[:, FLANGE_POS] - demos.obs[:, OBJECT_POS], axis=1) < near_m
+        near &= np.linalg.norm(close, axis=1) > 1e-6
+        c = (g_v[near] * close[near]).sum(1) / (gv_norm[near] * np.linalg.norm(close[near], axis=1) + 1e-12)
+        cos_close = float(c.mean()) if near.any() else None
     return {
         "method": method,
         "seed": seed,
@@ -80,6 +104,10 @@ def diagnose_cell(out: Path, method: str, seed: int, min_correction_m: float = 2
         "use_init": {"arm": float(np.abs(r0[:, :ARM_DIM]).mean()), "synergy": float(np.abs(r0[:, ARM_DIM:]).mean())},
         "use_trained": {"arm": float(np.abs(r1[:, :ARM_DIM]).mean()), "synergy": float(np.abs(r1[:, ARM_DIM:]).mean())},
         "init_trained_corr": corr,
+        "hand_grad_p50": float(np.median(gv_norm)),
+        "hand_penalty_grad_full": pen_hand,
+        "hand_balance_fraction": float(np.median(gv_norm) / pen_hand) if pen_hand > 0 else None,
+        "hand_cos_close": cos_close,
     }
 
 
@@ -112,7 +140,9 @@ def diagnose(output: str | Path) -> list[dict[str, Any]]:
             f"|demo - prior| p50 {1e3 * r['correction_p50_m']:.1f} mm vs full scale {1e3 * r['arm_scale_m']:.1f} mm; "
             f"residual use arm {r['use_init']['arm']:.3f} -> {r['use_trained']['arm']:.3f}, synergies "
             f"{r['use_init']['synergy']:.3f} -> {r['use_trained']['synergy']:.3f} (init-trained correlation "
-            f"{min(r['init_trained_corr']):+.2f} .. {max(r['init_trained_corr']):+.2f})"
+            f"{min(r['init_trained_corr']):+.2f} .. {max(r['init_trained_corr']):+.2f}); hand |dQ/dv| p50 "
+            f"{r['hand_grad_p50']:.4f} vs penalty {r['hand_penalty_grad_full']:.3f}"
+            + ("" if r["hand_cos_close"] is None else f", cos(dQ/dv, the prior's closing) {r['hand_cos_close']:+.3f}")
         )
     (out / "diagnose.json").write_text(json.dumps(rows, indent=1))
     return rows
