@@ -92,6 +92,10 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         assert r["hand_cos_close"] is None or -1.0 <= r["hand_cos_close"] <= 1.0
     # every method of a seed starts from the same actor (seeded by the seed), so from the same residual
     assert rows[0]["use_init"] == rows[1]["use_init"] == rows[2]["use_init"]
+    assert main(["experiment", "report", "--output", str(tmp_path)]) == 0  # the report shows the diagnosis
+    shown = json.loads((tmp_path / "report.json").read_text())["diagnose"]
+    assert [(d["method"], d["seed"]) for d in shown] == [("resfit", 0), ("residual_rl", 0), ("whirl", 0)]
+    assert "The critics' pull on each residual" in (tmp_path / "report.md").read_text()
     with pytest.raises(Exception, match="no trained cells"):
         diagnose(tmp_path / "seed0")
     # Every method of a seed is evaluated on the same placements, whatever the policy did before: the rollouts

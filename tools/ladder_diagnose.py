@@ -111,6 +111,17 @@ def diagnose_cell(
     }
 
 
+def diagnose_table(out: Path) -> list[dict[str, Any]]:
+    """The report's rows of DIR/diagnose.json (sorted by method, seed); [] when diagnose was not run."""
+    path = Path(out) / "diagnose.json"
+    if not path.is_file():
+        return []
+    keys = ("method", "seed", "balance_fraction", "cos_mean", "hand_balance_fraction", "hand_cos_close",
+            "use_init", "use_trained")  # fmt: skip
+    rows = [{k: r.get(k) for k in keys} for r in json.loads(path.read_text())]
+    return sorted(rows, key=lambda r: (str(r["method"]), int(r["seed"])))
+
+
 def _residual_units(agent: Any, obs: np.ndarray, a_bc: Any) -> np.ndarray:
     """(N, 6 + K) the deterministic residual [delta_arm / arm_scale, z_hand / synergy_scale] on those states."""
     import torch

@@ -31,6 +31,7 @@ from learning.metrics import (
     wilson_interval,
 )
 from retarget.errors import ConfigError
+from tools.ladder_diagnose import diagnose_table
 from tools.placebo import placebo_table
 from tools.residual_parts import parts_table
 from tools.squeeze import squeeze_table
@@ -254,6 +255,7 @@ def write_report(
         "residual_parts": parts_table(out, cells),  # (`whirl experiment residual-parts`, if it was run)
         "placebo": placebo_table(out),  # (`whirl experiment placebo`, if it was run)
         "squeeze": squeeze_table(out),  # (`whirl experiment squeeze`, if it was run)
+        "diagnose": diagnose_table(out),  # (`whirl experiment diagnose`, if it was run)
         "failure_stages": failure_stages(cells, methods),
         "pedal_check": pedal_check(cells, methods),
         "failure_phases": failure_phases(cells, methods),
@@ -490,6 +492,33 @@ def _markdown(r: dict[str, Any]) -> str:
         for row in squeezed:
             cols = [f"{row['levels'][lv]}/{row['episodes']}" if lv in row["levels"] else "-" for lv in levels]
             lines.append(f"| {row['seed']} | {bc.get(str(row['seed']), '-')} | " + " | ".join(cols) + " |")
+    diag = r.get("diagnose") or []
+    if diag:
+
+        def f(v: float | None, fmt: str) -> str:
+            return "-" if v is None else format(v, fmt)
+
+        lines += [
+            "",
+            "## The critics' pull on each residual (`whirl experiment diagnose`, on the demonstration states)",
+            "",
+            "balance: where the critic's median gradient meets the L2 penalty's, as a fraction of full scale; "
+            "cos(demo): the arm gradient's cosine with the demonstrator's correction of the prior; cos(closing): the "
+            "synergy gradient's with the prior's own closing direction, flange within 0.2 m of the object (pick "
+            "tasks; > 0 asks for a firmer grip); use: the deterministic residual's mean |.| / full scale, at its "
+            "initialisation -> trained.",
+            "",
+            "| method | seed | arm balance | cos(demo) | hand balance | cos(closing) | arm use | synergy use |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for d in diag:
+            ui, ut = d.get("use_init") or {}, d.get("use_trained") or {}
+            use = {p: f"{f(ui.get(p), '.3f')} -> {f(ut.get(p), '.3f')}" for p in ("arm", "synergy")}
+            lines.append(
+                f"| {LABELS.get(d['method'], d['method'])} | {d['seed']} | {f(d['balance_fraction'], '.1%')} | "
+                f"{f(d['cos_mean'], '+.2f')} | {f(d['hand_balance_fraction'], '.1%')} | "
+                f"{f(d['hand_cos_close'], '+.2f')} | {use['arm']} | {use['synergy']} |"
+            )
     stages = r.get("failure_stages") or {}
     if stages:
         from teleop.sim.operator import OperatorConfig
