@@ -67,9 +67,9 @@ def test_a_shift_on_a_task_without_a_free_object_is_refused() -> None:
     with pytest.raises(ConfigError, match="pick task"):
         ObjectShift(2.0).apply(model, "pull_drawer")
     ObjectShift().apply(model, "pull_drawer")  # nominal: nothing to do anywhere
-    with pytest.raises(ConfigError, match="object shift"):
+    with pytest.raises(ConfigError, match="object shift is for a pick task"):
         SimSessionConfig(task="pull_drawer", shift=ObjectShift(2.0))
-    with pytest.raises(ConfigError, match="object_mass_scale is for a pick task"):
+    with pytest.raises(ConfigError, match="object shift is for a pick task"):
         LadderConfig(task="pull_drawer", object_mass_scale=2.0)
     with pytest.raises(ConfigError, match="mass_scale"):
         LadderConfig(task="pick_cube", object_mass_scale=20.0)

@@ -113,11 +113,7 @@ class LadderConfig:
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        from teleop.sim.shift import SHIFT_BODIES, ObjectShift
-
-        ObjectShift(self.object_mass_scale)  # (validates it)
-        if self.object_mass_scale != 1.0 and self.task not in SHIFT_BODIES:
-            raise ConfigError(f"object_mass_scale is for a pick task ({tuple(SHIFT_BODIES)}), not {self.task!r}")
+        self.shift.check(self.task)  # (ObjectShift validates the scale)
         from learning.config import ARM_MODES
 
         if self.arm_mode is not None and self.arm_mode not in ARM_MODES:

@@ -34,7 +34,7 @@ from teleop.record.recorder import SessionMetadata, SessionRecorder, session_pat
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
 from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task, task_phase
 from teleop.sim.rig import SimRig
-from teleop.sim.shift import SHIFT_BODIES, ObjectShift
+from teleop.sim.shift import ObjectShift
 from teleop.sim.stage import StageProbe
 from teleop.sink import LoopSink, TeeSink
 from teleop.workspace import task_spec
@@ -149,8 +149,7 @@ class SimSessionConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.role == "demonstrate" and not self.operator:
             raise ConfigError("a demonstration needs the operator (operator=True)")
-        if not self.shift.nominal and self.task not in SHIFT_BODIES:
-            raise ConfigError(f"an object shift is for {tuple(SHIFT_BODIES)}, not {self.task!r}")
+        self.shift.check(self.task)
 
 
 @dataclass(frozen=True)

@@ -36,13 +36,18 @@ class ObjectShift:
     def nominal(self) -> bool:
         return self.mass_scale == 1.0
 
+    def check(self, task: str) -> None:
+        """Raise ConfigError when this shift means nothing for `task` (a non-nominal shift of a task without one
+        free object to shift)."""
+        if not self.nominal and task not in SHIFT_BODIES:
+            raise ConfigError(f"an object shift is for a pick task's object ({tuple(SHIFT_BODIES)}), not {task!r}")
+
     def apply(self, model: mujoco.MjModel, task: str) -> float:
         """Scale `task`'s object in `model` in place (once, right after the model is built); returns the
-        object's mass [kg] after the shift."""
+        object's mass [kg] after the shift (NaN for a task without one, when nominal)."""
+        self.check(task)
         if task not in SHIFT_BODIES:
-            if self.nominal:
-                return float("nan")
-            raise ConfigError(f"an object shift is for a pick task's object ({tuple(SHIFT_BODIES)}), not {task!r}")
+            return float("nan")
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, SHIFT_BODIES[task])
         if body < 0:
             raise ConfigError(f"the scene has no body {SHIFT_BODIES[task]!r} for task {task!r}")
