@@ -39,7 +39,7 @@ from retarget.errors import CheckpointError, ConfigError
 if TYPE_CHECKING:
     from learning.config import PriorConfig
     from teleop.sim.shift import ObjectShift
-    from tools.sim_session import EpisodeLog
+    from tools.sim_session import EpisodeLog, SimSessionConfig
 
 LADDER = ("bc", "resfit", "residual_rl", "whirl")
 ABLATIONS = ("whirl_ai0",)
@@ -150,6 +150,16 @@ class LadderConfig:
         from teleop.sim.shift import ObjectShift
 
         return ObjectShift(self.object_mass_scale)
+
+    def eval_session(self, seed: int, method: str) -> SimSessionConfig:
+        """The autonomous evaluation of a cell of `seed` (pedal off; every policy of a seed meets the same
+        placements); the controls (placebo, parts, squeeze) evaluate through it too."""
+        from tools.sim_session import SimSessionConfig
+
+        return SimSessionConfig(
+            task=self.task, episodes=self.n_eval, operator=False, seed=20_000 + 100 * seed, method=method,
+            shift=self.shift,
+        )  # fmt: skip
 
     @property
     def n_eval(self) -> int:
@@ -339,15 +349,13 @@ def _evaluate(
     use, wall time [s]). `parts`: keep only those parts of the residual (`learning.online.RESIDUAL_PARTS`)."""
     from learning.online import RESIDUAL_PARTS, AgentPolicy
     from learning.residual_usage import ResidualUsage
-    from tools.sim_session import SimSessionConfig, run_sim_session
+    from tools.sim_session import run_sim_session
 
     res = agent.config.residual
     usage = ResidualUsage(agent.actor.synergy.numpy(), res.arm_scale, res.synergy_scale, res.hand_scale)
     t1 = time.perf_counter()
     ev = run_sim_session(
-        SimSessionConfig(
-            task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed, method=method, shift=cfg.shift
-        ),
+        cfg.eval_session(seed, method),
         AgentPolicy(agent, deterministic=True, parts=RESIDUAL_PARTS if parts is None else parts),
         sinks=(usage,),
     )

@@ -84,7 +84,7 @@ def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) ->
     from learning.synergy import SynergyBasis
     from teleop.sim.stage import count_failure_stages
     from tools.experiment import _worker_init, load_ladder_config
-    from tools.sim_session import SimSessionConfig, run_sim_session
+    from tools.sim_session import run_sim_session
 
     _worker_init()
     cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
@@ -103,10 +103,8 @@ def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) ->
     )
     usage = ResidualUsage(W, res.arm_scale, res.synergy_scale, res.hand_scale)
     ev = run_sim_session(
-        SimSessionConfig(task=cfg.task, episodes=cfg.n_eval, operator=False, seed=20_000 + 100 * seed,
-                         method=f"squeeze {level}{' hidden' if hidden else ''}", shift=cfg.shift),
-        policy, sinks=(usage,),
-    )  # fmt: skip
+        cfg.eval_session(seed, f"squeeze {level}{' hidden' if hidden else ''}"), policy, sinks=(usage,)
+    )
     eps = [dataclasses.asdict(e) for e in ev.episodes]
     tag = f"{level}{' hidden' if hidden else ''}"
     print(f"squeeze seed {seed} level {tag}: {ev.successes}/{len(eps)} ({ev.wall_s:.0f} s)", flush=True)

@@ -19,9 +19,11 @@ import mujoco
 import numpy as np
 
 from retarget.errors import ConfigError
+from teleop.sim.registry import PICK_TASKS
+from teleop.sim.tasks import pick_config
 
-#: The object body of each task a shift applies to.
-SHIFT_BODIES = {"pick_cube": "cube", "pick_lego": "brick", "pick_place": "cube"}
+#: The object body of each task a shift applies to: the pick tasks' object (`pick_config`).
+SHIFT_BODIES = {task: pick_config(task).body for task in PICK_TASKS}
 
 
 @dataclass(frozen=True)
