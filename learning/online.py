@@ -141,6 +141,9 @@ class OnlineLearner(LoopSink):
 
     def transition(self, tr: Transition) -> None:
         prev = self._prev
+        if tr.fault:  # arriving at a diverged state: no pair
+            self._prev = None
+            return
         if prev is not None and tr.episode == prev.episode and tr.step == prev.step + 1:
             with self._lock:
                 self._pending.append((prev, tr))
@@ -298,7 +301,7 @@ class SyncLearner(LoopSink):
     def transition(self, tr: Transition) -> None:
         prev = self._prev
         self._prev = None if (tr.done or tr.truncated) else tr
-        if prev is None or tr.episode != prev.episode or tr.step != prev.step + 1:
+        if tr.fault or prev is None or tr.episode != prev.episode or tr.step != prev.step + 1:
             return
         self.rows += add_pairs(self.replay, [(prev, tr)])
         if sum(self.replay.sizes) < self.min_rows:

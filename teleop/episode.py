@@ -2,8 +2,9 @@
 
 Step record k of an episode carries o_k, the reward r_k and termination d_k of *arriving* at o_k
 (r_0 = 0), and the action a_k executed from o_k. An episode ends at the step where the task reports
-success or failure (d_k = 1), where the operator marks an outcome, or at the horizon (k = H - 1, the H-th transition: a
-time-out, a truncation with d_k = 0). The reader turns this into (o_k, a_k, r_{k+1}, d_{k+1}, ...).
+success or failure (d_k = 1), where the operator marks an outcome, or at the horizon (k = H - 1, the H-th
+transition: a time-out, a truncation with d_k = 0; so is a simulator's physics fault, `Outcome.FAULT`).
+The reader turns this into (o_k, a_k, r_{k+1}, d_{k+1}, ...).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ class Outcome(enum.Enum):
     FAILURE = "failure"
     TIMEOUT = "timeout"
     ABORTED = "aborted"  # the session stopped mid-episode
+    FAULT = "fault"  # the simulator's physics diverged: a truncation, no verdict on the policy (teleop.sim.fault)
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,8 @@ class EpisodeTracker:
 
     def outcome(self, feedback: TaskFeedback) -> Outcome | None:
         """Whether the episode ends at the current step, and how."""
+        if feedback.outcome is Outcome.FAULT:
+            return Outcome.FAULT
         if feedback.done:
             return feedback.outcome or Outcome.FAILURE
         if self._marked is not None:

@@ -248,10 +248,11 @@ class TeleopLoop:
             tr,
             reward=fb.reward,
             done=fb.done,
-            truncated=outcome is Outcome.TIMEOUT,
+            truncated=outcome in (Outcome.TIMEOUT, Outcome.FAULT),
             episode=ep.index,
             step=ep.step,
             label_available=self.config.pedal_enabled,
+            fault=outcome is Outcome.FAULT,
         )
         self.sink.transition(tr)
         self.transitions += 1

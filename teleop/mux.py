@@ -93,6 +93,7 @@ class Transition:
     episode: int = 0
     step: int = 0
     label_available: bool = True  # False where no pedal was live (the label is not supervision)
+    fault: bool = False  # the simulator's physics diverged arriving at `obs`: no state to learn from
 
 
 @dataclass(frozen=True)

@@ -81,3 +81,31 @@ def test_a_session_meets_the_shifted_object_and_records_it(tmp_path: Path) -> No
     run_sim_session(cfg, HoldPolicy())
     (path,) = session_files(tmp_path)
     assert "object mass 150 g (x2)" in session_metadata(path)["notes"]
+
+
+def test_a_shifted_model_has_the_constants_of_one_compiled_heavier() -> None:
+    """The solver's derived constants follow the mass: stale ones blew up a grasp of a 4x cube (2026-12-18)."""
+    from teleop.sim.scene import Box, build_scene
+
+    shifted = sim_scene("pick_cube").model
+    ObjectShift(4.0).apply(shifted, "pick_cube")
+    compiled = build_scene(objects=(Box(mass=4 * Box().mass),)).model
+    for name in ("body_mass", "body_inertia", "body_invweight0", "dof_invweight0", "dof_M0"):
+        np.testing.assert_allclose(getattr(shifted, name), getattr(compiled, name), rtol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("task", sorted(SHIFT_BODIES))
+def test_the_object_is_harder_to_push_by_the_factor(task: str) -> None:
+    nominal = sim_scene(task).model
+    model = sim_scene(task).model
+    ObjectShift(2.5).apply(model, task)
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, SHIFT_BODIES[task])
+    dofs = slice(int(model.body_dofadr[body]), int(model.body_dofadr[body]) + 6)  # its free joint
+    np.testing.assert_allclose(model.dof_invweight0[dofs], nominal.dof_invweight0[dofs] / 2.5, rtol=1e-9)
+
+
+def test_the_scripted_expert_lifts_a_4x_cube_without_a_physics_fault() -> None:
+    cfg = SimSessionConfig(task="pick_cube", episodes=1, role="demonstrate", shift=ObjectShift(4.0))
+    rep = run_sim_session(cfg)
+    assert rep.faults == 0
+    assert [e.outcome for e in rep.episodes] == ["success"]

@@ -257,6 +257,7 @@ def write_report(
         "squeeze": squeeze_table(out),  # (`whirl experiment squeeze`, if it was run)
         "diagnose": diagnose_table(out),  # (`whirl experiment diagnose`, if it was run)
         "failure_stages": failure_stages(cells, methods),
+        "physics_faults": physics_faults(cells),
         "pedal_check": pedal_check(cells, methods),
         "failure_phases": failure_phases(cells, methods),
         "task": cfg.task,
@@ -363,6 +364,29 @@ def failure_stages(cells: dict[str, dict[int, Any]], methods: Sequence[str]) -> 
     return out
 
 
+def physics_faults(cells: dict[str, dict[int, Any]]) -> dict[str, int] | None:
+    """Episodes whose physics diverged (`teleop.sim.fault`), summed over the cells' training and evaluation
+    sessions; None where no cell counted them (cells written before 2026-12-18)."""
+    sums, counted = {"train": 0, "eval": 0}, False
+    for by_seed in cells.values():
+        for c in by_seed.values():
+            for part in ("train", "eval"):
+                n = (c.get(part) or {}).get("physics_faults")
+                if n is not None:
+                    sums[part] += int(n)
+                    counted = True
+    return sums if counted else None
+
+
+def _faults_text(faults: dict[str, int] | None) -> str:
+    if faults is None:
+        return "Physics faults: not counted (cells written before 2026-12-18)."
+    return (
+        f"Physics faults (the simulation diverged; the episode ended as `fault`): {faults['train']} training, "
+        f"{faults['eval']} evaluation episodes."
+    )
+
+
 def _prior_targets(cfg: dict[str, Any]) -> str:
     if not cfg.get("prior_relative"):
         return "absolute arm targets"
@@ -382,6 +406,8 @@ def _markdown(r: dict[str, Any]) -> str:
         f"({_prior_targets(cfg)}), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
         f"rollouts per cell (pedal disabled){_shift_text(cfg)}. Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
+        "",
+        _faults_text(r.get("physics_faults")),
         "",
         "## Success (autonomous evaluation, pooled over seeds)",
         "",

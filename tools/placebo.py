@@ -92,6 +92,7 @@ def evaluate_placebo(out: str, seed: int, draw: int, arm_use: float, synergy_use
     return {
         "seed": seed, "draw": draw, "target_use": {"arm": arm_use, "synergy": synergy_use}, **factors,
         "successes": ev["summary"]["successes"], "episodes": len(eps),
+        "physics_faults": ev["summary"]["physics_faults"],
         "outcomes": [e["outcome"] for e in eps], "failure_stages": count_failure_stages(eps),
         "residual_usage": usage, "wall_s": wall,
     }  # fmt: skip

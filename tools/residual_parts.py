@@ -35,6 +35,7 @@ def evaluate_parts(out: str, method: str, seed: int, variant: str) -> dict[str, 
     return {
         "method": method, "seed": seed, "variant": variant,
         "successes": ev["summary"]["successes"], "episodes": len(eps),
+        "physics_faults": ev["summary"]["physics_faults"],
         "outcomes": [e["outcome"] for e in eps], "failure_stages": count_failure_stages(eps),
         "residual_usage": usage, "wall_s": wall,
     }  # fmt: skip

@@ -31,6 +31,7 @@ from teleop.loop import LoopConfig, TeleopLoop
 from teleop.mux import Policy, PolicyOutput, Transition
 from teleop.observation import FLANGE_POS, FLANGE_ROT, HAND_Q
 from teleop.record.recorder import SessionMetadata, SessionRecorder, session_path
+from teleop.sim.fault import FaultGuard
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
 from teleop.sim.registry import SIMULATED_TASKS, EpisodeReset, operator_hooks, sim_expert, sim_task, task_phase
 from teleop.sim.rig import SimRig
@@ -162,6 +163,7 @@ class SimSessionReport:
     operator_gave_up: int
     counters: dict[str, int]
     recording: str | None
+    faults: int = 0  # episodes whose physics diverged, ended as `fault` (teleop.sim.fault)
 
     @property
     def successes(self) -> int:
@@ -180,6 +182,7 @@ class SimSessionReport:
             "realtime_factor": self.sim_s / self.wall_s if self.wall_s > 0 else float("nan"),
             "operator_takeovers": self.operator_takeovers,
             "operator_gave_up": self.operator_gave_up,
+            "physics_faults": self.faults,
             "recording": self.recording,
         }
 
@@ -205,6 +208,7 @@ def run_sim_session(
         reset()
         expert = sim_expert(spec, seed=config.seed + 1000, noisy=config.expert_noise)
         hooks = operator_hooks(rig, spec, task)
+        guard = FaultGuard(rig, task)
         log.probe = StageProbe(hooks.watch, hooks.lifted, config.operator_config)
         log.phase = task_phase(task)
         log.placement = lambda: reset.placement
@@ -234,7 +238,7 @@ def run_sim_session(
             rig, d.glove, d.spacemouse, d.pedal, make_retargeter("hybrid", cal), spec,
             policy=policy or HoldPolicy(),
             config=LoopConfig(pedal_enabled=config.operator, freeze_gc=False, gil_switch_interval_s=None),
-            sink=sink, on_tick=operator.on_tick, task_state=task.state, task_monitor=task,
+            sink=sink, on_tick=operator.on_tick, task_state=task.state, task_monitor=guard,
             on_episode_end=operator.on_episode_end, reset_robot=reset, clock=clock,
         )  # fmt: skip
         log.loop = loop
@@ -252,6 +256,7 @@ def run_sim_session(
         operator_gave_up=operator.gave_up,
         counters=dict(report.counters),
         recording=recording,
+        faults=guard.faults,
     )
 
 

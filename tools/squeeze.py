@@ -110,6 +110,7 @@ def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) ->
     print(f"squeeze seed {seed} level {tag}: {ev.successes}/{len(eps)} ({ev.wall_s:.0f} s)", flush=True)
     return {
         "seed": seed, "level": level, "hidden": hidden, "successes": ev.successes, "episodes": len(eps),
+        "physics_faults": ev.faults,
         "outcomes": [e["outcome"] for e in eps], "failure_stages": count_failure_stages(eps),
         "squeezed_share": policy.squeezed / max(1, policy.steps), "residual_usage": usage.summary(),
     }  # fmt: skip

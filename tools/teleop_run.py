@@ -103,6 +103,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
             stack.enter_context(rec)
             sink = rec if sink is None else TeeSink(sink, rec)
             recorder_path = rec.path
+        from teleop.sim.fault import guarded
         from teleop.sim.registry import sim_task
 
         pick = sim_task(d.robot, task)
@@ -129,7 +130,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
             on_tick=on_tick,
             cameras=d.cameras,
             task_state=None if pick is None else pick.state,
-            task_monitor=pick,
+            task_monitor=guarded(d.robot, pick),
             on_episode_end=None if pick is None else pick.reset,
         )
         if learner is not None:

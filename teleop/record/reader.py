@@ -158,7 +158,8 @@ def load_transitions(
     paths: str | Path | Sequence[str | Path], outcomes: Sequence[str] | None = None
 ) -> TransitionBatch:
     """Every transition pair of the sessions; `outcomes` (e.g. ``("success",)``) keeps only episodes that
-    ended so (the demonstrations a person would keep)."""
+    ended so (the demonstrations a person would keep). The pair into a simulator's physics fault (an episode
+    ended as `fault`, `teleop.sim.fault`) is left out: its next observation is no state."""
     rows: list[tuple[Any, ...]] = []
     episodes: list[tuple[str, int]] = []
     nan22 = np.full(22, np.nan)
@@ -166,6 +167,7 @@ def load_transitions(
         s = read_session(path, topics=[S.TRANSITION.topic, S.EPISODE.topic, S.EVENT.topic])
         by_ep: dict[int, list[dict[str, Any]]] = {}
         keep = None if outcomes is None else {e.index for e in s.episodes if e.outcome in outcomes}
+        faulted = {e.index for e in s.episodes if e.outcome == "fault"}  # (teleop.sim.fault)
         for tr in s.messages.get(S.TRANSITION.topic, []):
             if keep is not None and tr["episode"] not in keep:
                 continue
@@ -177,6 +179,8 @@ def load_transitions(
             for a, b in itertools.pairwise(recs):
                 if b["step"] != a["step"] + 1 or a["done"] or a["truncated"]:
                     continue  # a gap (dropped messages) or a step after the end
+                if b["truncated"] and ep in faulted:
+                    continue  # into the state where the physics diverged: nothing to learn from
                 prior = a["prior_action"]
                 rows.append((
                     a["obs"], a["action"], nan22 if prior is None else prior, b["reward"], float(b["done"]),

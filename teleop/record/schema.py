@@ -148,7 +148,7 @@ EPISODE = _stream(
         "kind": {"type": "string", "enum": ["begin", "end"]},
         "episode": {"type": "integer"},
         "task": {"type": "string"},
-        "outcome": _nullable({"type": "string", "enum": ["success", "failure", "timeout", "aborted"]}),
+        "outcome": _nullable({"type": "string", "enum": ["success", "failure", "timeout", "aborted", "fault"]}),
         "steps": {"type": "integer"},
     },
     required=("kind", "episode"),

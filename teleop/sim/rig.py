@@ -308,6 +308,11 @@ class SimHand(_SimDevice, Hand):
         self.set_target(q_hand)
 
 
+#: MuJoCo's warnings of a diverged simulation; on each it resets the data to the model's qpos0 by itself.
+_W = mujoco.mjtWarning
+_DIVERGED = tuple(int(w) for w in (_W.mjWARN_BADQPOS, _W.mjWARN_BADQVEL, _W.mjWARN_BADQACC))
+
+
 class SimRig(_SimDevice, Robot):
     """FR3 + LEAP Hand in MuJoCo. ``SimRig()`` builds the default scene; pass a `Scene` from
     `build_scene(...)` for other objects or the Menagerie meshes. Use as a context manager (or
@@ -330,6 +335,7 @@ class SimRig(_SimDevice, Robot):
         self._max_catchup_steps = max(1, int(self.config.max_catchup_s / self.dt))
         self._t_start: float | None = None
         self._ik_countdown = 0
+        self.physics_faults = 0  # `step` calls in which the physics diverged (the state was reset; see `step`)
         self.reset()
 
     def _connect(self) -> None:
@@ -368,8 +374,13 @@ class SimRig(_SimDevice, Robot):
         self._ik_countdown = 0
 
     def step(self, n: int = 1) -> None:
-        """Run `n` physics steps (n * dt of sim time), the arm IK at its rate on the way."""
+        """Run `n` physics steps (n * dt of sim time), the arm IK at its rate on the way.
+
+        Where the physics diverges on the way (MuJoCo's bad qpos/qvel/qacc warnings; it then resets the state
+        to qpos0), `physics_faults` counts it once per call and the sim clock goes on as if it had not been
+        reset: the state is not a continuation, so whoever judges the episode must end it (teleop.sim.fault)."""
         m, d, arm = self.model, self.data, self.arm
+        t_end = d.time + n * self.dt
         period = arm.ik_period
         countdown = self._ik_countdown
         for _ in range(n):
@@ -380,6 +391,11 @@ class SimRig(_SimDevice, Robot):
             mujoco.mj_step(m, d)
             countdown -= 1
         self._ik_countdown = countdown
+        if any(d.warning[w].number for w in _DIVERGED):
+            self.physics_faults += 1
+            for w in _DIVERGED:
+                d.warning[w].number = 0
+            d.time = t_end
         if n > 0:
             mujoco.mj_kinematics(m, d)  # site/body poses of the new state, for read()
 

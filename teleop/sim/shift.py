@@ -2,7 +2,8 @@
 (or lighter) than the one it was shown.
 
 `ObjectShift(mass_scale)` scales, in the compiled model, the mass and the inertia of the task's object body
-together (the same shape and mass distribution, denser). Only mass: a more slippery object is not one
+together (the same shape and mass distribution, denser), and recomputes the model's derived constants
+(`mj_setConst`). Only mass: a more slippery object is not one
 coefficient here, since MuJoCo takes the larger of two geoms' friction for their contact (the fingertip pads'
 1.0 against the cube's 1.0), so lowering the object's alone changes some contacts and not others.
 
@@ -56,4 +57,8 @@ class ObjectShift:
         if not self.nominal:
             model.body_mass[body] *= self.mass_scale
             model.body_inertia[body] *= self.mass_scale
+            # The compiler's derived constants (body_invweight0, dof_invweight0, ...: the constraint solver's
+            # per-contact scaling) were computed for the nominal mass; stale, a grasp of a 4x cube blew the
+            # physics up (2026-12-18). mj_setConst recomputes them as compiling the heavier object would.
+            mujoco.mj_setConst(model, mujoco.MjData(model))
         return float(model.body_mass[body])

@@ -197,6 +197,7 @@ def run_with_ui(
         stack.callback(app.stop)
         app.start()
 
+        from teleop.sim.fault import guarded
         from teleop.sim.registry import sim_task
 
         pick = sim_task(robot, task)
@@ -219,7 +220,7 @@ def run_with_ui(
             on_tick=app.on_tick,
             cameras=cameras,
             task_state=None if pick is None else pick.state,
-            task_monitor=pick,
+            task_monitor=guarded(robot, pick),
             on_episode_end=None if pick is None else pick.reset,
         )
         loop_ref.append(loop)

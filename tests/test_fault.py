@@ -1,0 +1,96 @@
+"""A diverged simulation is counted once, ends its episode as a fault (a truncation), and is not learned from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from learning import online
+from teleop.episode import EpisodeTracker, Outcome, TaskFeedback
+from teleop.mux import Mode, Transition
+from teleop.record.reader import load_transitions, read_session, session_files
+from teleop.sim.fault import FAULT_FEEDBACK, FaultGuard, guarded
+from teleop.sim.registry import sim_scene
+from teleop.sim.rig import SimRig
+from tools.sim_session import HoldPolicy, SimSessionConfig, run_sim_session
+
+
+def _cube_dof(rig: SimRig) -> int:
+    body = mujoco.mj_name2id(rig.model, mujoco.mjtObj.mjOBJ_BODY, "cube")
+    return int(rig.model.body_dofadr[body])
+
+
+def test_the_rig_counts_a_divergence_once_and_keeps_its_clock() -> None:
+    rig = SimRig(sim_scene("pick_cube"))
+    rig.step(10)
+    assert rig.physics_faults == 0
+    t0 = rig.data.time
+    rig.data.qvel[_cube_dof(rig) + 2] = np.nan
+    rig.step(5)
+    assert rig.physics_faults == 1
+    assert rig.data.time == pytest.approx(t0 + 5 * rig.dt)  # MuJoCo's own reset restarted it at 0
+    assert np.all(np.isfinite(rig.data.qpos))
+    rig.step(5)
+    assert rig.physics_faults == 1  # counted once; a clean step adds nothing
+
+
+def test_the_guard_ends_the_episode_once_per_fault() -> None:
+    rig = SimRig(sim_scene("pick_cube"))
+    ok = TaskFeedback(0.5, False)
+    guard = FaultGuard(rig, lambda arm, hand: ok)
+    arm, hand = rig.arm.state(), rig.hand.state()
+    assert guard(arm, hand) is ok
+    rig.physics_faults += 1
+    assert guard(arm, hand) is FAULT_FEEDBACK and guard.faults == 1
+    assert guard(arm, hand) is ok
+    assert guarded(object(), guard) is guard  # not a simulator: the monitor as it is
+    assert guarded(rig, None) is None
+
+
+def test_a_fault_is_a_truncation_not_a_verdict() -> None:
+    ep = EpisodeTracker(horizon=10)
+    ep.begin()
+    assert ep.outcome(FAULT_FEEDBACK) is Outcome.FAULT
+    assert not FAULT_FEEDBACK.done and FAULT_FEEDBACK.reward == 0.0
+
+
+def test_a_session_ends_a_diverged_episode_as_a_fault(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    step, calls = SimRig.step, [0]
+
+    def diverge_once(self: SimRig, n: int = 1) -> None:
+        calls[0] += 1
+        if calls[0] == 300:  # 2.5 s into the first episode (120 Hz ticks)
+            self.data.qvel[_cube_dof(self) + 2] = np.inf
+        step(self, n)
+
+    monkeypatch.setattr(SimRig, "step", diverge_once)
+    cfg = SimSessionConfig(task="pick_cube", episodes=2, operator=False, record=str(tmp_path))
+    rep = run_sim_session(cfg, HoldPolicy())
+    first, second = rep.episodes
+    assert (first.outcome, second.outcome) == ("fault", "timeout")
+    assert rep.faults == 1 and rep.summary()["physics_faults"] == 1 and rep.successes == 0
+    assert 40 < first.steps < 60  # it ended at the control step after the divergence
+    (path,) = session_files(tmp_path)
+    assert [e.outcome for e in read_session(path).episodes] == ["fault", "timeout"]
+    pairs = load_transitions(path)
+    per_episode = np.bincount(pairs.episode)
+    assert per_episode.tolist() == [first.steps - 2, second.steps - 1]  # not the pair into the diverged state
+
+
+def test_the_online_learners_pair_nothing_into_a_fault(monkeypatch: pytest.MonkeyPatch) -> None:
+    added: list[tuple[Transition, Transition]] = []
+    monkeypatch.setattr(online, "add_pairs", lambda replay, pairs: added.extend(pairs) or len(pairs))
+
+    class Replay:
+        sizes = (0,)
+
+    learner = online.SyncLearner(agent=None, replay=Replay(), min_rows=10**9)  # type: ignore[arg-type]
+    obs, a = np.zeros(3), np.zeros(22)
+    trs = [Transition(0.05 * k, obs, a, a, a, 0, Mode.AUTONOMOUS, False, step=k) for k in range(3)]
+    trs.append(Transition(0.15, obs, a, a, a, 0, Mode.AUTONOMOUS, False, truncated=True, step=3, fault=True))
+    for tr in trs:
+        learner.transition(tr)
+    assert [(p.step, q.step) for p, q in added] == [(0, 1), (1, 2)]
