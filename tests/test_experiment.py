@@ -62,6 +62,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert list((tmp_path / "tb").glob("whirl_seed0/events.out.tfevents.*"))
     md = (tmp_path / "report.md").read_text()
     assert "WHIRL" in md and "Wilson" in md and "--quick" in md
+    assert report["physics_faults"] == {"train": 0, "eval": 0}  # counted, and none on the nominal cube
+    assert "Physics faults (the simulation diverged; the episode ended as `fault`): 0 training, 0 evaluation" in md
     # Resume: every cell file exists, so nothing is trained again.
     t0 = time.perf_counter()
     again = run_ladder(cfg, tmp_path)

@@ -94,3 +94,15 @@ def test_the_online_learners_pair_nothing_into_a_fault(monkeypatch: pytest.Monke
     for tr in trs:
         learner.transition(tr)
     assert [(p.step, q.step) for p, q in added] == [(0, 1), (1, 2)]
+
+
+def test_the_ladder_report_sums_the_cells_faults_and_says_when_none_were_counted() -> None:
+    from tools.ladder_report import _faults_text, physics_faults
+
+    cells = {
+        "bc": {0: {"eval": {"physics_faults": 1}}, 1: {"eval": {"physics_faults": 0}}},
+        "whirl": {0: {"train": {"physics_faults": 2}, "eval": {"physics_faults": 0}}},
+    }
+    assert physics_faults(cells) == {"train": 2, "eval": 1}
+    assert physics_faults({"bc": {0: {"eval": {"successes": 3}}}}) is None  # cells before the count existed
+    assert "not counted" in _faults_text(None) and "2 training, 1 evaluation" in _faults_text({"train": 2, "eval": 1})
