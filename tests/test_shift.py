@@ -71,7 +71,7 @@ def test_a_shift_on_a_task_without_a_free_object_is_refused() -> None:
         SimSessionConfig(task="pull_drawer", shift=ObjectShift(2.0))
     with pytest.raises(ConfigError, match="object shift is for a pick task"):
         LadderConfig(task="pull_drawer", object_mass_scale=2.0)
-    with pytest.raises(ConfigError, match="mass_scale"):
+    with pytest.raises(ConfigError, match=r"--object-mass\) 20.0: mass_scale is a factor .* in \[0.1, 10\]"):
         LadderConfig(task="pick_cube", object_mass_scale=20.0)
     assert LadderConfig(task="pick_cube", object_mass_scale=3.0).shift == ObjectShift(3.0)
 

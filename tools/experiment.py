@@ -113,7 +113,10 @@ class LadderConfig:
         for name in ("seeds", "steps", "demos", "prior_steps", "jobs", "updates_per_step"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        self.shift.check(self.task)  # (ObjectShift validates the scale)
+        try:
+            self.shift.check(self.task)  # (ObjectShift validates the scale)
+        except ConfigError as e:  # named as the command line names it
+            raise ConfigError(f"object_mass_scale (--object-mass) {self.object_mass_scale}: {e}") from None
         from learning.config import ARM_MODES
 
         if self.arm_mode is not None and self.arm_mode not in ARM_MODES:
