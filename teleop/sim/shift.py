@@ -43,7 +43,7 @@ class ObjectShift:
         """Raise ConfigError when this shift means nothing for `task` (a non-nominal shift of a task without one
         free object to shift)."""
         if not self.nominal and task not in SHIFT_BODIES:
-            raise ConfigError(f"an object shift is for a pick task's object ({tuple(SHIFT_BODIES)}), not {task!r}")
+            raise ConfigError(f"an object shift is for a pick task's object ({', '.join(SHIFT_BODIES)}), not {task!r}")
 
     def apply(self, model: mujoco.MjModel, task: str) -> float:
         """Scale `task`'s object in `model` in place (once, right after the model is built); returns the
