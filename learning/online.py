@@ -141,10 +141,8 @@ class OnlineLearner(LoopSink):
 
     def transition(self, tr: Transition) -> None:
         prev = self._prev
-        if tr.fault:  # arriving at a diverged state: no pair
-            self._prev = None
-            return
-        if prev is not None and tr.episode == prev.episode and tr.step == prev.step + 1:
+        # (no pair into a diverged state, `tr.fault`; a fault is a truncation, so nothing pairs from it either)
+        if not tr.fault and prev is not None and tr.episode == prev.episode and tr.step == prev.step + 1:
             with self._lock:
                 self._pending.append((prev, tr))
         self._prev = None if (tr.done or tr.truncated) else tr
