@@ -42,6 +42,25 @@ from teleop.sink import LoopSink
 _ACTING = ("encoder", "actor", "obs_norm", "bc_norm")
 
 
+class StepPairer:
+    """The one rule both learners pair the loop's transitions by: a transition pairs with the one before it
+    when both are consecutive steps (k, k+1) of one episode and the new one is not into a diverged state
+    (`Transition.fault`). A terminal or truncated step (a fault is a truncation) pairs with nothing after it."""
+
+    def __init__(self) -> None:
+        self._prev: Transition | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def pair(self, tr: Transition) -> tuple[Transition, Transition] | None:
+        prev = self._prev
+        self._prev = None if (tr.done or tr.truncated) else tr
+        if tr.fault or prev is None or tr.episode != prev.episode or tr.step != prev.step + 1:
+            return None
+        return prev, tr
+
+
 def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     run = Path(run_dir)
     for name in ("config.json", "synergy.npz", "prior.pt"):
@@ -122,7 +141,7 @@ class OnlineLearner(LoopSink):
         self.sync_every, self.min_rows = sync_every, min_rows
         self.updates = 0
         self.rows = 0
-        self._prev: Transition | None = None
+        self._pairer = StepPairer()
         self._pending: list[tuple[Transition, Transition]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -133,19 +152,17 @@ class OnlineLearner(LoopSink):
 
     # -- loop side --------------------------------------------------------------------------------
     def episode_begin(self, t: float, episode: int, task: str) -> None:
-        self._prev = None
+        self._pairer.reset()
         self.policy.reset()
 
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
-        self._prev = None
+        self._pairer.reset()
 
     def transition(self, tr: Transition) -> None:
-        prev = self._prev
-        # (no pair into a diverged state, `tr.fault`; a fault is a truncation, so nothing pairs from it either)
-        if not tr.fault and prev is not None and tr.episode == prev.episode and tr.step == prev.step + 1:
+        pair = self._pairer.pair(tr)
+        if pair is not None:
             with self._lock:
-                self._pending.append((prev, tr))
-        self._prev = None if (tr.done or tr.truncated) else tr
+                self._pending.append(pair)
 
     # -- learner thread ---------------------------------------------------------------------------
     def start(self) -> OnlineLearner:
@@ -282,26 +299,25 @@ class SyncLearner(LoopSink):
         self.updates = 0
         self.rows = 0
         self.metrics: list[dict[str, float]] = []
-        self._prev: Transition | None = None
+        self._pairer = StepPairer()
         self._gen = torch.Generator().manual_seed(seed)
         self._sum: dict[str, float] = {}
         self._n = 0
 
     def episode_begin(self, t: float, episode: int, task: str) -> None:
-        self._prev = None
+        self._pairer.reset()
 
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
-        self._prev = None
+        self._pairer.reset()
         if self._n:
             self.metrics.append({"updates": self.updates, **{k: v / self._n for k, v in self._sum.items()}})
             self._sum, self._n = {}, 0
 
     def transition(self, tr: Transition) -> None:
-        prev = self._prev
-        self._prev = None if (tr.done or tr.truncated) else tr
-        if tr.fault or prev is None or tr.episode != prev.episode or tr.step != prev.step + 1:
+        pair = self._pairer.pair(tr)
+        if pair is None:
             return
-        self.rows += add_pairs(self.replay, [(prev, tr)])
+        self.rows += add_pairs(self.replay, [pair])
         if sum(self.replay.sizes) < self.min_rows:
             return
         for _ in range(self.updates_per_step):

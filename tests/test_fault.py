@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import threading
 from pathlib import Path
 
 import mujoco
@@ -80,6 +82,27 @@ def test_a_session_ends_a_diverged_episode_as_a_fault(tmp_path: Path, monkeypatc
     assert per_episode.tolist() == [first.steps - 2, second.steps - 1]  # not the pair into the diverged state
 
 
+def _steps(episode: int, n: int, **last: object) -> list[Transition]:
+    obs, a = np.zeros(3), np.zeros(22)
+    trs = [Transition(0.05 * k, obs, a, a, a, 0, Mode.AUTONOMOUS, False, episode=episode, step=k) for k in range(n)]
+    trs[-1] = dataclasses.replace(trs[-1], **last)  # type: ignore[arg-type]
+    return trs
+
+
+def _pairs(pairer: online.StepPairer, trs: list[Transition]) -> list[tuple[int, int, int]]:
+    return [(p.episode, p.step, q.step) for p, q in filter(None, map(pairer.pair, trs))]
+
+
+def test_the_pairing_rule() -> None:
+    pairer = online.StepPairer()
+    assert _pairs(pairer, _steps(0, 4)) == [(0, 0, 1), (0, 1, 2), (0, 2, 3)]
+    pairer.reset()
+    assert _pairs(pairer, _steps(0, 4, truncated=True, fault=True)) == [(0, 0, 1), (0, 1, 2)]  # not into a fault
+    assert _pairs(pairer, _steps(1, 2)) == [(1, 0, 1)]  # and nothing from it into the next episode
+    assert _pairs(pairer, _steps(2, 2, done=True) + _steps(2, 3)[2:]) == [(2, 0, 1)]  # nothing after a terminal step
+    assert _pairs(pairer, _steps(3, 3)[::2]) == []  # a skipped step pairs nothing
+
+
 def test_the_online_learners_pair_nothing_into_a_fault(monkeypatch: pytest.MonkeyPatch) -> None:
     added: list[tuple[Transition, Transition]] = []
     monkeypatch.setattr(online, "add_pairs", lambda replay, pairs: added.extend(pairs) or len(pairs))
@@ -87,13 +110,15 @@ def test_the_online_learners_pair_nothing_into_a_fault(monkeypatch: pytest.Monke
     class Replay:
         sizes = (0,)
 
-    learner = online.SyncLearner(agent=None, replay=Replay(), min_rows=10**9)  # type: ignore[arg-type]
-    obs, a = np.zeros(3), np.zeros(22)
-    trs = [Transition(0.05 * k, obs, a, a, a, 0, Mode.AUTONOMOUS, False, step=k) for k in range(3)]
-    trs.append(Transition(0.15, obs, a, a, a, 0, Mode.AUTONOMOUS, False, truncated=True, step=3, fault=True))
-    for tr in trs:
-        learner.transition(tr)
+    sync = online.SyncLearner(agent=None, replay=Replay(), min_rows=10**9)  # type: ignore[arg-type]
+    # The threaded learner's loop side only queues pairs for its thread (not started here).
+    threaded = object.__new__(online.OnlineLearner)
+    threaded._pairer, threaded._pending, threaded._lock = online.StepPairer(), [], threading.Lock()
+    for learner in (sync, threaded):
+        for tr in _steps(0, 4, truncated=True, fault=True):
+            learner.transition(tr)
     assert [(p.step, q.step) for p, q in added] == [(0, 1), (1, 2)]
+    assert [(p.step, q.step) for p, q in threaded._pending] == [(0, 1), (1, 2)]
 
 
 def test_the_ladder_report_sums_the_cells_faults_and_says_when_none_were_counted() -> None:
