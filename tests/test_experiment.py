@@ -78,6 +78,12 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     new = json.loads(cell.read_text())
     assert new["reeval_same_outcomes"] is True and new["residual_usage"] == old["residual_usage"]
     assert filled["success"] == report["success"]
+    # Each call on the folder is logged; the report gives each one's wall time and their sum.
+    calls = filled["invocations"]
+    assert [len(c["cells"]) for c in calls] == [4, 0, 0] and calls[0]["command"][-1] == "--quick"
+    assert calls[0]["wall_s"] == report["wall_s"] and calls[-1]["wall_s"] == filled["wall_s"]
+    total = sum(c["wall_s"] for c in calls) / 60
+    assert f"Wall time: {total:.1f} min over 3 invocations" in (tmp_path / "report.md").read_text()
     # The critics' diagnosis: one row per trained cell, finite, the penalty's gradient as configured.
     from tools.cli import main
     from tools.ladder_diagnose import diagnose
@@ -349,3 +355,16 @@ def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore
             log.episode_end(0.0, k // 2, Outcome.SUCCESS if k == 3 else Outcome.TIMEOUT, 2)
     err = capsys.readouterr().err
     assert "whirl seed 0: episode 2, 4/100 steps, last 2: success 50%, intervention 0.500" in err
+
+
+def test_a_folder_from_before_the_invocation_log_starts_it_with_its_last_call(tmp_path: Path) -> None:
+    from tools.experiment import read_invocations, record_invocation
+
+    old = {"wall_s": 3252.0, "command": ["whirl", "experiment", "ladder"], "versions": {"git_commit": "e06e1ae"}}
+    (tmp_path / "report.json").write_text(json.dumps(old))
+    record_invocation(tmp_path, ["whirl", "experiment", "ladder", "--ablations"], 2310.0, ["whirl_ai0_seed0"])
+    calls = read_invocations(tmp_path)
+    assert [(c["wall_s"], c.get("from_report", False), c["cells"]) for c in calls] == [
+        (3252.0, True, None), (2310.0, False, ["whirl_ai0_seed0"])
+    ]  # fmt: skip
+    assert calls[0]["git_commit"] == "e06e1ae" and calls[1]["command"][-1] == "--ablations"

@@ -479,6 +479,7 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
     _check_resume(cfg, out)
     _write_json(out / "config.json", dataclasses.asdict(cfg))
     t0 = time.perf_counter()
+    cells_before = {p.stem for p in (out / "cells").glob("*.json")}
     seeds = cfg.seed_list
     cells = [(s, m) for m in cfg.method_list for s in seeds]
     # The slow cells (world model) first, so the workers finish together.
@@ -503,4 +504,33 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
                 r = fut.result()
                 _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
     wall = time.perf_counter() - t0
+    ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
+    record_invocation(out, command or sys.argv, wall, ran)
     return write_report(out, cfg, wall_s=wall, command=command)
+
+
+#: Each `whirl experiment ladder` call on a folder, in order: its command, commit, wall time and the cells it ran.
+INVOCATIONS = "invocations.json"
+
+
+def record_invocation(out: Path, command: list[str], wall_s: float, cells: list[str]) -> list[dict[str, Any]]:
+    """Append this call to the folder's invocation log. A folder from before the log (its report.json holds only
+    the last call's wall time and command) starts it with that call, marked `from_report`."""
+    from tools.ladder_report import _versions
+
+    log = read_invocations(out)
+    if not log:
+        old = _read_json(out / "report.json")
+        if old is not None and old.get("wall_s") is not None:
+            commit = (old.get("versions") or {}).get("git_commit")
+            log.append({"command": old.get("command"), "git_commit": commit, "wall_s": old["wall_s"],
+                        "cells": None, "from_report": True})  # fmt: skip
+    v = _versions()
+    log.append({"command": list(command), "git_commit": v.get("git_commit"), "wall_s": wall_s, "cells": cells})
+    _write_json(out / INVOCATIONS, {"invocations": log})
+    return log
+
+
+def read_invocations(out: Path) -> list[dict[str, Any]]:
+    raw = _read_json(Path(out) / INVOCATIONS)
+    return list(raw.get("invocations", [])) if raw is not None else []

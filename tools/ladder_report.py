@@ -214,6 +214,8 @@ def write_report(
     out: Path, cfg: Any, wall_s: float | None = None, command: list[str] | None = None,
     versions: dict[str, str] | None = None, rewritten: dict[str, str] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
+    from tools.experiment import read_invocations
+
     out = Path(out)
     cells = load_cells(out)
     methods = [m for m in ("bc", "resfit", "residual_rl", "whirl", "whirl_ai0") if m in cells]
@@ -266,6 +268,7 @@ def write_report(
         "versions": versions or _versions(),
         "report_rewritten": rewritten,
         "wall_s": wall_s,
+        "invocations": read_invocations(out),
         "seeds": seeds_info,
         "prior_spread": spread,
         "success": table,
@@ -394,6 +397,19 @@ def _prior_targets(cfg: dict[str, Any]) -> str:
     return f"flange-relative arm targets, the task-state positions at {at} seen from the flange"
 
 
+def _wall_text(r: dict[str, Any]) -> str:
+    """The wall time: the last call's, and with several calls on the folder (resumes), each one's and the sum."""
+    calls = r.get("invocations") or []
+    if len(calls) < 2:
+        return f"Wall time: {(r['wall_s'] or 0) / 60:.1f} min."
+    each = ", ".join(
+        f"{c['wall_s'] / 60:.1f} min at {str(c.get('git_commit') or '?')[:7]}"
+        + (f" ({len(c['cells'])} cells)" if c.get("cells") is not None else "")
+        for c in calls
+    )
+    return f"Wall time: {sum(c['wall_s'] for c in calls) / 60:.1f} min over {len(calls)} invocations ({each})."
+
+
 def _markdown(r: dict[str, Any]) -> str:
     cfg = r["config"]
     lines = [
@@ -405,7 +421,7 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps "
         f"({_prior_targets(cfg)}), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
-        f"rollouts per cell (pedal disabled){_shift_text(cfg)}. Wall time: {(r['wall_s'] or 0) / 60:.1f} min.",
+        f"rollouts per cell (pedal disabled){_shift_text(cfg)}. {_wall_text(r)}",
         "",
         _faults_text(r.get("physics_faults")),
         "",
