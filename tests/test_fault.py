@@ -27,6 +27,8 @@ def _cube_dof(rig: SimRig) -> int:
 
 def test_the_rig_counts_a_divergence_once_and_keeps_its_clock() -> None:
     rig = SimRig(sim_scene("pick_cube"))
+    q_hand = rig.hand.q_target + 0.3
+    rig.hand.set_target(q_hand)
     rig.step(10)
     assert rig.physics_faults == 0
     t0 = rig.data.time
@@ -35,6 +37,11 @@ def test_the_rig_counts_a_divergence_once_and_keeps_its_clock() -> None:
     assert rig.physics_faults == 1
     assert rig.data.time == pytest.approx(t0 + 5 * rig.dt)  # MuJoCo's own reset restarted it at 0
     assert np.all(np.isfinite(rig.data.qpos))
+    # The robot stands where it was commanded (not at MuJoCo's qpos0), at rest.
+    assert not np.allclose(rig.model.qpos0[rig.arm._qadr], rig.arm.q_target)
+    np.testing.assert_allclose(rig.arm.state().q, rig.arm.q_target, atol=1e-3)
+    np.testing.assert_allclose(rig.hand.state().q, rig.hand.q_target, atol=2e-2)
+    assert np.abs(rig.data.qvel).max() < 0.5
     rig.step(5)
     assert rig.physics_faults == 1  # counted once; a clean step adds nothing
 

@@ -378,7 +378,10 @@ class SimRig(_SimDevice, Robot):
 
         Where the physics diverges on the way (MuJoCo's bad qpos/qvel/qacc warnings; it then resets the state
         to qpos0), `physics_faults` counts it once per call and the sim clock goes on as if it had not been
-        reset: the state is not a continuation, so whoever judges the episode must end it (teleop.sim.fault)."""
+        reset: the state is not a continuation, so whoever judges the episode must end it (teleop.sim.fault).
+        The robot is put back at rest where it was commanded (the arm at its joint target, the hand at its
+        command; MuJoCo left them at the model's zero posture), so an operator's targets stay where they were;
+        the objects stay where MuJoCo's reset put them (their initial poses) until the task resets them."""
         m, d, arm = self.model, self.data, self.arm
         t_end = d.time + n * self.dt
         period = arm.ik_period
@@ -396,8 +399,20 @@ class SimRig(_SimDevice, Robot):
             for w in _DIVERGED:
                 d.warning[w].number = 0
             d.time = t_end
+            self._robot_to_its_commands()
         if n > 0:
             mujoco.mj_kinematics(m, d)  # site/body poses of the new state, for read()
+
+    def _robot_to_its_commands(self) -> None:
+        d, arm, hand = self.data, self.arm, self.hand
+        d.qpos[arm._qadr] = arm._q_next
+        d.qpos[hand._qadr] = hand._q_cmd
+        d.qvel[:] = 0.0
+        d.qacc_warmstart[:] = 0.0
+        arm._q_prev[:] = arm._q_next  # (the controller's interpolation restarts at the target: no step left)
+        arm._dq_tick[:] = 0.0
+        arm.ctrl_step()
+        mujoco.mj_forward(self.model, d)
 
     def advance(self, now: float) -> None:
         """Step until sim time reaches ``now - t_start`` (at most `max_catchup_s` per call)."""
