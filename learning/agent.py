@@ -186,8 +186,7 @@ class WhirlAgent:
         )
 
     def _penalty_scale(self) -> float:
-        n = self.config.residual.penalty_anneal_updates
-        return 1.0 if n <= 0 else max(0.0, 1.0 - self.updates / n)
+        return self.config.residual.penalty_factor(self.updates)
 
     def _low_precision(self, world_model: bool = True) -> contextlib.AbstractContextManager[None]:
         """The bf16 compute copies (if `bf16`) of the critics and, with `world_model`, of the world model."""

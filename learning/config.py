@@ -91,12 +91,21 @@ class ResidualConfig:
     alpha_arm: float = 7e4  # L2 weight on ||delta_arm||^2 [1/m^2] (max penalty 7e4 * 6 * 1.5e-3^2 = 0.95) [ours]
     alpha_hand: float = 5.0  # L2 weight on ||z_hand||^2 [1/rad^2] (max penalty 5 * 3 * 0.25^2 = 0.94) [ours]
     penalty_anneal_updates: int = 0  # >0: alpha_arm, alpha_hand fall linearly to 0 over this many updates [ours]
+    # ... after this many updates at full weight (the paper anneals "once the residual policy reaches stable
+    # task execution", on a schedule fixed before training) [ours]
+    penalty_anneal_start: int = 0
     # How the arm residual acts (`learning/arm_carry.py`) [ours]: "offset" of the prior's absolute target, or
     # "increment": added to the offset the arm carried from the prior at the last step, kept within the bounds.
     arm_mode: str = "offset"
     carry_max_m: float = 0.05  # [m] most the carried position offset (the safety layer's target lead, 5 cm)
     carry_max_rad: float = 0.1  # [rad] most the carried orientation offset
     carry_keep: float = 1.0  # lambda: the share of the carried offset that survives a step (1 - the prior's pull back)
+
+    def penalty_factor(self, updates: int) -> float:
+        """The factor on alpha_arm, alpha_hand after `updates` updates: 1, then linearly to 0 over
+        `penalty_anneal_updates` from `penalty_anneal_start` (always 1 without an anneal)."""
+        n = self.penalty_anneal_updates
+        return 1.0 if n <= 0 else min(1.0, max(0.0, 1.0 - (updates - self.penalty_anneal_start) / n))
 
     def __post_init__(self) -> None:
         if self.arm_mode not in ARM_MODES:

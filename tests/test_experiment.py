@@ -299,6 +299,10 @@ def test_ladder_config_errors() -> None:
         LadderConfig(seeds=0)
     with pytest.raises(Exception, match="penalty_anneal must be >= 0"):
         LadderConfig(penalty_anneal=-1)
+    with pytest.raises(ConfigError, match=r"penalty_anneal_start \(4000\) needs an anneal: give --penalty-anneal"):
+        LadderConfig(penalty_anneal_start=4000)
+    with pytest.raises(ConfigError, match="penalty_anneal_start must be >= 0 updates, got -1"):
+        LadderConfig(penalty_anneal=10, penalty_anneal_start=-1)
     with pytest.raises(Exception, match=r"arm_scale must be in \(0, 0.1\]"):
         LadderConfig(arm_scale=0.0)
 
@@ -368,3 +372,27 @@ def test_a_folder_from_before_the_invocation_log_starts_it_with_its_last_call(tm
         (3252.0, True, None), (2310.0, False, ["whirl_ai0_seed0"])
     ]  # fmt: skip
     assert calls[0]["git_commit"] == "e06e1ae" and calls[1]["command"][-1] == "--ablations"
+
+
+def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from learning.config import ResidualConfig
+
+    assert [ResidualConfig().penalty_factor(u) for u in (0, 10**6)] == [1.0, 1.0]  # no anneal
+    res = ResidualConfig(penalty_anneal_updates=4000, penalty_anneal_start=2000)
+    assert [res.penalty_factor(u) for u in (0, 2000, 3000, 5000, 6000, 9000)] == [1.0, 1.0, 0.75, 0.25, 0.0, 0.0]
+    assert ResidualConfig(penalty_anneal_updates=100).penalty_factor(25) == 0.75  # from the start by default
+    # the ladder's flags reach the cells' learners
+    import tools.experiment as ex
+    from tools.cli import main
+
+    seen: list[LadderConfig] = []
+
+    def fake_run(cfg: LadderConfig, out, command=None):  # type: ignore[no-untyped-def]
+        seen.append(cfg)
+        (Path(out) / "report.md").write_text("")
+        return {"success": []}
+
+    monkeypatch.setattr(ex, "run_ladder", fake_run)
+    flags = ["--penalty-anneal", "4000", "--penalty-anneal-start", "2000", "--output", str(tmp_path)]
+    assert main(["experiment", "ladder", *flags]) == 1
+    assert (seen[-1].penalty_anneal, seen[-1].penalty_anneal_start) == (4000, 2000)

@@ -303,7 +303,8 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         task=a.task, seeds=a.seeds, steps=a.steps, demos=a.demos, prior_steps=a.prior_steps,
         eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
         methods=tuple(a.methods) if a.methods else None, bf16=resolve_bf16("fp32" if a.fp32 else a.precision),
-        alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal, arm_scale=a.arm_scale,
+        alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal,
+        penalty_anneal_start=a.penalty_anneal_start, arm_scale=a.arm_scale,
         arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
         prior_objects=a.prior_objects, object_mass_scale=a.object_mass,
     )  # fmt: skip
@@ -547,6 +548,10 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--alpha-arm", type=float, help="residual L2 penalty weight on the arm (default: config)")
     la.add_argument("--alpha-hand", type=float, help="residual L2 penalty weight on the synergies (default: config)")
     la.add_argument("--penalty-anneal", type=int, help="the residual penalties fall to 0 over this many updates")
+    la.add_argument(
+        "--penalty-anneal-start", type=int, metavar="N",
+        help="the anneal begins after N updates at full weight (default 0; the paper anneals once execution is stable)",
+    )  # fmt: skip
     la.add_argument(
         "--arm-scale", type=float, help="the arm residual's full scale [m | rad] (default: the paper's 1.5e-3)"
     )

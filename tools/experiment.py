@@ -79,6 +79,7 @@ class LadderConfig:
     alpha_arm: float | None = None  # override the residual L2 penalty weights (None: the learner's defaults)
     alpha_hand: float | None = None
     penalty_anneal: int | None = None  # >0: the penalties fall linearly to 0 over this many updates (None: config)
+    penalty_anneal_start: int | None = None  # ... beginning after this many updates (None: config, 0)
     arm_scale: float | None = None  # override the arm residual's full scale [m | rad] (None: the paper's 1.5e-3)
     arm_mode: str | None = None  # "offset" | "increment" (`learning/arm_carry.py`; None: the learner's default)
     carry_keep: float | None = None  # the increment's lambda (None: the learner's default, 1)
@@ -127,6 +128,14 @@ class LadderConfig:
             raise ConfigError(f"arm_scale must be in (0, 0.1] m | rad, got {self.arm_scale}")
         if self.penalty_anneal is not None and self.penalty_anneal < 0:
             raise ConfigError(f"penalty_anneal must be >= 0 updates, got {self.penalty_anneal}")
+        if self.penalty_anneal_start is not None:
+            if self.penalty_anneal_start < 0:
+                raise ConfigError(f"penalty_anneal_start must be >= 0 updates, got {self.penalty_anneal_start}")
+            if not self.penalty_anneal:
+                raise ConfigError(
+                    f"penalty_anneal_start ({self.penalty_anneal_start}) needs an anneal: "
+                    "give --penalty-anneal N > 0, the updates over which the penalties then fall to 0"
+                )
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ConfigError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
         from learning.config import METHODS
@@ -284,7 +293,8 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     config, res, prior = agent.config, agent.config.residual, agent.prior
     result_config = {
         "bf16": config.bf16, "alpha_arm": res.alpha_arm, "alpha_hand": res.alpha_hand,
-        "penalty_anneal_updates": res.penalty_anneal_updates, "arm_scale": res.arm_scale, "arm_mode": res.arm_mode,
+        "penalty_anneal_updates": res.penalty_anneal_updates, "penalty_anneal_start": res.penalty_anneal_start,
+        "arm_scale": res.arm_scale, "arm_mode": res.arm_mode,
         "carry_keep": res.carry_keep,
     }  # fmt: skip
     result: dict[str, Any] = {
@@ -337,6 +347,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
         alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
         alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
         penalty_anneal_updates=res.penalty_anneal_updates if cfg.penalty_anneal is None else cfg.penalty_anneal,
+        penalty_anneal_start=res.penalty_anneal_start if cfg.penalty_anneal_start is None else cfg.penalty_anneal_start,
         arm_scale=res.arm_scale if cfg.arm_scale is None else cfg.arm_scale,
         arm_mode=res.arm_mode if cfg.arm_mode is None else cfg.arm_mode,
         carry_keep=res.carry_keep if cfg.carry_keep is None else cfg.carry_keep,

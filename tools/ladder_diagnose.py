@@ -74,8 +74,7 @@ def diagnose_cell(
     start = WhirlAgent(agent.config, agent.obs_dim, agent.actor.synergy, prior)  # (seeded: the cell's start)
     r0, r1 = (_residual_units(x, demos.obs, a_bc) for x in (start, agent))
     corr = [float(np.corrcoef(r0[:, j], r1[:, j])[0, 1]) for j in range(r0.shape[1])]
-    n_anneal, updates = res.penalty_anneal_updates, int(cell.get("learner", {}).get("updates", 0))
-    k = 1.0 if n_anneal <= 0 else max(0.0, 1.0 - updates / n_anneal)  # the anneal's factor at the end of training
+    k = res.penalty_factor(int(cell.get("learner", {}).get("updates", 0)))  # the anneal's factor at the end
     pen = 2.0 * k * res.alpha_arm * res.arm_scale**2
     W = agent.actor.synergy.double().numpy()  # (K, 16)
     g_v = res.synergy_scale * g[:, HAND].double().numpy() @ W.T  # (N, K) dQ per unit of full-scale synergy residual
