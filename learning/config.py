@@ -112,6 +112,11 @@ class ResidualConfig:
             raise ConfigError(f"arm_mode must be one of {ARM_MODES}, got {self.arm_mode!r}")
         if not 0.0 <= self.carry_keep <= 1.0:
             raise ConfigError(f"carry_keep must be in [0, 1], got {self.carry_keep}")
+        if self.penalty_anneal_updates < 0 or self.penalty_anneal_start < 0:
+            raise ConfigError(
+                f"penalty_anneal_updates and penalty_anneal_start must be >= 0 updates, "
+                f"got {self.penalty_anneal_updates}, {self.penalty_anneal_start}"
+            )
         if not (0.0 < self.carry_max_m <= 0.2 and 0.0 < self.carry_max_rad <= 0.5):
             raise ConfigError(
                 f"carry_max_m must be in (0, 0.2] m and carry_max_rad in (0, 0.5] rad, "

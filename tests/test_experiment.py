@@ -381,6 +381,8 @@ def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest
     res = ResidualConfig(penalty_anneal_updates=4000, penalty_anneal_start=2000)
     assert [res.penalty_factor(u) for u in (0, 2000, 3000, 5000, 6000, 9000)] == [1.0, 1.0, 0.75, 0.25, 0.0, 0.0]
     assert ResidualConfig(penalty_anneal_updates=100).penalty_factor(25) == 0.75  # from the start by default
+    with pytest.raises(ConfigError, match="penalty_anneal_updates and penalty_anneal_start must be >= 0 updates"):
+        ResidualConfig(penalty_anneal_updates=100, penalty_anneal_start=-5)
     # the ladder's flags reach the cells' learners
     import tools.experiment as ex
     from tools.cli import main
