@@ -307,9 +307,9 @@ def test_ladder_config_errors() -> None:
         LadderConfig(arm_scale=0.0)
 
 
-def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def _captured_ladder_configs(monkeypatch: pytest.MonkeyPatch) -> list[LadderConfig]:
+    """`whirl experiment ladder` records the config it would run here instead of running it."""
     import tools.experiment as ex
-    from tools.cli import main
 
     seen: list[LadderConfig] = []
 
@@ -319,6 +319,13 @@ def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         return {"success": []}
 
     monkeypatch.setattr(ex, "run_ladder", fake_run)
+    return seen
+
+
+def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from tools.cli import main
+
+    seen = _captured_ladder_configs(monkeypatch)
     for flag, relative in ((["--prior-targets", "absolute"], False), ([], True)):
         assert main(["experiment", "ladder", "--task", "pick_cube", *flag, "--output", str(tmp_path)]) == 1
         assert seen[-1].prior_relative is relative
@@ -384,17 +391,9 @@ def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest
     with pytest.raises(ConfigError, match="penalty_anneal_updates and penalty_anneal_start must be >= 0 updates"):
         ResidualConfig(penalty_anneal_updates=100, penalty_anneal_start=-5)
     # the ladder's flags reach the cells' learners
-    import tools.experiment as ex
     from tools.cli import main
 
-    seen: list[LadderConfig] = []
-
-    def fake_run(cfg: LadderConfig, out, command=None):  # type: ignore[no-untyped-def]
-        seen.append(cfg)
-        (Path(out) / "report.md").write_text("")
-        return {"success": []}
-
-    monkeypatch.setattr(ex, "run_ladder", fake_run)
+    seen = _captured_ladder_configs(monkeypatch)
     flags = ["--penalty-anneal", "4000", "--penalty-anneal-start", "2000", "--output", str(tmp_path)]
     assert main(["experiment", "ladder", *flags]) == 1
     assert (seen[-1].penalty_anneal, seen[-1].penalty_anneal_start) == (4000, 2000)
