@@ -255,6 +255,13 @@ class SimArm(_SimDevice, Arm):
         self._phase = 0
         self._target = None
 
+    def stand_at_target(self) -> None:
+        """Put the joints at the current joint target, its interpolation done (the Cartesian target is kept)."""
+        self._rig.data.qpos[self._qadr] = self._q_next
+        self._q_prev[:] = self._q_next
+        self._dq_tick[:] = 0.0
+        self.ctrl_step()
+
 
 class SimHand(_SimDevice, Hand):
     """The LEAP Hand in the simulator: 16 position servos in LEAP motor order."""
@@ -404,15 +411,11 @@ class SimRig(_SimDevice, Robot):
             mujoco.mj_kinematics(m, d)  # site/body poses of the new state, for read()
 
     def _robot_to_its_commands(self) -> None:
-        d, arm, hand = self.data, self.arm, self.hand
-        d.qpos[arm._qadr] = arm._q_next
-        d.qpos[hand._qadr] = hand._q_cmd
-        d.qvel[:] = 0.0
-        d.qacc_warmstart[:] = 0.0
-        arm._q_prev[:] = arm._q_next  # (the controller's interpolation restarts at the target: no step left)
-        arm._dq_tick[:] = 0.0
-        arm.ctrl_step()
-        mujoco.mj_forward(self.model, d)
+        self.arm.stand_at_target()
+        self.hand.reset(self.hand.q_target)
+        self.data.qvel[:] = 0.0
+        self.data.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
 
     def advance(self, now: float) -> None:
         """Step until sim time reaches ``now - t_start`` (at most `max_catchup_s` per call)."""
