@@ -373,12 +373,14 @@ def test_a_folder_from_before_the_invocation_log_starts_it_with_its_last_call(tm
 
     old = {"wall_s": 3252.0, "command": ["whirl", "experiment", "ladder"], "versions": {"git_commit": "e06e1ae"}}
     (tmp_path / "report.json").write_text(json.dumps(old))
-    record_invocation(tmp_path, ["whirl", "experiment", "ladder", "--ablations"], 2310.0, ["whirl_ai0_seed0"])
+    record_invocation(
+        tmp_path, ["whirl", "experiment", "ladder", "--ablations"], 2310.0, ["whirl_ai0_seed0"], "b5c6e67"
+    )
     calls = read_invocations(tmp_path)
     assert [(c["wall_s"], c.get("from_report", False), c["cells"]) for c in calls] == [
         (3252.0, True, None), (2310.0, False, ["whirl_ai0_seed0"])
     ]  # fmt: skip
-    assert calls[0]["git_commit"] == "e06e1ae" and calls[1]["command"][-1] == "--ablations"
+    assert [c["git_commit"] for c in calls] == ["e06e1ae", "b5c6e67"] and calls[1]["command"][-1] == "--ablations"
 
 
 def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -483,7 +483,7 @@ def _check_resume(cfg: LadderConfig, out: Path) -> None:
 
 
 def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None = None) -> dict[str, Any]:
-    from tools.ladder_report import write_report
+    from tools.ladder_report import _versions, write_report
 
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
@@ -516,19 +516,20 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
                 _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
     wall = time.perf_counter() - t0
     ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
-    record_invocation(out, command or sys.argv, wall, ran)
-    return write_report(out, cfg, wall_s=wall, command=command)
+    versions = _versions()
+    record_invocation(out, command or sys.argv, wall, ran, versions.get("git_commit"))
+    return write_report(out, cfg, wall_s=wall, command=command, versions=versions)
 
 
 #: Each `whirl experiment ladder` call on a folder, in order: its command, commit, wall time and the cells it ran.
 INVOCATIONS = "invocations.json"
 
 
-def record_invocation(out: Path, command: list[str], wall_s: float, cells: list[str]) -> list[dict[str, Any]]:
+def record_invocation(
+    out: Path, command: list[str], wall_s: float, cells: list[str], git_commit: str | None
+) -> list[dict[str, Any]]:
     """Append this call to the folder's invocation log. A folder from before the log (its report.json holds only
     the last call's wall time and command) starts it with that call, marked `from_report`."""
-    from tools.ladder_report import _versions
-
     log = read_invocations(out)
     if not log:
         old = _read_json(out / "report.json")
@@ -536,8 +537,7 @@ def record_invocation(out: Path, command: list[str], wall_s: float, cells: list[
             commit = (old.get("versions") or {}).get("git_commit")
             log.append({"command": old.get("command"), "git_commit": commit, "wall_s": old["wall_s"],
                         "cells": None, "from_report": True})  # fmt: skip
-    v = _versions()
-    log.append({"command": list(command), "git_commit": v.get("git_commit"), "wall_s": wall_s, "cells": cells})
+    log.append({"command": list(command), "git_commit": git_commit, "wall_s": wall_s, "cells": cells})
     _write_json(out / INVOCATIONS, {"invocations": log})
     return log
 
