@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -12,12 +13,15 @@ import pytest
 
 from learning import online
 from teleop.episode import EpisodeTracker, Outcome, TaskFeedback
+from teleop.interfaces import ArmState
 from teleop.mux import Mode, Transition
 from teleop.record.reader import load_transitions, read_session, session_files
 from teleop.sim.fault import FAULT_FEEDBACK, FaultGuard, guarded
 from teleop.sim.registry import sim_scene
 from teleop.sim.rig import SimRig
+from teleop.sink import ListSink
 from tools.sim_session import HoldPolicy, SimSessionConfig, run_sim_session
+from tools.teleop_run import TeleopRunConfig, run_teleop
 
 
 def _cube_dof(rig: SimRig) -> int:
@@ -138,3 +142,56 @@ def test_the_ladder_report_sums_the_cells_faults_and_says_when_none_were_counted
     assert physics_faults(cells) == {"train": 2, "eval": 1}
     assert physics_faults({"bc": {0: {"eval": {"successes": 3}}}}) is None  # cells before the count existed
     assert "not counted" in _faults_text(None) and "2 training, 1 evaluation" in _faults_text({"train": 2, "eval": 1})
+
+
+class _ArmSink(ListSink):
+    def __init__(self) -> None:
+        super().__init__()
+        self.arm_states: list[ArmState] = []
+
+    def arm_state(self, state: ArmState) -> None:
+        self.arm_states.append(state)
+
+
+def test_interactive_teleop_ends_a_diverged_episode_and_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`whirl teleop` on the simulator: a divergence mid-episode ends that episode as a fault, the robot stands
+    at its commands (not at MuJoCo's zero posture), the loop goes on with a new episode, and the recording
+    holds everything, with no transition pair into the diverged state."""
+    step, calls = SimRig.step, [0]
+    seen: dict[str, Any] = {}
+
+    def diverge_once(self: SimRig, n: int = 1) -> None:
+        calls[0] += 1
+        if calls[0] == 120:  # about 1 s into the first episode (one call per 120 Hz tick)
+            seen["before"] = self.arm.state().q.copy()
+            self.data.qvel[_cube_dof(self) + 2] = np.inf
+        step(self, n)
+        if calls[0] == 120:
+            seen["after"], seen["target"] = self.arm.state().q.copy(), self.arm.q_target.copy()
+            seen["t"], seen["faults"] = self.data.time, self.physics_faults
+
+    monkeypatch.setattr(SimRig, "step", diverge_once)
+    sink = _ArmSink()
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=2.5, record=str(tmp_path)), sink)
+    assert report.stopped_by == "duration"
+    assert seen["faults"] == 1
+    assert report.outcomes.get("fault") == 1
+    ends = [e for e in sink.episodes if e[0] == "end"]
+    begins = [e for e in sink.episodes if e[0] == "begin"]
+    assert ends[0][3] == Outcome.FAULT.value and len(begins) == len(ends) >= 2  # a new episode ran to the end
+    # At rest where it was commanded, a small step from where it stood: MuJoCo's reset put it at qpos0.
+    np.testing.assert_allclose(seen["after"], seen["target"], atol=1e-3)
+    assert np.abs(seen["after"] - seen["before"]).max() < 0.05
+    assert all(np.all(np.isfinite(s.q)) for s in sink.arm_states)
+    # The episode's transitions stop at the tick the fault was seen; the next episode starts clean.
+    by_episode = np.bincount([tr.episode for tr in sink.transitions])
+    assert sink.transitions[by_episode[0] - 1].fault and sink.transitions[by_episode[0] - 1].truncated
+    assert not any(tr.fault for tr in sink.transitions[by_episode[0] :])
+    # Nothing recorded is lost, and no pair leads into the fault.
+    (path,) = session_files(tmp_path)
+    session = read_session(path)
+    assert session.episodes[0].outcome == "fault"
+    pairs = load_transitions(path)
+    assert np.bincount(pairs.episode)[0] == by_episode[0] - 2
