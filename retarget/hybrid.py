@@ -16,9 +16,6 @@ from retarget.leap_model import LeapHandModel
 from retarget.result import RetargetResult
 from retarget.thumb_ik import ThumbIK, ThumbIKConfig
 
-#: Where the memoryless (cold) thumb solve starts: mid-range of a relaxed thumb.
-THUMB_COLD_START = np.array([0.5, 0.2, 0.6, 0.3])
-
 
 class HybridRetargeter(Retargeter):
     name = "hybrid"
@@ -48,7 +45,7 @@ class HybridRetargeter(Retargeter):
         self._target = np.zeros(3)
         self._m = np.zeros(3)
         self._d = np.zeros(3)
-        self._q_th_prev = THUMB_COLD_START.copy()
+        self._q_th_prev = self.ik.cold_start.copy()  # (a reset restarts the running solve there)
 
     def _index_tip(self, q16: NDArray[np.float64]) -> NDArray[np.float64]:
         np.take(q16[0:4], self._index_chain_order, out=self._q_index_chain)
@@ -77,7 +74,7 @@ class HybridRetargeter(Retargeter):
     def memoryless(self, sample: GloveSample) -> NDArray[np.float64]:
         q = self.affine(sample.ergonomics, np.zeros(16))
         self._thumb_targets(sample.tips)
-        self.ik.solve_into(self._target, self._m, self._index_tip(q), THUMB_COLD_START, smooth=False)
+        self.ik.solve_cold_into(self._target, self._m, self._index_tip(q))
         q[THUMB] = self.ik.q
         return q
 
@@ -86,4 +83,4 @@ class HybridRetargeter(Retargeter):
 
     def reset(self) -> None:
         super().reset()
-        self._q_th_prev[:] = THUMB_COLD_START
+        self._q_th_prev[:] = self.ik.cold_start

@@ -185,3 +185,50 @@ def thumb_gn(
     stats_out[0] = it
     stats_out[1] = err / inv
     stats_out[2] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+@njit(cache=True)
+def thumb_gn_multistart(
+    R_fixed: np.ndarray,
+    t_fixed: np.ndarray,
+    axes: np.ndarray,
+    tip_local: np.ndarray,
+    q_min: np.ndarray,
+    q_max: np.ndarray,
+    params: np.ndarray,  # (N_PARAMS,) as thumb_gn's (the cold ones: no smoothing term)
+    target: np.ndarray,  # (3,) [m]
+    m_dir: np.ndarray,  # (3,) unit
+    x_idx: np.ndarray,  # (3,) [m]
+    starts: np.ndarray,  # (S, 4) [rad] starting postures
+    q_rest: np.ndarray,  # (4,) [rad] the tie-break's reference posture
+    lam_rest: float,  # [1/rad^2] weight of |q - q_rest|^2 in the comparison
+    ws: np.ndarray,
+    x: np.ndarray,
+    J: np.ndarray,
+    H: np.ndarray,
+    g: np.ndarray,
+    dq: np.ndarray,
+    q_try: np.ndarray,  # (4,) scratch
+    stats_try: np.ndarray,  # (3,) scratch
+    q_out: np.ndarray,  # (4,) the best solve
+    stats_out: np.ndarray,  # (3,) its stats (iterations summed over every start)
+) -> None:
+    """`thumb_gn` from each start; keeps the lowest (|e| / unit)^2 + lambda_o |n - m|^2 + lam_rest |q - q_rest|^2."""
+    lam_o, inv = params[P_LAMBDA_O], params[P_INV_UNIT]
+    best = math.inf
+    iters = 0.0
+    for s in range(starts.shape[0]):
+        thumb_gn(R_fixed, t_fixed, axes, tip_local, q_min, q_max, params, target, m_dir, x_idx, starts[s],
+                 ws, x, J, H, g, dq, q_try, stats_try)  # fmt: skip
+        iters += stats_try[0]
+        e, o = stats_try[1] * inv, stats_try[2]
+        cost = e * e + lam_o * o * o
+        for i in range(4):
+            d = q_try[i] - q_rest[i]
+            cost += lam_rest * d * d
+        if cost < best:
+            best = cost
+            for i in range(4):
+                q_out[i] = q_try[i]
+            stats_out[1], stats_out[2] = stats_try[1], stats_try[2]
+    stats_out[0] = iters

@@ -1,9 +1,10 @@
 """Delta-joint rebase at a takeover (paper `eq:teleop_rebase_main`, `eq:teleop_rebase`):
 q_cmd(t) = clip(q_robot(t0) + R(g_t) - R(g_t0)).
 
-The anchor R(g_t0) is the retargeter's memoryless solve (cold start, no smoothing), so it is a
-deterministic function of g_t0; the running retargeter is re-seeded from the anchor, so at t0 the
-delta is exactly zero and the first command is the robot's pose."""
+The anchor R(g_t0) is the retargeter's memoryless solve (cold start, no smoothing; the hybrid's thumb
+falls back to a grid of starts where its target is out of reach, `ThumbIK.solve_cold_into`), so it is a
+deterministic function of g_t0 that tremor does not swing between branches; the running retargeter is
+re-seeded from the anchor, so at t0 the delta is exactly zero and the first command is the robot's pose."""
 
 from __future__ import annotations
 

@@ -37,9 +37,17 @@ class ThumbIKConfig:
     tol_m: float = 1e-3  # early stop on the fingertip error |e|
     step_tol_rad: float = 1e-5  # also stop once an applied step is this small (the optimum is not within tol_m)
     length_unit_m: float = 0.01
+    # The memoryless solve (the rebase anchor): from `cold_start`, and where that leaves the tip more than
+    # `cold_reach_m` off (an out-of-reach target, e.g. an open hand's thumb), from a grid of `cold_grid`^4
+    # postures over the joint ranges, keeping the lowest objective plus `cold_rest_weight` |q - cold_start|^2
+    # [1/rad^2] (the tie-break among equally good solves).
+    cold_start: tuple[float, float, float, float] = (0.5, 0.2, 0.6, 0.3)
+    cold_reach_m: float = 2e-3
+    cold_grid: int = 3
+    cold_rest_weight: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("lambda_o", "lambda_smooth", "mu", "tol_m", "step_tol_rad"):
+        for name in ("lambda_o", "lambda_smooth", "mu", "tol_m", "step_tol_rad", "cold_reach_m", "cold_rest_weight"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"ThumbIKConfig.{name} must be finite and >= 0, got {v}")
@@ -47,6 +55,10 @@ class ThumbIKConfig:
             raise ConfigError(f"ThumbIKConfig.step must be in (0, 1], got {self.step}")
         if self.max_iters < 1:
             raise ConfigError(f"ThumbIKConfig.max_iters must be >= 1, got {self.max_iters}")
+        if self.cold_grid < 1:
+            raise ConfigError(f"ThumbIKConfig.cold_grid must be >= 1, got {self.cold_grid}")
+        if len(self.cold_start) != 4 or not all(math.isfinite(v) for v in self.cold_start):
+            raise ConfigError(f"ThumbIKConfig.cold_start must be 4 finite joint angles [rad], got {self.cold_start}")
         if not self.length_unit_m > 0:
             raise ConfigError(f"ThumbIKConfig.length_unit_m must be > 0, got {self.length_unit_m}")
 
@@ -82,6 +94,12 @@ class ThumbIK:
         base[kernels.P_LAMBDA_S], base[kernels.P_DAMP] = 0.0, c.mu**2
         self._params_cold = np.array(base)
         self._scratch = (kernels.workspace(), np.zeros(3), np.zeros((3, 4)), np.zeros((4, 4)), np.zeros(4), np.zeros(4))
+        self.cold_start = np.clip(np.asarray(c.cold_start, dtype=np.float64), chain.q_min, chain.q_max)
+        # The fallback's starts: 10%, 50%, 90% (for cold_grid 3) of each joint's range, every combination.
+        levels = np.linspace(0.1, 0.9, c.cold_grid) if c.cold_grid > 1 else np.array([0.5])
+        per_joint = [chain.q_min[i] + levels * (chain.q_max[i] - chain.q_min[i]) for i in range(4)]
+        self._cold_grid = np.array(np.meshgrid(*per_joint, indexing="ij")).reshape(4, -1).T.copy()
+        self._q_try, self._stats_try = np.zeros(4), np.zeros(3)
         self.q = np.zeros(4)  # last solution (overwritten by each solve)
         self.stats = np.zeros(3)  # iterations, |e| [m], |n - m| of the last solve
         if not chain._identity:
@@ -107,6 +125,26 @@ class ThumbIK:
             self.q,
             self.stats,
         )
+        return self.q
+
+    def solve_cold_into(
+        self,
+        target_m: NDArray[np.float64],  # (3,) [m] thumb tip target, LEAP palm frame
+        m_dir: NDArray[np.float64],  # (3,) unit opposition direction, LEAP palm frame
+        x_idx_m: NDArray[np.float64],  # (3,) [m] LEAP index tip of this frame's affine command
+    ) -> NDArray[np.float64]:
+        """The memoryless solve (no smoothing; a deterministic function of its inputs) into `self.q` /
+        `self.stats`. From `cold_start` alone an out-of-reach target leaves the solve wherever its iterations
+        ran out, which a 0.5 deg tremor moves by radians; then the grid's starts pick the best basin."""
+        self.solve_into(target_m, m_dir, x_idx_m, self.cold_start, smooth=False)
+        if self.stats[1] <= self.config.cold_reach_m:
+            return self.q
+        first_iters = self.stats[0]
+        kernels.thumb_gn_multistart(
+            *self._consts, self._params_cold, target_m, m_dir, x_idx_m, self._cold_grid, self.cold_start,
+            self.config.cold_rest_weight, *self._scratch, self._q_try, self._stats_try, self.q, self.stats,
+        )  # fmt: skip
+        self.stats[0] += first_iters
         return self.q
 
     def solve(

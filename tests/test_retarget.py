@@ -13,7 +13,7 @@ from retarget.glove import GloveSample, GloveTrajectory
 from retarget.hybrid import HybridRetargeter
 from retarget.rebase import DeltaRebase, RebaseNotEngagedError
 from retarget.result import NON_FINITE, OUT_OF_ORDER, STALE
-from retarget.synthetic_glove import SyntheticGlove
+from retarget.synthetic_glove import SyntheticGlove, posture
 from tools.bench_retarget import reachable_trajectory
 
 
@@ -209,3 +209,20 @@ def test_cli_end_to_end(tmp_path, capsys) -> None:
         == 2
     )
     assert "not valid JSON" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["open", "half", "closed", "power", "pinch"])
+def test_the_rebase_anchor_does_not_swing_with_tremor(name, cal, hand) -> None:
+    """R(g_t0) is the anchor every takeover's thumb command is measured from: half a degree of tremor at the
+    press must not move it by radians. (From one cold start, an open hand's out-of-reach thumb target left the
+    solve wherever its iterations ran out: 3.2 rad apart over these draws, tips up to 123 mm off.)"""
+    r = HybridRetargeter(cal, hand)
+    human = SyntheticGlove(seed=0).hand
+    base = posture(name, human)
+    thumbs, errs = [], []
+    for seed in range(12):
+        ergo = base + np.random.default_rng(seed).normal(0.0, 0.55, 20)  # [deg] a hand held still
+        thumbs.append(r.memoryless(GloveSample(0.0, ergo, human.fingertips(ergo)))[12:16])
+        errs.append(r.ik.stats[1])
+    assert np.ptp(np.array(thumbs), axis=0).max() < 0.3
+    assert max(errs) < 0.012  # [m] the open hand's thumb tip is out of reach by about 9 mm

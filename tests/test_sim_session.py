@@ -253,3 +253,14 @@ def test_whirl_demos_records_sessions_that_train_finds(tmp_path) -> None:  # typ
 
     assert json.loads((out / "config.json").read_text())["demos"] == [str(files[0])]
     assert list((out / "tb").glob("events.out.tfevents.*"))
+
+
+def test_a_demonstrator_pressing_with_an_open_hand_still_grasps() -> None:
+    """The demonstrator presses at once, its glove still open: the thumb's rebase anchor is the cold solve of an
+    out-of-reach target. Seed 3's tremor at that press once left the thumb on another branch for the whole
+    session, and its expert lifted the cube in none of 60 episodes (the ladder could not prepare that seed)."""
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    cfg = SimSessionConfig(task="pick_cube", episodes=2, successes=2, role="demonstrate", seed=3)
+    rep = run_sim_session(cfg)
+    assert [e.outcome for e in rep.episodes] == ["success", "success"]

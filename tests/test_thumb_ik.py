@@ -147,3 +147,32 @@ def test_cholesky_against_numpy() -> None:
 def test_config_errors(kw) -> None:
     with pytest.raises(ConfigError, match="ThumbIKConfig"):
         ThumbIKConfig(**kw)
+
+
+def test_the_cold_solve_falls_back_to_the_best_of_its_grid(chains) -> None:
+    thumb, index = chains
+    ik = ThumbIK(thumb)
+    assert ik._cold_grid.shape == (81, 4)
+    assert (ik._cold_grid >= thumb.q_min).all() and (ik._cold_grid <= thumb.q_max).all()
+    x_idx = index.tip(np.array([0.0, 0.7, 0.8, 0.5]))
+    # Reachable: the one cold start is enough and the grid is not searched.
+    q_true = np.array([0.8, 0.3, 0.6, 0.5])
+    target = thumb.tip(q_true)
+    m = (x_idx - target) / np.linalg.norm(x_idx - target)
+    ik.solve_cold_into(target, m, x_idx)
+    assert ik.stats[1] < 1e-3 and ik.stats[0] <= ik.config.max_iters
+    # Out of reach: no start of the grid ends at a lower objective than the one returned.
+    far = thumb.tip(q_true) + np.array([0.0, 0.0, -0.06])  # [m] below the palm: 38 mm out of reach
+    ik.solve_cold_into(far, m, x_idx)
+    q_cold, err_cold = ik.q.copy(), ik.stats[1]
+    assert ik.stats[0] > ik.config.max_iters  # the grid was searched
+    c = ik.config
+    best = (err_cold / c.length_unit_m) ** 2 + c.lambda_o * ik.stats[2] ** 2
+    best += c.cold_rest_weight * float(np.sum((q_cold - ik.cold_start) ** 2))
+    for start in ik._cold_grid[::7]:
+        sol = ik.solve(far, m, x_idx, start, smooth=False)
+        cost = (sol.err_m / c.length_unit_m) ** 2 + c.lambda_o * sol.opposition**2
+        assert cost + c.cold_rest_weight * float(np.sum((sol.q - ik.cold_start) ** 2)) >= best - 1e-12
+    for bad in ({"cold_grid": 0}, {"cold_reach_m": -1.0}, {"cold_start": (0.0, 0.0, np.nan, 0.0)}):
+        with pytest.raises(ConfigError):
+            ThumbIKConfig(**bad)  # type: ignore[arg-type]
