@@ -150,6 +150,26 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
 
     monkeypatch.setattr(pl, "evaluate_placebo", no_rerun)
     assert placebo(tmp_path, draws=1, jobs=1)["draws"] == [draw]  # a measured draw is kept
+    # A draw added later is scaled as the first was, though the trained cells' use has changed since (a seed added).
+    cell = tmp_path / "cells" / "whirl_seed0.json"
+    kept = cell.read_text()
+    grown = json.loads(kept)
+    grown["residual_usage"]["arm_mean"] += 0.1
+    cell.write_text(json.dumps(grown))
+    assert trained_usage(tmp_path) != (arm_use, syn_use)
+    asked = []
+
+    def record(out, s, d, a, y):  # type: ignore[no-untyped-def]
+        asked.append((s, d, a, y))
+        return {**draw, "draw": d}
+
+    monkeypatch.setattr(pl, "evaluate_placebo", record)
+    placebo(tmp_path, draws=2, jobs=1)
+    assert asked == [(0, 1, arm_use, syn_use)]
+    with pytest.raises(ConfigError, match="placebo.json holds draws at arm"):
+        placebo(tmp_path, draws=3, jobs=1, arm=0.5, synergy=0.5)
+    cell.write_text(kept)
+    (tmp_path / "placebo.json").write_text(json.dumps({"draws": [draw]}))
     monkeypatch.undo()
     with pytest.raises(ConfigError, match=r"the arm residual use must be in \(0, 1\)"):
         placebo(tmp_path, draws=2, arm=1.5, synergy=0.1)

@@ -119,12 +119,25 @@ def placebo(
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prior.pt"))
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds with a prior (seed*/prior.pt): run `whirl experiment ladder`")
+    done = _read_done(out / "placebo.json")
+    # Every draw of one placebo.json shares one target use: draws added later (a seed added to the ladder) are
+    # scaled as the first ones were, not to the use of a cell set that has grown since.
+    held = {tuple(sorted(r["target_use"].items())) for r in done.values() if r.get("target_use")}
+    if len(held) > 1:
+        raise ConfigError(f"{out}/placebo.json holds draws at more than one target use: {sorted(held)}")
+    stored = dict(held.pop()) if held else None
+    if stored is not None and arm is None and synergy is None:
+        arm, synergy = stored["arm"], stored["synergy"]
     measured = trained_usage(out) if arm is None or synergy is None else (arm, synergy)
     arm_use, syn_use = arm if arm is not None else measured[0], synergy if synergy is not None else measured[1]
     for name, v in (("arm", arm_use), ("synergy", syn_use)):
         if not 0.0 < v < 1.0:
             raise ConfigError(f"the {name} residual use must be in (0, 1) of full scale, got {v}")
-    done = _read_done(out / "placebo.json")
+    if stored is not None and (arm_use, syn_use) != (stored["arm"], stored["synergy"]):
+        raise ConfigError(
+            f"{out}/placebo.json holds draws at arm {stored['arm']:.4g}, synergy {stored['synergy']:.4g} of full "
+            f"scale; add draws at the same use (leave out --arm and --synergy) or move placebo.json away"
+        )
     todo = [(s, d) for s in seeds for d in range(draws) if (s, d) not in done]
     n = len(todo)
     seeds_todo, draws_todo = [s for s, _ in todo], [d for _, d in todo]
