@@ -95,10 +95,11 @@ class ThumbIK:
         self._params_cold = np.array(base)
         self._scratch = (kernels.workspace(), np.zeros(3), np.zeros((3, 4)), np.zeros((4, 4)), np.zeros(4), np.zeros(4))
         self.cold_start = np.clip(np.asarray(c.cold_start, dtype=np.float64), chain.q_min, chain.q_max)
-        # The fallback's starts: 10%, 50%, 90% (for cold_grid 3) of each joint's range, every combination.
+        # The fallback's starts: the cold start, then 10/50/90% (cold_grid 3) of each joint's range, all combinations.
         levels = np.linspace(0.1, 0.9, c.cold_grid) if c.cold_grid > 1 else np.array([0.5])
         per_joint = [chain.q_min[i] + levels * (chain.q_max[i] - chain.q_min[i]) for i in range(4)]
-        self._cold_grid = np.array(np.meshgrid(*per_joint, indexing="ij")).reshape(4, -1).T.copy()
+        grid = np.array(np.meshgrid(*per_joint, indexing="ij")).reshape(4, -1).T
+        self._cold_grid = np.vstack([self.cold_start, grid])  # (the cold start too: never worse than it alone)
         self._q_try, self._stats_try = np.zeros(4), np.zeros(3)
         self.q = np.zeros(4)  # last solution (overwritten by each solve)
         self.stats = np.zeros(3)  # iterations, |e| [m], |n - m| of the last solve

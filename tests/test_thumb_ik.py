@@ -152,7 +152,7 @@ def test_config_errors(kw) -> None:
 def test_the_cold_solve_falls_back_to_the_best_of_its_grid(chains) -> None:
     thumb, index = chains
     ik = ThumbIK(thumb)
-    assert ik._cold_grid.shape == (81, 4)
+    assert ik._cold_grid.shape == (1 + 81, 4)
     assert (ik._cold_grid >= thumb.q_min).all() and (ik._cold_grid <= thumb.q_max).all()
     x_idx = index.tip(np.array([0.0, 0.7, 0.8, 0.5]))
     # Reachable: the one cold start is enough and the grid is not searched.
