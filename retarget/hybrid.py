@@ -78,6 +78,10 @@ class HybridRetargeter(Retargeter):
         q[THUMB] = self.ik.q
         return q
 
+    def warm_up(self) -> None:
+        super().warm_up()
+        self.ik.warm_up()  # (the warm-up sample's thumb is within reach: the anchor's fallback has not run)
+
     def seed(self, q_leap: NDArray[np.float64]) -> None:
         self._q_th_prev[:] = q_leap[THUMB]
 

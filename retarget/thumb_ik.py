@@ -148,6 +148,14 @@ class ThumbIK:
         self.stats[0] += first_iters
         return self.q
 
+    def warm_up(self) -> None:
+        """Run both kernels once (numba loads or compiles them on first use, which a real-time loop must not
+        meet at its first takeover): a cold solve of a target 1 m away takes the fallback."""
+        far = np.array([1.0, 0.0, 0.0])
+        self.solve_cold_into(far, np.array([0.0, 0.0, 1.0]), np.zeros(3))
+        self.q[:] = 0.0
+        self.stats[:] = 0.0
+
     def solve(
         self,
         target_m: NDArray[np.float64],

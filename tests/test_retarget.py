@@ -226,3 +226,22 @@ def test_the_rebase_anchor_does_not_swing_with_tremor(name, cal, hand) -> None:
         errs.append(r.ik.stats[1])
     assert np.ptp(np.array(thumbs), axis=0).max() < 0.3
     assert max(errs) < 0.012  # [m] the open hand's thumb tip is out of reach by about 9 mm
+
+
+def test_warm_up_runs_the_anchors_fallback_kernel(cal, hand, monkeypatch) -> None:
+    """A real-time loop warms the retargeter up before it starts; the anchor's fallback kernel must be among what
+    it runs, or numba loads it at the first out-of-reach takeover (measured: a tick 8 ms late, 3 overruns in 30 s)."""
+    from retarget import kernels
+
+    calls = []
+    real = kernels.thumb_gn_multistart
+
+    def spy(*args):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(kernels, "thumb_gn_multistart", spy)
+    r = HybridRetargeter(cal, hand)
+    r.warm_up()
+    assert calls and r.dropped == 0
+    np.testing.assert_array_equal(r.ik.q, np.zeros(4))
