@@ -403,6 +403,27 @@ def test_a_folder_from_before_the_invocation_log_starts_it_with_its_last_call(tm
     assert [c["git_commit"] for c in calls] == ["e06e1ae", "b5c6e67"] and calls[1]["command"][-1] == "--ablations"
 
 
+def test_a_ladder_call_that_fails_is_logged_with_its_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import tools.experiment as ex
+    from tools.experiment import read_invocations
+    from tools.ladder_report import _wall_text
+
+    def no_demonstrations(cfg, seed, out):  # type: ignore[no-untyped-def]
+        raise ConfigError(f"seed {seed}: the expert succeeded in none of 60 demonstrations")
+
+    monkeypatch.setattr(ex, "prepare_seed", no_demonstrations)
+    cfg = dataclasses.replace(quick(LadderConfig(task="pick_cube")), jobs=1, first_seed=3)
+    with pytest.raises(ConfigError, match="none of 60"):
+        run_ladder(cfg, tmp_path, command=["whirl", "experiment", "ladder", "--first-seed", "3"])
+    (call,) = read_invocations(tmp_path)
+    assert call["cells"] == [] and call["wall_s"] >= 0.0 and call["command"][-1] == "3"
+    assert call["error"] == "ConfigError: seed 3: the expert succeeded in none of 60 demonstrations"
+    ok = {"command": ["whirl"], "git_commit": "0495d4c", "wall_s": 600.0, "cells": ["whirl_seed4"]}
+    text = _wall_text({"wall_s": 600.0, "invocations": [{**call, "wall_s": 300.0, "git_commit": "0495d4c"}, ok]})
+    each = "5.0 min at 0495d4c (0 cells) (failed), 10.0 min at 0495d4c (1 cells)"
+    assert text == f"Wall time: 15.0 min over 2 invocations ({each})."
+
+
 def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from learning.config import ResidualConfig
 

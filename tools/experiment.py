@@ -491,6 +491,22 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
     _write_json(out / "config.json", dataclasses.asdict(cfg))
     t0 = time.perf_counter()
     cells_before = {p.stem for p in (out / "cells").glob("*.json")}
+    try:
+        _run_cells(cfg, out)
+    except BaseException as exc:  # (a call that fails, or is interrupted, took its time too: log it, then raise)
+        ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
+        record_invocation(out, command or sys.argv, time.perf_counter() - t0, ran, _versions().get("git_commit"),
+                          error=f"{type(exc).__name__}: {exc}")  # fmt: skip
+        raise
+    wall = time.perf_counter() - t0
+    ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
+    versions = _versions()
+    record_invocation(out, command or sys.argv, wall, ran, versions.get("git_commit"))
+    return write_report(out, cfg, wall_s=wall, command=command, versions=versions)
+
+
+def _run_cells(cfg: LadderConfig, out: Path) -> None:
+    """Prepare every seed, then run every (seed, method) cell not already done."""
     seeds = cfg.seed_list
     cells = [(s, m) for m in cfg.method_list for s in seeds]
     # The slow cells (world model) first, so the workers finish together.
@@ -514,11 +530,6 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
             for fut, (s, m) in futures.items():
                 r = fut.result()
                 _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
-    wall = time.perf_counter() - t0
-    ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
-    versions = _versions()
-    record_invocation(out, command or sys.argv, wall, ran, versions.get("git_commit"))
-    return write_report(out, cfg, wall_s=wall, command=command, versions=versions)
 
 
 #: Each `whirl experiment ladder` call on a folder, in order: its command, commit, wall time and the cells it ran.
@@ -526,10 +537,12 @@ INVOCATIONS = "invocations.json"
 
 
 def record_invocation(
-    out: Path, command: list[str], wall_s: float, cells: list[str], git_commit: str | None
-) -> list[dict[str, Any]]:
-    """Append this call to the folder's invocation log. A folder from before the log (its report.json holds only
-    the last call's wall time and command) starts it with that call, marked `from_report`."""
+    out: Path, command: list[str], wall_s: float, cells: list[str], git_commit: str | None,
+    error: str | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Append this call to the folder's invocation log (`error`: what ended a call that failed). A folder from
+    before the log (its report.json holds only the last call's wall time and command) starts it with that call,
+    marked `from_report`."""
     log = read_invocations(out)
     if not log:
         old = _read_json(out / "report.json")
@@ -537,7 +550,10 @@ def record_invocation(
             commit = (old.get("versions") or {}).get("git_commit")
             log.append({"command": old.get("command"), "git_commit": commit, "wall_s": old["wall_s"],
                         "cells": None, "from_report": True})  # fmt: skip
-    log.append({"command": list(command), "git_commit": git_commit, "wall_s": wall_s, "cells": cells})
+    entry: dict[str, Any] = {"command": list(command), "git_commit": git_commit, "wall_s": wall_s, "cells": cells}
+    if error is not None:
+        entry["error"] = error
+    log.append(entry)
     _write_json(out / INVOCATIONS, {"invocations": log})
     return log
 

@@ -405,6 +405,7 @@ def _wall_text(r: dict[str, Any]) -> str:
     each = ", ".join(
         f"{c['wall_s'] / 60:.1f} min at {str(c.get('git_commit') or '?')[:7]}"
         + (f" ({len(c['cells'])} cells)" if c.get("cells") is not None else "")
+        + (" (failed)" if c.get("error") else "")
         for c in calls
     )
     return f"Wall time: {sum(c['wall_s'] for c in calls) / 60:.1f} min over {len(calls)} invocations ({each})."
