@@ -491,17 +491,17 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
     _write_json(out / "config.json", dataclasses.asdict(cfg))
     t0 = time.perf_counter()
     cells_before = {p.stem for p in (out / "cells").glob("*.json")}
+    error = None
     try:
         _run_cells(cfg, out)
-    except BaseException as exc:  # (a call that fails, or is interrupted, took its time too: log it, then raise)
-        ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
-        record_invocation(out, command or sys.argv, time.perf_counter() - t0, ran, _versions().get("git_commit"),
-                          error=f"{type(exc).__name__}: {exc}")  # fmt: skip
+    except BaseException as exc:  # (a call that fails, or is interrupted, took its time too: logged, then raised)
+        error = f"{type(exc).__name__}: {exc}"
         raise
-    wall = time.perf_counter() - t0
-    ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
-    versions = _versions()
-    record_invocation(out, command or sys.argv, wall, ran, versions.get("git_commit"))
+    finally:
+        wall = time.perf_counter() - t0
+        ran = sorted({p.stem for p in (out / "cells").glob("*.json")} - cells_before)
+        versions = _versions()
+        record_invocation(out, command or sys.argv, wall, ran, versions.get("git_commit"), error=error)
     return write_report(out, cfg, wall_s=wall, command=command, versions=versions)
 
 
