@@ -137,18 +137,39 @@ def thumb_gn(
     max_iters = int(params[P_MAX_ITERS])
     inv2 = inv * inv
     q = q_out
+    q_acc = ws[17]  # the last accepted iterate (first 4 entries)
     for i in range(4):
         q[i] = q_anchor[i]
     it = 0
+    s_cur = step
+    f_acc = math.inf
+    finish = False  # stop at the accepted iterate once it is evaluated
     while True:
         chain_tip_jacobian(R_fixed, t_fixed, axes, tip_local, q, ws, x, J, True)
         e0, e1, e2 = (target[0] - x[0]) * inv, (target[1] - x[1]) * inv, (target[2] - x[2]) * inv
         err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        if err < tol or it >= max_iters:
-            break
         v0, v1, v2 = (x_idx[0] - x[0]) * inv, (x_idx[1] - x[1]) * inv, (x_idx[2] - x[2]) * inv
         nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
         n0, n1, n2 = v0 / nv, v1 / nv, v2 / nv
+        f = err * err + lam_o * ((n0 - m_dir[0]) ** 2 + (n1 - m_dir[1]) ** 2 + (n2 - m_dir[2]) ** 2)
+        for i in range(4):
+            f += lam_s * (q[i] - q_anchor[i]) ** 2
+        # Gauss-Newton drops the residual's curvature, which an out-of-reach target (a stretched thumb, a
+        # large residual) makes large: a full step can go uphill and the iterates then cycle by tenths of a
+        # radian on a constant target. So a step that raises the objective is undone and the step halved.
+        if f > f_acc:
+            for i in range(4):
+                q[i] = q_acc[i]
+            s_cur *= 0.5
+            finish = finish or it >= max_iters
+            continue
+        if f < f_acc:  # a new iterate (not the undone step's return): the step may grow back
+            s_cur = min(step, 2.0 * s_cur)
+        f_acc = f
+        for i in range(4):
+            q_acc[i] = q[i]
+        if finish or err < tol or it >= max_iters:
+            break
         co = lam_o / (nv * nv)
         ko = lam_o / nv
         nm = n0 * m_dir[0] + n1 * m_dir[1] + n2 * m_dir[2]
@@ -168,15 +189,11 @@ def thumb_gn(
             break
         dn = 0.0
         for i in range(4):
-            d = dq[i] * step
+            d = dq[i] * s_cur
             q[i] = min(max(q[i] + d, q_min[i]), q_max[i])
             dn += d * d
         it += 1
-        if math.sqrt(dn) < step_tol:
-            chain_tip_jacobian(R_fixed, t_fixed, axes, tip_local, q, ws, x, J, False)
-            e0, e1, e2 = (target[0] - x[0]) * inv, (target[1] - x[1]) * inv, (target[2] - x[2]) * inv
-            err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-            break
+        finish = math.sqrt(dn) < step_tol  # evaluated (and undone if uphill) at the loop's top, then stop
     v0, v1, v2 = x_idx[0] - x[0], x_idx[1] - x[1], x_idx[2] - x[2]
     nrm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if nrm > 0:

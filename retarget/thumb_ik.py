@@ -6,7 +6,10 @@ Minimises ||r_x||^2 + lambda_o ||r_o||^2 + lambda_smooth ||r_s||^2 over the 4 th
 n(q) = (x_idx - x_th(q)) / |.| the thumb->index unit vector (x_idx held fixed during the solve),
 m the glove's opposition direction rotated into the LEAP palm frame. Each iteration solves
   (J'J + lambda_o/|v|^2 J'PJ + (lambda_smooth + mu^2) I) dq = J'e - lambda_o/|v| J'Pm + lambda_smooth (q_prev - q)
-with P = I - n n' and takes q += step * dq, clipped to the joint limits.
+with P = I - n n' and takes q += s * dq, clipped to the joint limits, s = `step` at first. A step that
+raises the objective is undone and s halved (it doubles back to `step` after each step that lowers it):
+without that, an out-of-reach target (an open hand's thumb is about 9 mm beyond the LEAP thumb's reach)
+left the warm-started solve cycling by tenths of a radian on a constant target (Method notes, README).
 
 Units: the position residual is measured in `length_unit_m` (default 1 cm). The paper gives the
 weights but not the unit; in metres lambda_smooth = 0.05 outweighs J'J (~3e-3 for a 5 cm lever)

@@ -228,6 +228,33 @@ def test_the_rebase_anchor_does_not_swing_with_tremor(name, cal, hand) -> None:
     assert max(errs) < 0.012  # [m] the open hand's thumb tip is out of reach by about 9 mm
 
 
+@pytest.mark.parametrize("name", ["open", "pinch", "closed", "power"])
+def test_a_hand_held_still_after_a_press_holds_the_robot_still(name, cal, hand) -> None:
+    """After a takeover the command is q_robot(t0) + R(g_t) - R(g_t0); a glove held still (tremor and sensor
+    noise only) must leave it where it was. With an open hand or a pinch the thumb's target is out of reach,
+    where plain Gauss-Newton steps cycled: 0.50 and 0.22 rad over 1 s before the step test (now 0.02-0.04).
+    ("half" is left out: within reach the 1 mm early stop lets the thumb walk along its self-motion, 0.2 rad.)"""
+    rebase = DeltaRebase(HybridRetargeter(cal, hand))
+    q_robot = np.full(16, 0.3)
+    worst = 0.0
+    for seed in range(4):
+        traj = SyntheticGlove(seed=seed).hold(name, seconds=1.0)
+        rebase.takeover(q_robot, traj.sample(0))
+        for k in range(1, len(traj.t)):
+            worst = max(worst, float(np.abs(rebase.command(traj.sample(k)).q - q_robot).max()))
+    assert worst < 0.08
+
+
+def test_the_thumb_does_not_chatter_on_the_raw_demo(cal, hand) -> None:
+    """The synthetic glove's demo motion as recorded (its thumb often out of the LEAP thumb's reach): the thumb's
+    largest step between 120 Hz frames. Before the step test it was 0.93 rad and the thumb travelled 654 rad in
+    20 s (89 rad now)."""
+    r = HybridRetargeter(cal, hand)
+    traj = SyntheticGlove(seed=0).demo(10.0)
+    q_thumb = np.array([r.retarget(traj.sample(k)).q[12:16] for k in range(len(traj.t))])
+    assert np.abs(np.diff(q_thumb, axis=0)).max() < 0.3
+
+
 def test_warm_up_runs_the_anchors_fallback_kernel(cal, hand, monkeypatch) -> None:
     """A real-time loop warms the retargeter up before it starts; the anchor's fallback kernel must be among what
     it runs, or numba loads it at the first out-of-reach takeover (measured: a tick 8 ms late, 3 overruns in 30 s)."""

@@ -86,8 +86,7 @@ def test_gn_reaches_the_least_squares_optimum(chains, smooth: bool) -> None:
     for _ in range(5):
         q_true = rng.uniform([0.3, 0.0, 0.2, 0.1], [1.3, 0.8, 1.0, 0.9])
         # A slightly inconsistent target (tip moved ~3 mm, direction from another pose) so that all
-        # three terms compete. (With strongly conflicting targets the fixed-step GN, which has no line
-        # search, can cycle until its iteration cap; that case is bounded by max_iters, not tested here.)
+        # three terms compete (strongly conflicting ones: the next test).
         target = thumb.tip(q_true) + rng.normal(0, 0.002, 3)
         m = x_idx - thumb.tip(q_true + 0.05)
         m /= np.linalg.norm(m)
@@ -104,6 +103,41 @@ def test_gn_reaches_the_least_squares_optimum(chains, smooth: bool) -> None:
         f_gn = _objective(thumb, sol.q, target, m, x_idx, q0, cfg, smooth)
         assert f_gn <= ref.fun + 1e-9, (f_gn, ref.fun)
         np.testing.assert_allclose(sol.q, ref.x, atol=2e-4)
+
+
+def test_out_of_reach_targets_descend_and_settle(chains) -> None:
+    """Targets moved 2-4 cm off the thumb's workspace, directions from another pose: a large-residual problem where
+    plain Gauss-Newton steps go uphill. Every solve must end no worse than it started, and a warm-started solve
+    held on one target (a hand held still) must settle, not cycle (it cycled by up to 0.5 rad per frame)."""
+    thumb, index = chains
+    cfg = ThumbIKConfig()
+    ik = ThumbIK(thumb, cfg)
+    rng = np.random.default_rng(7)
+    x_idx = index.tip(np.array([0.0, 0.3, 0.3, 0.2]))
+    out_of_reach = 0
+    for _ in range(20):
+        q_true = rng.uniform(thumb.q_min, thumb.q_max)
+        offset = rng.normal(0, 1, 3)
+        target = thumb.tip(q_true) + rng.uniform(0.02, 0.04) * offset / np.linalg.norm(offset)
+        m = x_idx - thumb.tip(rng.uniform(thumb.q_min, thumb.q_max))
+        m /= np.linalg.norm(m)
+        q = np.clip(q_true + rng.normal(0, 0.3, 4), thumb.q_min, thumb.q_max)
+        for smooth in (True, False):
+            sol = ik.solve(target, m, x_idx, q, smooth=smooth)
+            f0 = _objective(thumb, q, target, m, x_idx, q, cfg, smooth)
+            assert _objective(thumb, sol.q, target, m, x_idx, q, cfg, smooth) <= f0 + 1e-12
+        # Held on one target, each warm-started solve lowers F + lambda_s |q - q_prev|^2 from q_prev, so the
+        # memoryless objective F can only fall from frame to frame, and the steps die out.
+        steps, f_cold = [], [_objective(thumb, q, target, m, x_idx, q, cfg, False)]
+        for _frame in range(30):
+            q_next = ik.solve(target, m, x_idx, q).q
+            steps.append(np.abs(q_next - q).max())
+            f_cold.append(_objective(thumb, q_next, target, m, x_idx, q, cfg, False))
+            q = q_next
+        out_of_reach += ik.stats[1] > 5e-3
+        assert (np.diff(f_cold) <= 1e-12).all(), f_cold
+        assert max(steps[20:]) < 0.02, steps
+    assert out_of_reach >= 8  # the case this is about
 
 
 def test_early_stop_and_reachable_target(chains) -> None:
