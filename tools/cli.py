@@ -306,7 +306,7 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal,
         penalty_anneal_start=a.penalty_anneal_start, arm_scale=a.arm_scale,
         arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
-        prior_objects=a.prior_objects, object_mass_scale=a.object_mass,
+        prior_objects=a.prior_objects, object_mass_scale=a.object_mass, updates_per_step=a.updates_per_step,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -538,6 +538,10 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--prior-steps", type=int, default=2000)
     la.add_argument("--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (drawer)")
     la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")
+    la.add_argument(
+        "--updates-per-step", type=int, default=1, metavar="U",
+        help="learner updates per online transition (the update-to-data ratio; default 1, the paper's)",
+    )  # fmt: skip
     la.add_argument("--methods", nargs="+", choices=list(LEARN_METHODS), help="run only these methods")
     la.add_argument("--jobs", type=int, default=2, help="worker processes")
     la.add_argument(
