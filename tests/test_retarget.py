@@ -232,7 +232,7 @@ def test_the_rebase_anchor_does_not_swing_with_tremor(name, cal, hand) -> None:
 def test_a_hand_held_still_after_a_press_holds_the_robot_still(name, cal, hand) -> None:
     """After a takeover the command is q_robot(t0) + R(g_t) - R(g_t0); a glove held still (tremor and sensor
     noise only) must leave it where it was. With an open hand or a pinch the thumb's target is out of reach,
-    where plain Gauss-Newton steps cycled: 0.50 and 0.22 rad over 1 s before the step test (now 0.02-0.04).
+    where plain Gauss-Newton steps cycled: 0.50 and 0.22 rad over 1 s before the step guard (now 0.02-0.04).
     ("half" is left out: within reach the 1 mm early stop lets the thumb walk along its self-motion, 0.2 rad.)"""
     rebase = DeltaRebase(HybridRetargeter(cal, hand))
     q_robot = np.full(16, 0.3)
@@ -247,7 +247,7 @@ def test_a_hand_held_still_after_a_press_holds_the_robot_still(name, cal, hand) 
 
 def test_the_thumb_does_not_chatter_on_the_raw_demo(cal, hand) -> None:
     """The synthetic glove's demo motion as recorded (its thumb often out of the LEAP thumb's reach): the thumb's
-    largest step between 120 Hz frames. Before the step test it was 0.93 rad and the thumb travelled 654 rad in
+    largest step between 120 Hz frames. Before the step guard it was 0.93 rad and the thumb travelled 654 rad in
     20 s (89 rad now)."""
     r = HybridRetargeter(cal, hand)
     traj = SyntheticGlove(seed=0).demo(10.0)
