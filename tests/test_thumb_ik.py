@@ -108,7 +108,8 @@ def test_gn_reaches_the_least_squares_optimum(chains, smooth: bool) -> None:
 def test_out_of_reach_targets_descend_and_settle(chains) -> None:
     """Targets moved 2-4 cm off the thumb's workspace, directions from another pose: a large-residual problem where
     plain Gauss-Newton steps go uphill. Every solve must end no worse than it started, and a warm-started solve
-    held on one target (a hand held still) must settle, not cycle (without the step guard the objective rose from frame to frame)."""
+    held on one target (a hand held still) must settle, not cycle (without the step guard the objective rose
+    from frame to frame)."""
     thumb, index = chains
     cfg = ThumbIKConfig()
     ik = ThumbIK(thumb, cfg)
