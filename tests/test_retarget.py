@@ -233,7 +233,7 @@ def test_a_hand_held_still_after_a_press_holds_the_robot_still(name, cal, hand) 
     """After a takeover the command is q_robot(t0) + R(g_t) - R(g_t0); a glove held still (tremor and sensor
     noise only) must leave it where it was. With an open hand or a pinch the thumb's target is out of reach,
     where plain Gauss-Newton steps cycled: 0.50 and 0.22 rad over 1 s before the step guard (now 0.02-0.04).
-    ("half" is left out: within reach the 1 mm early stop lets the thumb walk along its self-motion, 0.2 rad.)"""
+    ("half" is left out: its thumb is nearly singular, 0.45 cm/rad, and follows sub-mm tip noise by 0.2 rad.)"""
     rebase = DeltaRebase(HybridRetargeter(cal, hand))
     q_robot = np.full(16, 0.3)
     worst = 0.0
