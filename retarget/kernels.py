@@ -161,8 +161,7 @@ def thumb_gn(
             for i in range(4):
                 q[i] = q_acc[i]
             s_cur *= 0.5
-            finish = finish or it >= max_iters
-            continue
+            continue  # (re-evaluated at the accepted iterate, where the stop tests below run)
         if f < f_acc:  # a new iterate (not the undone step's return): the step may grow back
             s_cur = min(step, 2.0 * s_cur)
         f_acc = f
