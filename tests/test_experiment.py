@@ -424,9 +424,7 @@ def test_a_ladder_call_that_fails_is_logged_with_its_error(tmp_path: Path, monke
     assert text == f"Wall time: 15.0 min over 2 invocations ({each})."
 
 
-def test_the_penalty_anneal_holds_then_falls(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from learning.config import ResidualConfig
 
     assert [ResidualConfig().penalty_factor(u) for u in (0, 10**6)] == [1.0, 1.0]  # no anneal
@@ -442,6 +440,15 @@ def test_the_penalty_anneal_holds_then_falls(
     flags = ["--penalty-anneal", "4000", "--penalty-anneal-start", "2000", "--output", str(tmp_path)]
     assert main(["experiment", "ladder", *flags]) == 1
     assert (seen[-1].penalty_anneal, seen[-1].penalty_anneal_start) == (4000, 2000)
+
+
+def test_the_ladder_takes_the_update_to_data_ratio(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.cli import main
+
+    seen = _captured_ladder_configs(monkeypatch)
+    assert main(["experiment", "ladder", "--output", str(tmp_path)]) == 1
     assert seen[-1].updates_per_step == 1
     assert main(["experiment", "ladder", "--updates-per-step", "3", "--output", str(tmp_path)]) == 1
     assert seen[-1].updates_per_step == 3
