@@ -97,8 +97,8 @@ class PickCube:
         r = self.task.object_randomization_m
         off = np.asarray(c.grasp_offset_m)
         centre = self.placement_centre
-        lo = np.max([centre - r, np.asarray(ws.lo[:2]) + c.workspace_margin_m + off, c.reach_lo], axis=0)
-        hi = np.min([centre + r, np.asarray(ws.hi[:2]) - c.workspace_margin_m + off, c.reach_hi], axis=0)
+        lo = np.maximum(np.maximum(centre - r, np.asarray(ws.lo[:2]) + c.workspace_margin_m + off), c.reach_lo)
+        hi = np.minimum(np.minimum(centre + r, np.asarray(ws.hi[:2]) - c.workspace_margin_m + off), c.reach_hi)
         if np.any(lo > hi):
             raise ConfigError(f"task {self.task.name!r}: no cube placement keeps the grasp inside the workspace")
         return lo, hi
