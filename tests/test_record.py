@@ -84,13 +84,16 @@ def test_info_and_cli(recorded, capsys) -> None:
     path, sink, report = recorded
     d = info(path)
     assert d["complete"] and d["takeovers"] == report.takeovers
-    # the rates are the loop's own (its timestamps; whether it kept 120 Hz is `whirl bench loop`'s question) ...
+    # the rates are the loop's own (its timestamps) ...
     t_cmd = [t for t, _ in sink.hand_commands]
-    loop_hz = (len(t_cmd) - 1) / (t_cmd[-1] - t_cmd[0])
+    span = t_cmd[-1] - t_cmd[0]
     hand_hz = d["streams"][S.HAND_COMMAND.topic]["rate_hz"]
-    assert hand_hz == pytest.approx(loop_hz, rel=1e-6)
-    # ... and one transition (20 Hz) per six hand commands (120 Hz), however fast the machine ran
-    assert hand_hz / d["streams"][S.TRANSITION.topic]["rate_hz"] == pytest.approx(6.0, rel=0.1)
+    assert hand_hz == pytest.approx((len(t_cmd) - 1) / span, rel=1e-6)
+    # ... its deadlines 120 Hz, counting the ones an overrun skipped (a slow machine skips some, never bunches) ...
+    skipped = report.timing["skipped_deadlines"]
+    assert (len(t_cmd) - 1 + skipped) / span == pytest.approx(120.0, rel=0.05)
+    # ... and one transition (20 Hz) per six hand commands
+    assert d["streams"][S.TRANSITION.topic]["rate_hz"] == pytest.approx(hand_hz / 6.0, rel=0.05)
     assert main(["sessions", "info", str(path)]) == 0
     assert "/glove" in capsys.readouterr().out
     assert main(["sessions", "verify", str(path)]) == 0
