@@ -19,6 +19,7 @@ import ctypes
 import os
 import sys
 import threading
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -214,16 +215,24 @@ class WhirlAgent:
             z, zd, z_next, z_next_tgt, nxt.log_prob, feat_next, r, pi, self.features(b.action, b.prior_action), feat_pi
         )
 
-    def _world_model_loss(self, x: _UpdateInputs, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        """L_WM on the data (the only loss that trains the world model), and its parts."""
-        out = self.world_model(x.zd, x.feat_real)
+    def _world_model_loss(
+        self, x: _UpdateInputs, b: Batch, latent: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """L_WM on the data (the only loss that trains the world model), and its parts; `latent`: the world model's
+        `latent(x.zd)` if computed already (it trains the first layer's latent rows and bias)."""
+        out = self.world_model(x.zd, x.feat_real, latent=latent)
         return L.world_model_loss(
             out.z_next, x.z_next, out.reward_logit, b.reward, out.done_logit, b.done,
             out.intervention_logit, b.next_label, b.mask,
         )  # fmt: skip
 
-    def _actor_critic_terms(self, x: _UpdateInputs, b: Batch) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-        """The critic, actor and temperature losses (with the world model, where used, as a constant)."""
+    def _actor_critic_terms(
+        self, x: _UpdateInputs, b: Batch, wm_latent: Callable[[], Tensor] | None = None
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """The critic, actor and temperature losses (with the world model, where used, as a constant).
+
+        `wm_latent`: returns the world model's `latent(x.zd)` of this update (`_world_model_loss` computes the same;
+        the actor's path takes it as a constant); None: computed here."""
         c, res = self.config.ac, self.config.residual
         alpha = self.alpha.detach()
         B = len(b)
@@ -231,8 +240,18 @@ class WhirlAgent:
         extra: dict[str, Tensor] = {}
         l_wmc: Tensor | None = None
         l_wma: Tensor | None = None
+        pz = self.critic.latent(x.z)  # (2, B, h): z's part of the critic's first layer, once for every block below
         if self.config.method.use_world_model:
-            out = self.world_model(x.zd, x.feat_pi, detach=True)  # gradient to the action only
+            # ONE critic call: rows [0, 2B) train the critic and encoder (data, detached proposal), rows [2B, 3B)
+            # the actor's Q (critic as a constant on the detached latent, gradient to the action)
+            q_all = self.critic.from_latent(
+                torch.cat([pz, pz, pz.detach()], dim=1),
+                torch.cat([x.feat_real, feat_pi_d, x.feat_pi]),
+                param_rows=2 * B,
+            )
+            q_data, q_prop, q_pi = q_all.split(B, dim=1)
+            latent = self.world_model.latent(x.zd, detach=True) if wm_latent is None else wm_latent().detach()
+            out = self.world_model(x.zd, x.feat_pi, detach=True, latent=latent)  # gradient to the action only
             t = self.wm_terms(out)
             with torch.no_grad():  # ONE target-critic call: the real next state and the imagined one
                 q_tgt = self.target_critic(
@@ -240,12 +259,6 @@ class WhirlAgent:
                 )
                 q_next, q_imag = q_tgt.split(B, dim=1)
                 y_imag = L.imagined_target(t.r_hat.detach(), t.d_hat.detach(), q_imag, c.gamma)
-            # ONE critic call: rows [0, 2B) train the critic and encoder (data, detached proposal), rows [2B, 3B)
-            # the actor's Q (critic as a constant on the detached latent, gradient to the action)
-            q_all = self.critic(
-                torch.cat([x.z, x.z, x.zd]), torch.cat([x.feat_real, feat_pi_d, x.feat_pi]), param_rows=2 * B
-            )
-            q_data, q_prop, q_pi = q_all.split(B, dim=1)
             l_wmc = L.critic_wm_loss(q_prop, y_imag, t.gate.detach())
             J = L.wm_utility(t.r_hat, t.d_hat, t.p_intv, t.u, c.alpha_d, self.config.alpha_i, c.alpha_u)
             l_wma = L.actor_wm_loss(t.gate, J)
@@ -256,9 +269,9 @@ class WhirlAgent:
         else:
             with torch.no_grad():
                 q_next = self.target_critic(x.z_next_tgt, x.feat_next)
-            q_data, q_pi = self.critic(torch.cat([x.z, x.zd]), torch.cat([x.feat_real, x.feat_pi]), param_rows=B).split(
-                B, dim=1
-            )
+            q_data, q_pi = self.critic.from_latent(
+                torch.cat([pz, pz.detach()], dim=1), torch.cat([x.feat_real, x.feat_pi]), param_rows=B
+            ).split(B, dim=1)
         with torch.no_grad():
             y_td = L.td_target(x.r, b.done, q_next, x.next_log_prob, alpha, c.gamma)
         l_td = L.critic_td_loss(q_data, y_td)
@@ -299,9 +312,10 @@ class WhirlAgent:
         and the targets "y_td" [, "y_imag"], detached metrics) of one update, all from the pre-update weights."""
         with self._low_precision():
             x = self._inputs(b)
-            terms, metrics = self._actor_critic_terms(x, b)
-            if self.config.method.use_world_model:
-                l_wm, parts = self._world_model_loss(x, b)
+            pz = self.world_model.latent(x.zd) if self.config.method.use_world_model else None
+            terms, metrics = self._actor_critic_terms(x, b, None if pz is None else lambda: pz)
+            if pz is not None:
+                l_wm, parts = self._world_model_loss(x, b, pz)
                 terms["world_model"] = l_wm
                 metrics |= {"wm": l_wm.detach()} | {k: v.detach() for k, v in parts.items()}
         return terms, metrics
@@ -323,15 +337,17 @@ class WhirlAgent:
         if not threaded:
             with self._low_precision():
                 x = self._inputs(batch)
-                if use_wm:
-                    wm_ok, wm_metrics = self._world_model_backward(x, batch)
-                metrics = self._actor_critic_step(batch, x)
+                pz = self.world_model.latent(x.zd) if use_wm else None
+                if pz is not None:
+                    wm_ok, wm_metrics = self._world_model_backward(x, batch, pz)
+                metrics = self._actor_critic_step(batch, x, wm_latent=None if pz is None else lambda: pz)
                 if use_wm:  # (after the actor-critic backward, which read the pre-update world model)
                     self._world_model_apply(wm_ok)
         else:
             inputs: Future[_UpdateInputs] = Future()
+            latent: Future[Tensor] = Future()  # the world model's `latent(x.zd)`, from the worker
             cast_ready, ac_done = threading.Event(), threading.Event()
-            job = self._worker().submit(self._world_model_job, batch, inputs, cast_ready, ac_done)
+            job = self._worker().submit(self._world_model_job, batch, inputs, latent, cast_ready, ac_done)
             try:
                 with self._low_precision(world_model=False):  # (the worker casts the world model meanwhile)
                     try:
@@ -341,7 +357,7 @@ class WhirlAgent:
                         raise
                     inputs.set_result(x)
                     cast_ready.wait()
-                    metrics = self._actor_critic_step(batch, x, ac_done)
+                    metrics = self._actor_critic_step(batch, x, ac_done, latent.result)
             finally:
                 ac_done.set()
                 wm_ok, wm_metrics = job.result()  # (re-raises the worker's error)
@@ -355,11 +371,15 @@ class WhirlAgent:
         return dict(zip(names, values, strict=True))
 
     def _actor_critic_step(
-        self, b: Batch, x: _UpdateInputs, backward_done: threading.Event | None = None
+        self,
+        b: Batch,
+        x: _UpdateInputs,
+        backward_done: threading.Event | None = None,
+        wm_latent: Callable[[], Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """The critic, actor and temperature step (dropped and counted if not finite); -> its metrics."""
         try:
-            terms, metrics = self._actor_critic_terms(x, b)
+            terms, metrics = self._actor_critic_terms(x, b, wm_latent)
             self.optimizer.zero_grad(set_to_none=True)
             ok = self._backward_finite(terms["critic"] + terms["actor"] + terms["temperature"], self._ac_params)
         finally:
@@ -374,9 +394,15 @@ class WhirlAgent:
         return metrics
 
     def _world_model_job(
-        self, b: Batch, inputs: Future[_UpdateInputs], cast_ready: threading.Event, ac_done: threading.Event
+        self,
+        b: Batch,
+        inputs: Future[_UpdateInputs],
+        latent: Future[Tensor],
+        cast_ready: threading.Event,
+        ac_done: threading.Event,
     ) -> tuple[bool, dict[str, Tensor]]:
-        """The worker thread's part of an update: the world model's compute copies, its backward and its step.
+        """The worker thread's part of an update: the world model's compute copies, the latent part of its first
+        layer (handed to the actor-critic step, which needs it too), its backward and its step.
 
         The actor-critic step (main thread) reads the world model as a constant: in bf16 through the compute copies,
         so the parameters may step as soon as their gradient is in; in fp32 the parameters themselves, so the step
@@ -384,18 +410,25 @@ class WhirlAgent:
         try:
             with low_precision([self.world_model], torch.bfloat16 if self.config.bf16 else None):
                 cast_ready.set()
-                ok, metrics = self._world_model_backward(inputs.result(), b)
+                x = inputs.result()
+                pz = self.world_model.latent(x.zd)
+                latent.set_result(pz)
+                ok, metrics = self._world_model_backward(x, b, pz)
                 if not self.config.bf16:
                     ac_done.wait()
                 self._world_model_apply(ok)
                 ac_done.wait()
         finally:
             cast_ready.set()
+            if not latent.done():  # (the main thread must not wait forever on a worker that failed)
+                latent.set_exception(RuntimeError("the world model's worker stopped before its first layer"))
         return ok, metrics
 
-    def _world_model_backward(self, x: _UpdateInputs, b: Batch) -> tuple[bool, dict[str, Tensor]]:
+    def _world_model_backward(
+        self, x: _UpdateInputs, b: Batch, latent: Tensor | None = None
+    ) -> tuple[bool, dict[str, Tensor]]:
         """L_WM's gradient into the world model's parameters: (finite, metrics)."""
-        l_wm, parts = self._world_model_loss(x, b)
+        l_wm, parts = self._world_model_loss(x, b, latent)
         self.wm_optimizer.zero_grad(set_to_none=True)
         ok = self._backward_finite(l_wm, self._wm_params)
         return ok, {"wm": l_wm.detach()} | {k: v.detach() for k, v in parts.items()}

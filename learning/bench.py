@@ -54,13 +54,18 @@ def _step(agent: WhirlAgent, b: Batch) -> tuple[float, float, float]:
 def _timed_parts(agent: WhirlAgent, acc: dict[str, float]) -> Iterator[None]:
     """Within the block, the forwards of the agent's networks and its weight casts add their wall time to `acc`."""
 
+    depth: dict[str, int] = {}
+
     def timed(key: str, f: Callable[..., Any]) -> Callable[..., Any]:
-        def g(*args: Any, **kw: Any) -> Any:
+        def g(*args: Any, **kw: Any) -> Any:  # (a call within a timed call of the same part is not counted twice)
+            depth[key] = depth.get(key, 0) + 1
             t0 = time.perf_counter()
             try:
                 return f(*args, **kw)
             finally:
-                acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
+                depth[key] -= 1
+                if depth[key] == 0:
+                    acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
 
         return g
 
@@ -83,13 +88,16 @@ def _timed_parts(agent: WhirlAgent, acc: dict[str, float]) -> Iterator[None]:
     try:
         for key, ms in mods.items():
             for m in ms:
-                m.forward = timed(key, m.forward)
+                for name in methods:
+                    if hasattr(m, name):
+                        setattr(m, name, timed(key, getattr(m, name)))
         agent._low_precision = lp  # type: ignore[method-assign]
         yield
     finally:
         for ms in mods.values():
             for m in ms:
-                del m.forward
+                for name in methods:
+                    m.__dict__.pop(name, None)
         del agent._low_precision
 
 

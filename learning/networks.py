@@ -10,6 +10,11 @@ Shapes: B batch, D observation, A = 22 action, d_z latent, M dynamics members, K
   reward / termination / next-step-intervention heads, all 2 x 512 MLPs, computed as ONE batched ensemble
   (M + 3 members sharing the first-layer input, `torch.baddbmm` over the member dimension).
 
+The first layers of the critic and the world model see [z, action features]; they are computed in two parts,
+b + z W_z (`latent`) and + feat W_f, so that the calls of one update that meet the same latent with different
+actions (the critic's data, proposal and actor rows; the world model's data and actor calls) compute the
+256-wide latent part once (`from_latent` / `latent=`): the same values and gradients as one matmul per call.
+
 The critic and the world model see the action through `action_features(a, a_bc)`: the residual `a - a_bc` in
 units of the residual scales (clamped to +-10) and the normalised prior action -- an invertible linear map of the
 concatenation [a, a_bc] (for unclamped residuals), used because a 1.5 mm arm residual is invisible next to
@@ -56,8 +61,9 @@ class Normalizer(nn.Module):
 
 
 class _EnsembleMatmul(torch.autograd.Function):
-    """y = b + x @ w member-wise (`torch.baddbmm`), computed with the compute copies (w_c, b_c) of the parameters
-    (w, b), whose gradients come out in the parameters' dtype.
+    """y = c + x @ w member-wise (`torch.baddbmm`), computed with the compute copies (w_c, c_c) of w and of the
+    additive term c, whose gradients come out in their own dtypes. c is either the layer's bias b (E, 1, o) (a
+    parameter, `c_is_bias`) or a `base` activation (E, rows, o) (the rest of the layer's input, computed apart).
 
     Row routing (the point of a custom backward): only the first `param_rows` rows of the batch contribute to the
     parameter gradients (None: all rows), while every row gets its input gradient. One call thus evaluates, in one
@@ -69,39 +75,39 @@ class _EnsembleMatmul(torch.autograd.Function):
         ctx: Any,
         x: Tensor,
         w: Tensor,
-        b: Tensor,
+        c: Tensor,
         w_c: Tensor,
-        b_c: Tensor,
+        c_c: Tensor,
         shared: bool,
         param_rows: int | None,
+        c_is_bias: bool,
     ) -> Tensor:
         xe = x.unsqueeze(0).expand(w_c.shape[0], *x.shape) if shared else x
         ctx.save_for_backward(x, w_c)
-        ctx.shared, ctx.param_rows = shared, param_rows
-        ctx.param_dtype = w.dtype
-        return torch.baddbmm(b_c, xe, w_c)
+        ctx.shared, ctx.param_rows, ctx.c_is_bias = shared, param_rows, c_is_bias
+        ctx.param_dtype, ctx.c_dtype = w.dtype, c.dtype
+        return torch.baddbmm(c_c, xe, w_c)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:
         x, w_c = ctx.saved_tensors
         shared, n = ctx.shared, ctx.param_rows
         g = g.to(w_c.dtype)
-        gx = gw = gb = None
+        gx = gw = gc = None
         if ctx.needs_input_grad[0]:
             if w_c.shape[-1] == 1:  # a (member-wise) vector-valued output: an outer product, no matmul
                 d = g * w_c.transpose(1, 2)
             else:
                 d = torch.bmm(g, w_c.transpose(1, 2))
             gx = d.sum(0) if shared else d
-        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
-            gp = g if n is None else g[:, :n]
-            if ctx.needs_input_grad[1]:
-                xp = x if n is None else (x[:n] if shared else x[:, :n])
-                xt = xp.t().unsqueeze(0).expand(w_c.shape[0], *xp.t().shape) if shared else xp.transpose(1, 2)
-                gw = torch.bmm(xt, gp).to(ctx.param_dtype)
-            if ctx.needs_input_grad[2]:
-                gb = gp.sum(1, keepdim=True, dtype=ctx.param_dtype)
-        return gx, gw, gb, None, None, None, None
+        gp = g if n is None else g[:, :n]
+        if ctx.needs_input_grad[1]:
+            xp = x if n is None else (x[:n] if shared else x[:, :n])
+            xt = xp.t().unsqueeze(0).expand(w_c.shape[0], *xp.t().shape) if shared else xp.transpose(1, 2)
+            gw = torch.bmm(xt, gp).to(ctx.param_dtype)
+        if ctx.needs_input_grad[2]:
+            gc = gp.sum(1, keepdim=True, dtype=ctx.c_dtype) if ctx.c_is_bias else g.to(ctx.c_dtype)
+        return gx, gw, gc, None, None, None, None, None
 
 
 class EnsembleLinear(nn.Module):
@@ -117,19 +123,35 @@ class EnsembleLinear(nn.Module):
         self.cast: tuple[Tensor, Tensor] | None = None  # the compute copies within `low_precision`
         self._buffers_lp: tuple[Tensor, Tensor] | None = None  # their persistent storage
 
-    def forward(self, x: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        detach: bool = False,
+        param_rows: int | None = None,
+        in_dims: tuple[int, int] | None = None,
+        base: Tensor | None = None,
+    ) -> Tensor:
         """`detach`: the parameters as constants (no gradient reaches them; inputs still get one); `param_rows` n:
-        only rows [0, n) train the parameters (see `_EnsembleMatmul`)."""
+        only rows [0, n) train the parameters (see `_EnsembleMatmul`).
+
+        A layer whose input is a concatenation can be computed in parts: `in_dims` (lo, hi) says x holds only input
+        dims [lo, hi) (weight rows lo..hi), and `base` (E, rows, o), if given, replaces the bias: the bias plus the
+        other dims' part, computed once (`QEnsemble.latent`) where several calls share it."""
         w: Tensor = self.weight
-        b: Tensor = self.bias
-        w_c, b_c = self.cast if self.cast is not None else (w, b)
+        c: Tensor = self.bias if base is None else base
+        w_c, b_c = self.cast if self.cast is not None else (w, self.bias)
+        c_c = b_c if base is None else base
+        if in_dims is not None:
+            w, w_c = w[:, in_dims[0] : in_dims[1]], w_c[:, in_dims[0] : in_dims[1]]
         if detach or param_rows == 0:
-            w, b = w.detach(), b.detach()
+            w = w.detach()
+            if base is None:
+                c = c.detach()
         x = x.to(w_c.dtype)
-        if not torch.is_grad_enabled() or not (x.requires_grad or w.requires_grad):
+        if not torch.is_grad_enabled() or not (x.requires_grad or w.requires_grad or c.requires_grad):
             xe = x.unsqueeze(0).expand(self.members, *x.shape) if self.shared_input else x
-            return torch.baddbmm(b_c.detach(), xe, w_c.detach())
-        return _EnsembleMatmul.apply(x, w, b, w_c.detach(), b_c.detach(), self.shared_input, param_rows)
+            return torch.baddbmm(c_c.detach(), xe, w_c.detach())
+        return _EnsembleMatmul.apply(x, w, c, w_c.detach(), c_c.detach(), self.shared_input, param_rows, base is None)
 
 
 @contextlib.contextmanager
@@ -182,16 +204,25 @@ class QEnsemble(nn.Module):
 
     def __init__(self, latent_dim: int, feat_dim: int, hidden: int, members: int = 2) -> None:
         super().__init__()
-        self.hidden = hidden
+        self.hidden, self.latent_dim = hidden, latent_dim
         self.l1 = EnsembleLinear(members, latent_dim + feat_dim, hidden, shared_input=True)
         self.l2 = EnsembleLinear(members, hidden, hidden)
         self.out = EnsembleLinear(members, hidden, 1)
 
+    def latent(self, z: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
+        """z (B, d_z) -> (2, B, hidden): z's part of the first layer plus its bias, b + z W_z, computed once where
+        several action-feature blocks meet the same latent (`from_latent`)."""
+        return self.l1(z, detach, param_rows, in_dims=(0, self.latent_dim))
+
     def forward(self, z: Tensor, feat: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
         """z (B, d_z), feat (B, 44) -> (2, B). `detach`: parameters as constants; `param_rows` n: only rows
         [0, n) train the parameters, the others see them as constants (one batched call for both)."""
-        x = torch.cat([z, feat], dim=-1)
-        h = F.relu(F.layer_norm(self.l1(x, detach, param_rows), (self.hidden,)), inplace=True)  # layers' dtype
+        return self.from_latent(self.latent(z, detach, param_rows), feat, detach, param_rows)
+
+    def from_latent(self, pz: Tensor, feat: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
+        """`forward` from the first layer's latent part `pz` (2, B, hidden) (`latent`, or blocks of it)."""
+        pre = self.l1(feat, detach, param_rows, in_dims=(self.latent_dim, self.l1.d_in), base=pz)
+        h = F.relu(F.layer_norm(pre, (self.hidden,)), inplace=True)  # layers' dtype
         h = F.relu(F.layer_norm(self.l2(h, detach, param_rows), (self.hidden,)), inplace=True)
         return self.out(h, detach, param_rows).squeeze(-1).float()
 
@@ -235,11 +266,16 @@ class WorldModel(nn.Module):
     def __init__(self, latent_dim: int, feat_dim: int, config: WorldModelConfig) -> None:
         super().__init__()
         E, h = config.ensemble + self.HEADS, config.hidden
-        self.M, self.hidden = config.ensemble, h
+        self.M, self.hidden, self.latent_dim = config.ensemble, h, latent_dim
         self.first = EnsembleLinear(E, latent_dim + feat_dim, h, shared_input=True)
         self.hidden_layers = nn.ModuleList(EnsembleLinear(E, h, h) for _ in range(config.depth - 1))
         self.dyn_out = EnsembleLinear(self.M, h, latent_dim)
         self.head_out = EnsembleLinear(self.HEADS, h, 1)
+
+    def latent(self, z: Tensor, detach: bool = False, param_rows: int | None = None) -> Tensor:
+        """z (B, d_z) -> (M + 3, B, hidden): the latent's part of the first layer plus its bias (as `QEnsemble.latent`):
+        the data's and the actor's calls of one update share it, since both see the same detached latent."""
+        return self.first(z, detach, param_rows, in_dims=(0, self.latent_dim))
 
     def forward(
         self,
@@ -247,11 +283,15 @@ class WorldModel(nn.Module):
         feat: Tensor,
         detach: bool = False,
         param_rows: int | None = None,
+        latent: Tensor | None = None,
     ) -> WorldModelOutput:
         """z (B, d_z) (already detached by the caller), feat (B, 44). `detach`: parameters as constants;
-        `param_rows` n: only rows [0, n) train the parameters, the others see them as constants."""
+        `param_rows` n: only rows [0, n) train the parameters, the others see them as constants; `latent`: this z's
+        `latent(z)`, if already computed (as a constant: detached, where `detach`)."""
         r = dict(param_rows=param_rows)
-        h = F.relu(self.first(torch.cat([z, feat], dim=-1), detach, **r), inplace=True)
+        pz = self.latent(z, detach, **r) if latent is None else latent
+        d = (self.latent_dim, self.first.d_in)
+        h = F.relu(self.first(feat, detach, in_dims=d, base=pz, **r), inplace=True)
         for layer in self.hidden_layers:
             h = F.relu(layer(h, detach, **r), inplace=True)
         h_dyn, h_heads = h.split([self.M, self.HEADS])  # (split: its backward is one cat, no zero-filled adds)

@@ -279,6 +279,61 @@ def test_row_routed_ensembles_match_separate_calls():
     assert sum(float(g.abs().sum()) for g in got) > 0
 
 
+def test_first_layers_in_parts_match_one_call_on_the_concatenation():
+    """A shared latent part (`latent`, once) plus per-block feature parts gives the values and every gradient of
+    one first-layer call per block on [z, feat]: the critic's three blocks and the world model's two calls."""
+    torch.manual_seed(1)
+    latent, feat_dim, n = 8, 6, 5
+    critic = QEnsemble(latent, feat_dim, 16).double()
+    wm = WorldModel(latent, feat_dim, WorldModelConfig(latent_dim=latent, hidden=16, ensemble=3)).double()
+    z = torch.randn(n, latent, dtype=torch.float64, requires_grad=True)
+    f = [torch.randn(n, feat_dim, dtype=torch.float64, requires_grad=True) for _ in range(3)]
+    w_out = torch.randn(2, 3 * n, dtype=torch.float64)
+
+    def one_layer(x, detach=False):  # the first layer as one matmul over the concatenated input
+        w, b = critic.l1.weight, critic.l1.bias
+        w, b = (w.detach(), b.detach()) if detach else (w, b)
+        return torch.baddbmm(b, x.unsqueeze(0).expand(2, *x.shape), w)
+
+    def critic_loss(parts: bool):
+        if parts:
+            pz = critic.latent(z)
+            q = critic.from_latent(torch.cat([pz, pz, pz.detach()], dim=1), torch.cat(f), param_rows=2 * n)
+        else:  # the reference: l1 on [z, feat] (the detached block on constants), the rest as before
+            pre = torch.cat(
+                [one_layer(torch.cat([z, f[0]], -1)), one_layer(torch.cat([z, f[1]], -1)),
+                 one_layer(torch.cat([z.detach(), f[2]], -1), detach=True)], dim=1,
+            )  # fmt: skip
+            h = torch.relu(torch.layer_norm(pre, (16,)))
+            h = torch.relu(torch.layer_norm(critic.l2(h, param_rows=2 * n), (16,)))
+            q = critic.out(h, param_rows=2 * n).squeeze(-1).float()  # (as `QEnsemble`: Q in fp32)
+        return (w_out * q).sum()
+
+    params = list(critic.parameters())
+    ref = _param_and_input_grads(critic_loss(False), params, [z, *f])
+    got = _param_and_input_grads(critic_loss(True), params, [z, *f])
+    assert float(critic_loss(False).detach()) == pytest.approx(float(critic_loss(True).detach()), rel=1e-6)
+    assert all(torch.allclose(a, b, atol=1e-12) for a, b in zip(ref, got, strict=True))
+    assert all(float(g.abs().sum()) > 0 for g in got)
+
+    zd = z.detach()
+
+    def wm_loss(shared: bool):
+        if shared:  # the update's way: the data call's latent part, reused (detached) by the actor's call
+            pz = wm.latent(zd)
+            o_a, o_b = wm(zd, f[0].detach(), latent=pz), wm(zd, f[1], detach=True, latent=pz.detach())
+        else:
+            o_a, o_b = wm(zd, f[0].detach()), wm(zd, f[1], detach=True)
+        return sum((k + 1) * (o.z_next.pow(2).sum() + o.reward_logit.sum() + 3 * o.intervention_logit.sum())
+                   for k, o in enumerate([o_a, o_b]))  # fmt: skip
+
+    params = list(wm.parameters())
+    ref = _param_and_input_grads(wm_loss(False), params, [f[1]])
+    got = _param_and_input_grads(wm_loss(True), params, [f[1]])
+    assert all(torch.allclose(a, b, atol=1e-12) for a, b in zip(ref, got, strict=True))
+    assert float(got[-1].abs().sum()) > 0  # the actor's features get their gradient
+
+
 def perturb_intervention_head(agent: WhirlAgent, amount: float) -> None:
     with torch.no_grad():
         agent.world_model.head_out.weight[2] += amount  # member 2 of the heads: p_intv
@@ -617,6 +672,10 @@ def test_bench_smoke():
     run = r["best"]
     assert run["whirl"]["updates_per_s"] > 0 and run["residual_rl"]["p99_ms"] > 0
     assert sum(run["whirl"]["share"].values()) == pytest.approx(1.0, abs=1e-6)
+    # each part counted once (the critics' and world model's `latent` / `from_latent` too): the shares add up to 1
+    parts = run["whirl"]["parts"]
+    assert all(parts[k] > 0 for k in ("encoder", "actor", "world_model", "critic", "target_critic", "losses"))
+    assert sum(parts.values()) == pytest.approx(1.0, abs=1e-6)
 
 
 def test_bf16_update_reaches_the_fp32_parameters(data, synergy):
