@@ -76,6 +76,7 @@ def _timed_parts(agent: WhirlAgent, acc: dict[str, float]) -> Iterator[None]:
         "critic": (agent.critic,),
         "target_critic": (agent.target_critic,),
     }
+    methods = ("forward", "latent", "from_latent")  # (the update calls the critics' and world model's parts too)
     original_lp = agent._low_precision
 
     @contextlib.contextmanager

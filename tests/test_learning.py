@@ -765,6 +765,15 @@ def test_an_error_on_either_thread_of_an_update_is_raised_and_the_next_update_wo
     # the shared inputs fail (on the main thread, before the worker has them): observations of the wrong width
     with pytest.raises(RuntimeError):
         agent.update(dc_replace(good, obs=good.obs[:, :5]))
+
+    # the worker fails before its handover to the actor-critic step (the latent part of the world model's layer)
+    def broken(*args, **kw):
+        raise ValueError("broken first layer")
+
+    agent.world_model.latent = broken
+    with pytest.raises(ValueError, match="broken first layer"):
+        agent.update(good)
+    del agent.world_model.latent
     m = agent.update(replay.sample(64, generator=gen))  # nothing hangs, and training goes on
     assert np.isfinite(m["critic"]) and np.isfinite(m["wm"])
     assert all(p.dtype == torch.float32 for p in agent.world_model.parameters())
