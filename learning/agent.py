@@ -227,17 +227,12 @@ class WhirlAgent:
         )  # fmt: skip
 
     def _actor_critic_terms(
-        self,
-        x: _UpdateInputs,
-        b: Batch,
-        wm_latent: Callable[[], Tensor] | None = None,
-        q_next: Callable[[], Tensor] | None = None,
+        self, x: _UpdateInputs, b: Batch, wm_latent: Callable[[], Tensor] | None = None
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """The critic, actor and temperature losses (with the world model, where used, as a constant).
 
-        Computed elsewhere if given (the world model's worker thread): `wm_latent` returns the world model's
-        `latent(x.zd)` of this update (`_world_model_loss` computes the same; the actor's path takes it as a
-        constant), `q_next` the target critic's `next_value(x)`; None: computed here."""
+        `wm_latent`: returns the world model's `latent(x.zd)` of this update (`_world_model_loss` computes the same;
+        the actor's path takes it as a constant); None: computed here."""
         c, res = self.config.ac, self.config.residual
         alpha = self.alpha.detach()
         B = len(b)
@@ -258,8 +253,11 @@ class WhirlAgent:
             latent = self.world_model.latent(x.zd, detach=True) if wm_latent is None else wm_latent().detach()
             out = self.world_model(x.zd, x.feat_pi, detach=True, latent=latent)  # gradient to the action only
             t = self.wm_terms(out)
-            with torch.no_grad():
-                q_imag = self.target_critic(out.z_next_mean, feat_pi_d)  # at the imagined next state
+            with torch.no_grad():  # ONE target-critic call: the real next state and the imagined one
+                q_tgt = self.target_critic(
+                    torch.cat([x.z_next_tgt, out.z_next_mean]), torch.cat([x.feat_next, feat_pi_d])
+                )
+                q_next, q_imag = q_tgt.split(B, dim=1)
                 y_imag = L.imagined_target(t.r_hat.detach(), t.d_hat.detach(), q_imag, c.gamma)
             l_wmc = L.critic_wm_loss(q_prop, y_imag, t.gate.detach())
             J = L.wm_utility(t.r_hat, t.d_hat, t.p_intv, t.u, c.alpha_d, self.config.alpha_i, c.alpha_u)
@@ -269,12 +267,13 @@ class WhirlAgent:
                 "gate": t.gate.mean(), "u": t.u.mean(), "p_intv": t.p_intv.mean(),
             }  # fmt: skip
         else:
+            with torch.no_grad():
+                q_next = self.target_critic(x.z_next_tgt, x.feat_next)
             q_data, q_pi = self.critic.from_latent(
                 torch.cat([pz, pz.detach()], dim=1), torch.cat([x.feat_real, x.feat_pi]), param_rows=B
             ).split(B, dim=1)
         with torch.no_grad():
-            q = self.next_value(x) if q_next is None else q_next()
-            y_td = L.td_target(x.r, b.done, q, x.next_log_prob, alpha, c.gamma)
+            y_td = L.td_target(x.r, b.done, q_next, x.next_log_prob, alpha, c.gamma)
         l_td = L.critic_td_loss(q_data, y_td)
         l_critic = L.critic_loss(l_td, l_wmc, c.lambda_c)
         k = self._penalty_scale()
@@ -299,11 +298,6 @@ class WhirlAgent:
                 **{k2: extra[k2].detach() for k2 in ("gate", "u", "p_intv")},
             }
         return terms, metrics
-
-    def next_value(self, x: _UpdateInputs) -> Tensor:
-        """The target critic at the real next state and the next-step proposal (2, B), for y_TD (no grad)."""
-        with torch.no_grad():
-            return self.target_critic(x.z_next_tgt, x.feat_next)
 
     def losses(self, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
         """(the summed loss of one update, detached metrics); see the module docstring for the gradient rules."""
@@ -351,11 +345,9 @@ class WhirlAgent:
                     self._world_model_apply(wm_ok)
         else:
             inputs: Future[_UpdateInputs] = Future()
-            # from the worker: the world model's `latent(x.zd)` and, to even out the threads, `next_value(x)`
-            latent: Future[Tensor] = Future()
-            q_next: Future[Tensor] = Future()
+            latent: Future[Tensor] = Future()  # the world model's `latent(x.zd)`, from the worker
             cast_ready, ac_done = threading.Event(), threading.Event()
-            job = self._worker().submit(self._world_model_job, batch, inputs, (latent, q_next), cast_ready, ac_done)
+            job = self._worker().submit(self._world_model_job, batch, inputs, latent, cast_ready, ac_done)
             try:
                 with self._low_precision(world_model=False):  # (the worker casts the world model meanwhile)
                     try:
@@ -365,7 +357,7 @@ class WhirlAgent:
                         raise
                     inputs.set_result(x)
                     cast_ready.wait()
-                    metrics = self._actor_critic_step(batch, x, ac_done, latent.result, q_next.result)
+                    metrics = self._actor_critic_step(batch, x, ac_done, latent.result)
             finally:
                 ac_done.set()
                 wm_ok, wm_metrics = job.result()  # (re-raises the worker's error)
@@ -384,11 +376,10 @@ class WhirlAgent:
         x: _UpdateInputs,
         backward_done: threading.Event | None = None,
         wm_latent: Callable[[], Tensor] | None = None,
-        q_next: Callable[[], Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """The critic, actor and temperature step (dropped and counted if not finite); -> its metrics."""
         try:
-            terms, metrics = self._actor_critic_terms(x, b, wm_latent, q_next)
+            terms, metrics = self._actor_critic_terms(x, b, wm_latent)
             self.optimizer.zero_grad(set_to_none=True)
             ok = self._backward_finite(terms["critic"] + terms["actor"] + terms["temperature"], self._ac_params)
         finally:
@@ -406,14 +397,12 @@ class WhirlAgent:
         self,
         b: Batch,
         inputs: Future[_UpdateInputs],
-        handover: tuple[Future[Tensor], Future[Tensor]],
+        latent: Future[Tensor],
         cast_ready: threading.Event,
         ac_done: threading.Event,
     ) -> tuple[bool, dict[str, Tensor]]:
-        """The worker thread's part of an update: the world model's compute copies; two results the actor-critic
-        step needs, `handover` (the latent part of the world model's first layer, which the world model's loss
-        uses too, and the target critic's `next_value`, moved here to balance the threads); the world model's
-        backward and its step.
+        """The worker thread's part of an update: the world model's compute copies, the latent part of its first
+        layer (handed to the actor-critic step, which needs it too), its backward and its step.
 
         The actor-critic step (main thread) reads the world model as a constant: in bf16 through the compute copies,
         so the parameters may step as soon as their gradient is in; in fp32 the parameters themselves, so the step
@@ -423,8 +412,7 @@ class WhirlAgent:
                 cast_ready.set()
                 x = inputs.result()
                 pz = self.world_model.latent(x.zd)
-                handover[0].set_result(pz)
-                handover[1].set_result(self.next_value(x))  # (the main thread's casts of the critics are on)
+                latent.set_result(pz)
                 ok, metrics = self._world_model_backward(x, b, pz)
                 if not self.config.bf16:
                     ac_done.wait()
@@ -432,9 +420,8 @@ class WhirlAgent:
                 ac_done.wait()
         finally:
             cast_ready.set()
-            for f in handover:  # (the main thread must not wait forever on a worker that failed)
-                if not f.done():
-                    f.set_exception(RuntimeError("the world model's worker stopped before its handover"))
+            if not latent.done():  # (the main thread must not wait forever on a worker that failed)
+                latent.set_exception(RuntimeError("the world model's worker stopped before its first layer"))
         return ok, metrics
 
     def _world_model_backward(
