@@ -211,8 +211,15 @@ def test_app_wizard_through_state(tmp_path: Path) -> None:
         for p in CALIBRATION_POSTURES:
             st.set_preset(p)
             time.sleep(0.1)
-            st.request("capture", p)
-            _wait(lambda p=p: p in st.snapshot().accepted, what=f"{p} accepted")
+            # a capture can be refused on a starved machine (the stream paused longer than max_gap_s): the wizard
+            # says why and the operator captures again, as here (at most three tries)
+            for _ in range(3):
+                before = st.snapshot().last_capture
+                st.request("capture", p)
+                _wait(lambda before=before: st.snapshot().last_capture is not before, what=f"{p} capture")
+                if p in st.snapshot().accepted:
+                    break
+            assert p in st.snapshot().accepted, st.snapshot().message
         st.request("fit")
         _wait(lambda: st.snapshot().fitted is not None, what="fit")
         st.request("save", ("bad/name", False))
