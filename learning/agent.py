@@ -215,11 +215,9 @@ class WhirlAgent:
             z, zd, z_next, z_next_tgt, nxt.log_prob, feat_next, r, pi, self.features(b.action, b.prior_action), feat_pi
         )
 
-    def _world_model_loss(
-        self, x: _UpdateInputs, b: Batch, latent: Tensor | None = None
-    ) -> tuple[Tensor, dict[str, Tensor]]:
+    def _world_model_loss(self, x: _UpdateInputs, b: Batch, latent: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """L_WM on the data (the only loss that trains the world model), and its parts; `latent`: the world model's
-        `latent(x.zd)` if computed already (it trains the first layer's latent rows and bias)."""
+        `latent(x.zd)`, shared with the actor's path (through it L_WM trains the first layer's latent rows and bias)."""
         out = self.world_model(x.zd, x.feat_real, latent=latent)
         return L.world_model_loss(
             out.z_next, x.z_next, out.reward_logit, b.reward, out.done_logit, b.done,
@@ -424,9 +422,7 @@ class WhirlAgent:
                 latent.set_exception(RuntimeError("the world model's worker stopped before its first layer"))
         return ok, metrics
 
-    def _world_model_backward(
-        self, x: _UpdateInputs, b: Batch, latent: Tensor | None = None
-    ) -> tuple[bool, dict[str, Tensor]]:
+    def _world_model_backward(self, x: _UpdateInputs, b: Batch, latent: Tensor) -> tuple[bool, dict[str, Tensor]]:
         """L_WM's gradient into the world model's parameters: (finite, metrics)."""
         l_wm, parts = self._world_model_loss(x, b, latent)
         self.wm_optimizer.zero_grad(set_to_none=True)
