@@ -224,13 +224,17 @@ class WhirlAgent:
             out.intervention_logit, b.next_label, b.mask,
         )  # fmt: skip
 
+    def _wm_latent(self, x: _UpdateInputs) -> Tensor | None:
+        """The world model's `latent(x.zd)`, shared by its loss and the actor's path (None without a world model)."""
+        return self.world_model.latent(x.zd) if self.config.method.use_world_model else None
+
     def _actor_critic_terms(
         self, x: _UpdateInputs, b: Batch, wm_latent: Callable[[], Tensor] | None = None
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """The critic, actor and temperature losses (with the world model, where used, as a constant).
 
-        `wm_latent`: returns the world model's `latent(x.zd)` of this update (`_world_model_loss` computes the same;
-        the actor's path takes it as a constant); None: computed here."""
+        `wm_latent`: returns the world model's `latent(x.zd)` of this update, which `_world_model_loss` computes too
+        (the actor's path takes it as a constant); required where the method uses the world model."""
         c, res = self.config.ac, self.config.residual
         alpha = self.alpha.detach()
         B = len(b)
@@ -248,7 +252,9 @@ class WhirlAgent:
                 param_rows=2 * B,
             )
             q_data, q_prop, q_pi = q_all.split(B, dim=1)
-            latent = self.world_model.latent(x.zd, detach=True) if wm_latent is None else wm_latent().detach()
+            if wm_latent is None:
+                raise ValueError("a world-model method's actor-critic terms need the world model's latent part")
+            latent = wm_latent().detach()
             out = self.world_model(x.zd, x.feat_pi, detach=True, latent=latent)  # gradient to the action only
             t = self.wm_terms(out)
             with torch.no_grad():  # ONE target-critic call: the real next state and the imagined one
@@ -310,7 +316,7 @@ class WhirlAgent:
         and the targets "y_td" [, "y_imag"], detached metrics) of one update, all from the pre-update weights."""
         with self._low_precision():
             x = self._inputs(b)
-            pz = self.world_model.latent(x.zd) if self.config.method.use_world_model else None
+            pz = self._wm_latent(x)
             terms, metrics = self._actor_critic_terms(x, b, None if pz is None else lambda: pz)
             if pz is not None:
                 l_wm, parts = self._world_model_loss(x, b, pz)
@@ -335,7 +341,7 @@ class WhirlAgent:
         if not threaded:
             with self._low_precision():
                 x = self._inputs(batch)
-                pz = self.world_model.latent(x.zd) if use_wm else None
+                pz = self._wm_latent(x)
                 if pz is not None:
                     wm_ok, wm_metrics = self._world_model_backward(x, batch, pz)
                 metrics = self._actor_critic_step(batch, x, wm_latent=None if pz is None else lambda: pz)

@@ -719,6 +719,23 @@ def test_update_steps_from_pre_update_weights(data, synergy):
         assert m[k] == pytest.approx(float(metrics[k]), rel=1e-6), k
 
 
+def test_world_model_terms_need_the_shared_latent_part(data, synergy):
+    """The actor's path through the world model takes the first layer's latent part that L_WM computes (it is
+    not computed twice); a world-model method's actor-critic terms without it are an error, not a silent extra."""
+    agent, replay = make_agent(data, synergy)
+    b = replay.sample(32, generator=torch.Generator().manual_seed(0))
+    x = agent._inputs(b)
+    with pytest.raises(ValueError, match="latent part"):
+        agent._actor_critic_terms(x, b)
+    pz = agent._wm_latent(x)
+    assert pz is not None and pz.shape == (agent.world_model.M + 3, 32, agent.world_model.hidden)
+    terms, _ = agent._actor_critic_terms(x, b, lambda: pz)
+    assert torch.isfinite(terms["actor_wm"])
+    rrl, replay = make_agent(data, synergy, method="residual_rl")
+    xr = rrl._inputs(b)
+    assert rrl._wm_latent(xr) is None and torch.isfinite(rrl._actor_critic_terms(xr, b)[0]["critic"])
+
+
 def test_non_finite_world_model_step_is_dropped_alone(data, synergy):
     agent, replay = make_agent(data, synergy)
     gen = torch.Generator().manual_seed(0)
