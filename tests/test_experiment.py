@@ -424,6 +424,15 @@ def test_a_ladder_call_that_fails_is_logged_with_its_error(tmp_path: Path, monke
     assert text == f"Wall time: 15.0 min over 2 invocations ({each})."
 
 
+def test_the_report_names_the_seeds_the_folder_holds() -> None:
+    from tools.ladder_report import _seeds_text
+
+    cfg = {"seeds": 2, "first_seed": 0}  # a folder merged from seeds 0 and 2: the last call's range is wrong
+    assert _seeds_text({"config": cfg, "seeds": [{"seed": 2}, {"seed": 0}]}) == "Seeds 0, 2"
+    assert _seeds_text({"config": cfg, "seeds": [{"seed": 4}]}) == "Seed 4"
+    assert _seeds_text({"config": cfg, "seeds": []}) == "Seeds 2 (from 0)"  # nothing prepared yet
+
+
 def test_the_penalty_anneal_holds_then_falls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from learning.config import ResidualConfig
 

@@ -411,6 +411,15 @@ def _wall_text(r: dict[str, Any]) -> str:
     return f"Wall time: {sum(c['wall_s'] for c in calls) / 60:.1f} min over {len(calls)} invocations ({each})."
 
 
+def _seeds_text(r: dict[str, Any]) -> str:
+    """The seeds the folder holds (a merged or resumed folder's need not be the last call's range)."""
+    cfg = r["config"]
+    held = sorted(int(s["seed"]) for s in r.get("seeds") or [])
+    if not held:
+        return f"Seeds {cfg['seeds']} (from {cfg['first_seed']})"
+    return f"Seed{'s' if len(held) > 1 else ''} {', '.join(map(str, held))}"
+
+
 def _markdown(r: dict[str, Any]) -> str:
     cfg = r["config"]
     lines = [
@@ -418,7 +427,7 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         f"Command: `{' '.join(r['command'])}`",
         "",
-        f"Seeds {cfg['seeds']} (from {cfg['first_seed']}), {cfg['steps']} online transitions per cell, "
+        f"{_seeds_text(r)}, {cfg['steps']} online transitions per cell, "
         f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps "
         f"({_prior_targets(cfg)}), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
