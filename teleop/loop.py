@@ -2,7 +2,9 @@
 
 Pacing is by absolute deadlines `t_k = t_0 + k / 120` (no drift): sleep until shortly before the
 deadline, then spin. A tick whose work runs past the next deadline is an overrun; deadlines already
-missed are skipped (counted), never bunched. One thread does everything, in this order per tick:
+missed are skipped (counted), never bunched. A skipped deadline that was also a 20 Hz one is served late by
+the next tick, so the arm and policy keep their rate through short overruns; a 20 Hz deadline is lost (and
+counted) only when an overrun skips past the next one as well. One thread does everything, in this order per tick:
 robot.advance (a simulator catches up), read robot, poll glove and pedal, pedal -> mode, hand command,
 and on control ticks the SpaceMouse, observation, policy and arm target.
 
@@ -102,6 +104,7 @@ class TeleopLoop:
         mc = self.mux.config
         self.period_s = 1.0 / mc.hand_rate_hz
         self.control_every = round(mc.hand_rate_hz / mc.control_rate_hz)
+        self._next_control_k = 0  # the first 20 Hz deadline (in 120 Hz ticks) not yet served
         self.sink = sink or LoopSink()
         self.task_state = task_state
         self.on_tick = on_tick  # e.g. a scripted operator driving the stand-ins; called at tick start
@@ -153,6 +156,7 @@ class TeleopLoop:
             mux.initialise(robot.arm.read(), robot.hand.read())
             end = None if self.config.duration_s is None else t0 + self.config.duration_s
             k = 0
+            self._next_control_k = 0
             while not self._stop:
                 deadline = t0 + k * self.period_s
                 if end is not None and deadline >= end:
@@ -223,7 +227,11 @@ class TeleopLoop:
         sink.hand_state(hand)
         if self.config.pedal_enabled:
             sink.pedal(pedal)
-        if k % self.control_every == 0:
+        if k >= self._next_control_k:
+            ce = self.control_every
+            # every 20 Hz deadline since the last served one is due; this tick serves the latest of them
+            self.stats.skipped_control += (k - self._next_control_k) // ce
+            self._next_control_k = (k // ce + 1) * ce
             sm = self.spacemouse.read()
             sink.spacemouse(sm)
             task_state = None if self.task_state is None else self.task_state()

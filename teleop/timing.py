@@ -40,6 +40,7 @@ class TimingStats:
         self.glove_to_cmd = _Series()  # glove sample receipt -> hand command sent [s]
         self.overruns = 0  # ticks whose work ran past the next deadline
         self.skipped = 0  # deadlines skipped after an overrun
+        self.skipped_control = 0  # 20 Hz deadlines lost: skipped and not served late (see teleop/loop.py)
 
     def summary(self) -> dict[str, Any]:
         e, w, g = (s.values * 1e3 for s in (self.period_err, self.work, self.glove_to_cmd))
@@ -51,6 +52,7 @@ class TimingStats:
             "period_error_ms_max": float(e.max()) if len(e) else float("nan"),
             "overruns": self.overruns,
             "skipped_deadlines": self.skipped,
+            "skipped_control_deadlines": self.skipped_control,
             "tick_work_ms_p50": _pct(w, 50),
             "tick_work_ms_p99": _pct(w, 99),
             "glove_to_command_ms_p50": _pct(g, 50),

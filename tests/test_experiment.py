@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -64,10 +63,12 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert "WHIRL" in md and "Wilson" in md and "--quick" in md
     assert report["physics_faults"] == {"train": 0, "eval": 0}  # counted, and none on the nominal cube
     assert "Physics faults (the simulation diverged; the episode ended as `fault`): 0 training, 0 evaluation" in md
-    # Resume: every cell file exists, so nothing is trained again.
-    t0 = time.perf_counter()
+    # Resume: every cell file exists, so nothing is trained, evaluated or prepared again.
+    kept = [p for p in tmp_path.rglob("*") if p.suffix in (".pt", ".npz") or "cells" in p.parts]
+    written = {p: p.stat().st_mtime_ns for p in kept}
+    assert any(p.suffix == ".pt" for p in written) and any("cells" in p.parts for p in written)
     again = run_ladder(cfg, tmp_path)
-    assert time.perf_counter() - t0 < 20
+    assert {p: p.stat().st_mtime_ns for p in written} == written
     assert again["success"] == report["success"]
     # A cell from before the residual's use was measured: its evaluation is re-run from the saved agent to add it,
     # with the same outcomes (the evaluation is deterministic).

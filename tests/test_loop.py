@@ -33,6 +33,8 @@ TASK = task_spec("pick_cube")
 
 
 class MemArm(Arm):
+    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
+
     def __init__(self):
         super().__init__()
         self.T = TASK.T_reset.copy()
@@ -49,10 +51,12 @@ class MemArm(Arm):
         self.commands += 1
 
     def read(self):
-        return ArmState(time.monotonic(), np.zeros(7), np.zeros(7), self.T.copy())
+        return ArmState(self.now(), np.zeros(7), np.zeros(7), self.T.copy())
 
 
 class MemHand(Hand):
+    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
+
     def __init__(self, fail_after: int | None = None):
         super().__init__()
         self.q = np.full(16, 0.2)
@@ -72,7 +76,7 @@ class MemHand(Hand):
         self.n += 1
         if self.fail_after is not None and self.n > self.fail_after:
             raise DeviceConnectionError("hand unplugged")
-        return HandState(time.monotonic(), self.q.copy(), np.zeros(16), np.zeros(16))
+        return HandState(self.now(), self.q.copy(), np.zeros(16), np.zeros(16))
 
 
 class MemRobot(Robot):
@@ -89,6 +93,8 @@ class MemRobot(Robot):
 
 class MemGlove(Glove):
     """Serves the synthetic stream re-stamped with the receipt time."""
+
+    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
 
     def __init__(self):
         super().__init__()
@@ -108,7 +114,7 @@ class MemGlove(Glove):
 
         s = self._traj.sample(self._i % len(self._traj))
         self._i += 1
-        self._last = time.monotonic()
+        self._last = self.now()
         self._stats.received += 1
         return GloveSample.trusted(self._last, s.ergonomics, s.tips)
 
@@ -122,6 +128,8 @@ class MemGlove(Glove):
 
 
 class MemSpaceMouse(SpaceMouse):
+    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
+
     def _connect(self):
         pass
 
@@ -129,14 +137,16 @@ class MemSpaceMouse(SpaceMouse):
         pass
 
     def read(self):
-        return SpaceMouseState(time.monotonic(), np.array([0.02, 0, 0, 0, 0, 0]), (False, False))
+        return SpaceMouseState(self.now(), np.array([0.02, 0, 0, 0, 0, 0]), (False, False))
 
     @property
     def last_receive_time(self):
-        return time.monotonic()
+        return self.now()
 
 
 class MemPedal(Pedal):
+    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
+
     def __init__(self):
         super().__init__()
         self.engaged = False
@@ -148,23 +158,27 @@ class MemPedal(Pedal):
         pass
 
     def read(self):
-        return PedalState(time.monotonic(), self.engaged, self.engaged, 0)
+        return PedalState(self.now(), self.engaged, self.engaged, 0)
 
 
-def make_loop(hand=None, duration=0.6):
+def make_loop(hand=None, duration=0.6, clock=None):
     robot = MemRobot(hand or MemHand())
-    pedal = MemPedal()
+    pedal, glove, spacemouse = MemPedal(), MemGlove(), MemSpaceMouse()
+    if clock is not None:
+        for dev in (robot.arm, robot.hand, pedal, glove, spacemouse):
+            dev.now = clock
     sink = ListSink()
     loop = TeleopLoop(
         robot,
-        MemGlove(),
-        MemSpaceMouse(),
+        glove,
+        spacemouse,
         pedal,
         HybridRetargeter(),
         TASK,
         policy=LissajousPolicy(TASK),
         config=LoopConfig(duration_s=duration),
         sink=sink,
+        clock=clock,
     )
     return loop, robot, pedal, sink
 
@@ -180,11 +194,13 @@ def test_paced_run_with_a_takeover() -> None:
     loop.on_tick = script
     report = loop.run()
     assert report.stopped_by == "duration"
-    assert 70 <= report.timing["ticks"] <= 73  # 0.6 s at 120 Hz
-    assert report.transitions == pytest.approx(report.timing["ticks"] / 6, abs=1)
+    t = report.timing
+    deadlines = t["ticks"] + t["skipped_deadlines"]  # a loaded machine skips some, each counted
+    assert 70 <= deadlines <= 73  # 0.6 s at 120 Hz
+    assert report.transitions + t["skipped_control_deadlines"] == pytest.approx(deadlines / 6, abs=1)
     assert report.takeovers == 1
     labels = [tr.label for tr in sink.transitions]
-    assert 3 <= sum(labels) <= 5 and labels[0] == 0 and labels[-1] == 0
+    assert 3 - t["skipped_control_deadlines"] <= sum(labels) <= 5 and labels[0] == 0 and labels[-1] == 0
     kinds = [e.kind for e in sink.events]
     assert kinds[:3] == ["takeover", "rebase", "release"]
     # The first hand command after the takeover is the robot's pose.
@@ -214,3 +230,29 @@ def test_keyboard_interrupt_still_reports() -> None:
     loop.on_tick = interrupt
     report = loop.run()
     assert report.stopped_by == "interrupt" and report.timing["ticks"] == 20
+
+
+def test_an_overrun_serves_a_skipped_20hz_deadline_late_and_counts_the_lost_ones() -> None:
+    """Overruns on a simulated clock (a tick's work is whatever the clock is moved by): a 2.5-period tick
+    skips deadline 6, a 20 Hz one, which the next tick serves late; a 9.5-period stall skips 11..18, losing 12
+    (counted) and serving 18 late. Every 20 Hz deadline is served or counted as lost."""
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(duration=0.5, clock=clock)  # deadlines 0..59
+    p = loop.period_s
+    n = [0]
+
+    def work(now: float) -> None:
+        stall = {5: 2.5, 9: 9.5}.get(n[0], 0.0)  # the 6th and 10th ticks (deadlines 5 and 10)
+        clock.t += stall * p
+        n[0] += 1
+
+    loop.on_tick = work
+    report = loop.run()
+    t = report.timing
+    assert t["overruns"] == 2 and t["skipped_deadlines"] == 1 + 8 and t["ticks"] == 60 - 9
+    assert t["skipped_control_deadlines"] == 1
+    served = [0.0, 7.5, 19.5, 24, 30, 36, 42, 48, 54]  # deadline 6 at 7.5 periods, 12 lost, 18 at 19.5
+    np.testing.assert_allclose([tr.t / p for tr in sink.transitions], served, atol=1e-6)
+    assert report.transitions + t["skipped_control_deadlines"] == 60 // 6

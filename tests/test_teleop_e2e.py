@@ -67,7 +67,8 @@ def test_cli_teleop_and_bench_loop(tmp_path, capsys) -> None:
     assert main(["teleop", "--scripted", "--duration", "1.5", "--json", str(tmp_path / "t.json")]) == 0
     out = capsys.readouterr().out
     assert "period error" in out and "takeovers" in out
-    assert json.loads((tmp_path / "t.json").read_text())["ticks"] >= 170
+    timing = json.loads((tmp_path / "t.json").read_text())
+    assert timing["ticks"] + timing["skipped_deadlines"] >= 170  # 1.5 s at 120 Hz, skipped ones counted
     assert (
         main(
             [
