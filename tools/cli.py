@@ -142,7 +142,8 @@ def _cmd_bench_loop(a: argparse.Namespace) -> int:
     t = result["loop"]
     print(
         f"loop {t['ticks']} ticks at {t['rate_hz']:.0f} Hz over {a.duration:.0f} s: period error p50 "
-        f"{t['period_error_ms_p50']:.3f} ms p99 {t['period_error_ms_p99']:.3f} ms, overruns {t['overruns']}; "
+        f"{t['period_error_ms_p50']:.3f} ms p99 {t['period_error_ms_p99']:.3f} ms, overruns {t['overruns']} "
+        f"(20 Hz steps lost {t['skipped_control_deadlines']}); "
         f"glove-to-command p50 {t['glove_to_command_ms_p50']:.3f} ms p99 {t['glove_to_command_ms_p99']:.3f} ms; "
         f"tick work p50 {t['tick_work_ms_p50']:.3f} ms p99 {t['tick_work_ms_p99']:.3f} ms; "
         f"takeovers {result['takeovers']}; scheduler {result['scheduler']}"

@@ -333,7 +333,8 @@ class MirrorApp:
             lines.append(
                 f"Loop: {tm.ticks} ticks; period error p50 {_fmt(tm.period_error_ms_p50, '.3f')} / "
                 f"p99 {_fmt(tm.period_error_ms_p99, '.3f')} / max {_fmt(tm.period_error_ms_max, '.2f')} ms "
-                f"(last {tm.window}); work p99 {_fmt(tm.tick_work_ms_p99, '.2f')} ms; overruns {tm.overruns}"
+                f"(last {tm.window}); work p99 {_fmt(tm.tick_work_ms_p99, '.2f')} ms; overruns {tm.overruns}, "
+                f"20 Hz steps lost {tm.skipped_control_deadlines}"
             )
         lines.append(f"Browser tabs: {self.clients}")
         return "  \n".join(lines)

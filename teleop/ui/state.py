@@ -101,6 +101,7 @@ class TimingFigures:
     tick_work_ms_p99: float
     overruns: int
     skipped_deadlines: int
+    skipped_control_deadlines: int  # 20 Hz steps lost to a stall (a skipped one is otherwise served late)
 
 
 class RecordingGate(LoopSink):
@@ -400,6 +401,7 @@ class UIState:
             tick_work_ms_p99=_pct(work, 99),
             overruns=s.overruns,
             skipped_deadlines=s.skipped,
+            skipped_control_deadlines=s.skipped_control,
         )
 
     def snapshot(self) -> UISnapshot:
