@@ -2,8 +2,11 @@
 original timing: re-run a session against another calibration or retargeter (`whirl teleop --replay`).
 
 Each replay device implements the live interface; message times are moved onto the loop's clock
-(`t_new = t_recorded - t_first + t_connect`, one offset shared by the three devices), and a device
-serves the newest message whose time has come.
+(`t_new = t_recorded - t_first + t_start`, one offset shared by the three devices), and a device
+serves the newest message whose time has come. `t_start` is the first read of any of them, i.e. the loop's
+first tick, not their connection: whatever runs between the two (loading the simulator, warming up the
+retargeter: a second or more on a loaded machine) would otherwise shift the operator's timeline against the
+loop's and cut the start of the session.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from teleop.record.scan import SessionFileError
 
 
 class ReplayClock:
-    """The shared offset: set when the first replay device connects."""
+    """The shared offset: set at the first read of any replay device."""
 
     def __init__(self, t_first: float) -> None:
         self.t_first = t_first
@@ -46,6 +49,7 @@ class _Stream:
 
     def newest_due(self) -> dict[str, Any] | None:
         """The newest message whose time has come, if any new one did."""
+        self.clock.start()
         t = self.clock.recorded_now()
         j = int(np.searchsorted(self.times, t, side="right"))
         if j <= self.i:
@@ -68,7 +72,7 @@ class ReplayGlove(Glove):
         self._last: float | None = None
 
     def _connect(self) -> None:
-        self._s.clock.start()
+        pass
 
     def _disconnect(self) -> None:
         pass
@@ -108,7 +112,7 @@ class ReplaySpaceMouse(SpaceMouse):
         self._last: float | None = None
 
     def _connect(self) -> None:
-        self._s.clock.start()
+        pass
 
     def _disconnect(self) -> None:
         pass
@@ -136,7 +140,7 @@ class ReplayPedal(Pedal):
         self._state = PedalState(0.0, False, False, 0)
 
     def _connect(self) -> None:
-        self._s.clock.start()
+        pass
 
     def _disconnect(self) -> None:
         pass

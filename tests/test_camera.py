@@ -125,24 +125,29 @@ def test_frames_arrive_at_fps_and_decode(rig: SimRig, egl: None) -> None:
     with SimCamera(rig, cfg) as cam:
         t0 = time.monotonic()
         k = 0
-        while True:  # a 120 Hz loop on absolute deadlines; the rig is not stepped (state is static)
+        # A 120 Hz loop on absolute deadlines, paced in real time, whose time is its deadlines (so what it
+        # captures does not depend on how late a loaded machine wakes it; the renderer's pace still does).
+        # The rig is not stepped (state is static).
+        while True:
             deadline = t0 + k / 120.0
             if deadline > t0 + duration_s:
                 break
             while (now := time.monotonic()) < deadline:
                 time.sleep(min(0.001, deadline - now))
-            cam.capture(now)
+            cam.capture(deadline)
             frame = cam.read()
             if frame is not None:
                 frames.append(frame)
             k += 1
-        time.sleep(0.3)  # let the last capture finish
+        give_up = time.monotonic() + 30.0  # let the last capture finish (software rendering, loaded machine)
+        while (s := cam.stats).encoded + s.dropped.get("busy", 0) < s.captured and time.monotonic() < give_up:
+            time.sleep(0.05)
         if (last := cam.read()) is not None:
             frames.append(last)
         stats = cam.stats
         assert cam.read() is None  # nothing new since the last read
     assert isinstance(stats, CameraStats)
-    assert 29 <= stats.captured <= 32, stats
+    assert stats.captured == int(duration_s * cfg.fps) + 1, stats  # deadlines 0, 1/30, ..., 1 s
     # Every capture is either encoded or dropped because the renderer was busy (slow CPU rendering).
     assert stats.encoded + stats.dropped.get("busy", 0) == stats.captured, stats
     # How many the renderer keeps up with depends on the machine's load (a benchmark's business); some must.
@@ -152,7 +157,7 @@ def test_frames_arrive_at_fps_and_decode(rig: SimRig, egl: None) -> None:
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     ts = [f.t for f in frames]
     assert np.all(np.diff(ts) > 0)
-    assert all(t0 <= t <= t0 + duration_s + 0.05 for t in ts)
+    assert all(t0 <= t <= t0 + duration_s for t in ts)
     f = frames[-1]
     assert (f.name, f.width, f.height, f.format) == ("front", 160, 120, "jpeg")
     img = _decode(f)

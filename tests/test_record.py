@@ -241,6 +241,27 @@ def test_sigkill_mid_recording_loses_under_half_a_second(tmp_path) -> None:
     assert len(load_transitions(fixed)) > 0
 
 
+def test_replay_starts_at_the_loops_first_read_not_at_connect(recorded) -> None:
+    """What runs between connecting the replay devices and the loop's first tick (the simulator loading, a
+    second on a loaded machine) must not shift the operator's timeline: the first read serves the first
+    recorded message, stamped with the read's time."""
+    import time
+
+    from teleop.replay import open_replay
+
+    path, _, _ = recorded
+    first = read_session(path, topics=[S.GLOVE.topic]).messages[S.GLOVE.topic][0]
+    glove, spacemouse, pedal, duration_s = open_replay(path)
+    assert duration_s == pytest.approx(4.0, abs=0.1)
+    with glove, spacemouse, pedal:
+        time.sleep(0.5)  # 60 recorded glove samples' worth
+        t_read = time.monotonic()
+        sample = glove.poll()
+        assert sample is not None and 0.0 <= sample.t - t_read < 0.05
+        np.testing.assert_array_equal(sample.ergonomics, first["ergonomics"])
+        assert not pedal.read().engaged  # the first press is 0.5 s into the session
+
+
 def test_replay_reproduces_the_operator(recorded, tmp_path) -> None:
     """The recorded glove, SpaceMouse and pedal streams drive the loop again: same takeovers, the same
     human steps within the pedal's timing, and the replayed run is recorded too."""
