@@ -108,7 +108,8 @@ class LoopReport:
         lines = [
             f"ticks {t['ticks']} at {t['rate_hz']:.0f} Hz, stopped by {self.stopped_by}; scheduler {self.realtime}",
             f"period error p50 {t['period_error_ms_p50']:.3f} ms, p99 {t['period_error_ms_p99']:.3f} ms, "
-            f"max {t['period_error_ms_max']:.3f} ms; overruns {t['overruns']}",
+            f"max {t['period_error_ms_max']:.3f} ms; overruns {t['overruns']}, deadlines skipped "
+            f"{t['skipped_deadlines']}, 20 Hz steps lost {t['skipped_control_deadlines']}",
             f"tick work p50 {t['tick_work_ms_p50']:.3f} ms, p99 {t['tick_work_ms_p99']:.3f} ms",
             f"glove-to-command latency p50 {t['glove_to_command_ms_p50']:.3f} ms, "
             f"p99 {t['glove_to_command_ms_p99']:.3f} ms ({t['glove_samples_commanded']} samples)",
