@@ -32,9 +32,13 @@ from teleop.workspace import task_spec
 TASK = task_spec("pick_cube")
 
 
-class MemArm(Arm):
-    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
+class Stamped:
+    """Stamps readings with `now()`: the wall clock, or a test's simulated clock set on the instance."""
 
+    now = staticmethod(time.monotonic)
+
+
+class MemArm(Stamped, Arm):
     def __init__(self):
         super().__init__()
         self.T = TASK.T_reset.copy()
@@ -54,9 +58,7 @@ class MemArm(Arm):
         return ArmState(self.now(), np.zeros(7), np.zeros(7), self.T.copy())
 
 
-class MemHand(Hand):
-    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
-
+class MemHand(Stamped, Hand):
     def __init__(self, fail_after: int | None = None):
         super().__init__()
         self.q = np.full(16, 0.2)
@@ -91,10 +93,8 @@ class MemRobot(Robot):
         pass
 
 
-class MemGlove(Glove):
+class MemGlove(Stamped, Glove):
     """Serves the synthetic stream re-stamped with the receipt time."""
-
-    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
 
     def __init__(self):
         super().__init__()
@@ -127,9 +127,7 @@ class MemGlove(Glove):
         return self._last
 
 
-class MemSpaceMouse(SpaceMouse):
-    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
-
+class MemSpaceMouse(Stamped, SpaceMouse):
     def _connect(self):
         pass
 
@@ -144,9 +142,7 @@ class MemSpaceMouse(SpaceMouse):
         return self.now()
 
 
-class MemPedal(Pedal):
-    now = staticmethod(time.monotonic)  # a test with a simulated clock sets its own
-
+class MemPedal(Stamped, Pedal):
     def __init__(self):
         super().__init__()
         self.engaged = False

@@ -90,15 +90,15 @@ def test_info_and_cli(recorded, capsys) -> None:
     hand_hz = d["streams"][S.HAND_COMMAND.topic]["rate_hz"]
     assert hand_hz == pytest.approx((len(t_cmd) - 1) / span, rel=1e-6)
     # ... its deadlines 120 Hz, counting the ones an overrun skipped (a slow machine skips some, never bunches) ...
-    skipped = report.timing["skipped_deadlines"]
-    assert (len(t_cmd) - 1 + skipped) / span == pytest.approx(120.0, rel=0.05)
+    deadlines = len(t_cmd) - 1 + report.timing["skipped_deadlines"]
+    assert deadlines / span == pytest.approx(120.0, rel=0.05)
     # ... and one transition (20 Hz) per six deadlines: each 20 Hz deadline is served (late, after an overrun)
     # or counted as lost
     t_tr = [tr.t for tr in sink.transitions]
     tr_hz = (len(t_tr) - 1) / (t_tr[-1] - t_tr[0])
     assert d["streams"][S.TRANSITION.topic]["rate_hz"] == pytest.approx(tr_hz, rel=1e-6)
     lost = report.timing["skipped_control_deadlines"]
-    assert len(t_tr) + lost == pytest.approx((len(t_cmd) - 1 + skipped) / 6, abs=1.5)
+    assert len(t_tr) + lost == pytest.approx(deadlines / 6, abs=1.5)
     assert main(["sessions", "info", str(path)]) == 0
     assert "/glove" in capsys.readouterr().out
     assert main(["sessions", "verify", str(path)]) == 0
@@ -271,7 +271,7 @@ def test_replay_reproduces_the_operator(recorded, tmp_path) -> None:
     cfg = TeleopRunConfig(devices=DevicesConfig(replay=str(path)), duration_s=4.0, record=str(tmp_path))
     again = run_teleop(cfg)
     assert again.takeovers == report.takeovers
-    # within the pedal's timing (2 steps), and the 20 Hz deadlines either run lost on a loaded machine
+    # within the pedal's timing (2 steps), plus any 20 Hz steps either run lost to a stall on a loaded machine
     lost = sum(r.timing["skipped_control_deadlines"] for r in (report, again))
     assert abs(again.human_transitions - report.human_transitions) <= 2 + lost
     assert again.recording is not None and not verify(again.recording)
