@@ -161,6 +161,9 @@ class TeleopLoop:
                 deadline = t0 + k * self.period_s
                 if end is not None and deadline >= end:
                     stopped_by = "duration"
+                    due = self._deadlines_before(t0, k, end)
+                    self.stats.skipped -= k - due  # (a skip past the end counted deadlines that never were due)
+                    k = due
                     break
                 clock.wait_until(deadline, self.config.spin_s)
                 t_tick = clock.now()
@@ -177,6 +180,8 @@ class TeleopLoop:
                     if behind:
                         self.stats.skipped += behind
                         k += behind
+            # a 20 Hz deadline skipped in the last period has no next tick to serve it: lost
+            self.stats.skipped_control += self._unserved_control(k)
         except KeyboardInterrupt:
             stopped_by = "interrupt"
         except DeviceError as exc:
@@ -199,6 +204,17 @@ class TeleopLoop:
             realtime=self.realtime,
             outcomes={o.value: self.outcomes.count(o) for o in set(self.outcomes)},
         )
+
+    def _deadlines_before(self, t0: float, k: int, end: float) -> int:
+        """How many of the deadlines 0..k-1 fall before `end` (those a skip carried past it never were due)."""
+        while k > 0 and t0 + (k - 1) * self.period_s >= end:
+            k -= 1
+        return k
+
+    def _unserved_control(self, k: int) -> int:
+        """The 20 Hz deadlines among 0..k-1 that no tick served (`_next_control_k` is the first one unserved)."""
+        ce = self.control_every
+        return max(0, -(-(k - self._next_control_k) // ce))
 
     def _tick(self, k: int, now: float) -> None:
         robot, mux, sink = self.robot, self.mux, self.sink

@@ -252,3 +252,26 @@ def test_an_overrun_serves_a_skipped_20hz_deadline_late_and_counts_the_lost_ones
     served = [0.0, 7.5, 19.5, 24, 30, 36, 42, 48, 54]  # deadline 6 at 7.5 periods, 12 lost, 18 at 19.5
     np.testing.assert_allclose([tr.t / p for tr in sink.transitions], served, atol=1e-6)
     assert report.transitions + t["skipped_control_deadlines"] == 60 // 6
+
+
+def test_a_20hz_deadline_skipped_in_the_last_period_is_counted_lost() -> None:
+    """A 9.5-period stall in the tick of deadline 53 carries the loop past the end (deadline 60 of 0.5 s):
+    54..59 were skipped (60 and 61 never were due), and 20 Hz deadline 54 has no tick left to serve it."""
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(duration=0.5, clock=clock)  # deadlines 0..59
+    p = loop.period_s
+    n = [0]
+
+    def work(now: float) -> None:
+        clock.t += (9.5 if n[0] == 53 else 0.0) * p
+        n[0] += 1
+
+    loop.on_tick = work
+    report = loop.run()
+    t = report.timing
+    assert t["ticks"] == 54 and t["overruns"] == 1 and t["skipped_deadlines"] == 6
+    assert t["ticks"] + t["skipped_deadlines"] == 60
+    assert report.transitions == 9 and t["skipped_control_deadlines"] == 1
+    assert report.transitions + t["skipped_control_deadlines"] == 60 // 6
