@@ -29,6 +29,7 @@ from learning.precision import cpu_capability, cpu_model, native_bf16
 from learning.replay import Batch, Replay
 from learning.synergy import fit_synergies
 from learning.synthetic import OBS_DIM, synthetic_batch
+from retarget.errors import ConfigError
 
 
 def _step(agent: WhirlAgent, b: Batch) -> tuple[float, float, float]:
@@ -178,6 +179,8 @@ def run_bench(
 
     `precisions` (bf16 flags) None: bf16 and fp32 where the CPU has hardware bf16, else fp32 alone (emulated bf16
     is ~60x slower: `learning.precision`)."""
+    if steps < 1 or warmup < 0 or not threads or min(threads) < 1:
+        raise ConfigError(f"steps must be >= 1, warmup >= 0 and threads >= 1, got {steps}, {warmup}, {tuple(threads)}")
     if precisions is None:
         precisions = (True, False) if native_bf16() else (False,)
     before = torch.get_num_threads()

@@ -156,6 +156,11 @@ class PriorConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "objects", tuple(int(i) for i in self.objects))  # (a JSON list back to a tuple)
+        if self.steps < 1 or self.chunk < 1 or self.batch_size < 1:
+            raise ConfigError(
+                f"the prior's steps, chunk and batch_size must be >= 1, "
+                f"got {self.steps}, {self.chunk}, {self.batch_size}"
+            )
         if any(i < 0 for i in self.objects) or len(set(self.objects)) != len(self.objects):
             raise ConfigError(f"objects must be distinct task-state indices >= 0, got {self.objects}")
 

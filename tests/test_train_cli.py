@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -99,3 +100,23 @@ def test_train_resumes_after_a_crash(sessions, tmp_path, capsys) -> None:
 def test_train_needs_sessions(tmp_path) -> None:
     with pytest.raises(InvalidInputError, match="no session files"):
         train([str(tmp_path)], None, "whirl", 1, str(tmp_path / "run"))
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["bench", "learner", "--steps", "0"], "steps must be >= 1, warmup >= 0 and threads >= 1, got 0, 10"),
+        (["bench", "ui", "--seconds", "0"], "seconds must be >= 1 and tabs >= 0"),
+        (["bench", "ui", "--tabs", "-1"], "seconds must be >= 1 and tabs >= 0"),
+        (["bench", "record", "--kills", "-1"], "kills must be >= 1"),
+        (["bench", "loop", "--bare", "-1"], r"bare_s \(--bare\) must be >= 0 s"),
+        (["train", "prior", "--sessions", "S", "--output", "P", "--steps", "0"], "the prior's steps, chunk and batch"),
+        (["train", "--sessions", "S", "--method", "whirl", "--steps", "-2", "--output", "R"], "steps must be >= 1"),
+    ],
+)
+def test_bad_counts_are_refused_before_any_work(argv, message, sessions, tmp_path, capsys) -> None:
+    """Each refused before it runs anything (no loop, no browser, no training), with what was wrong."""
+    argv = [str(sessions) if a == "S" else str(tmp_path / a) if a in ("P", "R") else a for a in argv]
+    assert main(argv) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not list(tmp_path.iterdir())  # nothing written

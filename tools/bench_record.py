@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from retarget.errors import ConfigError
 from teleop.record.reader import load_transitions, read_session
 from teleop.record.repair import recover
 from tools.teleop_run import TeleopRunConfig, run_teleop
@@ -84,6 +85,8 @@ def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
 
 
 def run(seconds: float = 30.0, kills: int = 20, seed: int = 0) -> dict[str, Any]:
+    if kills < 1:
+        raise ConfigError(f"kills must be >= 1 (the SIGKILL recoveries to measure), got {kills}")
     with tempfile.TemporaryDirectory(prefix="whirl-bench-record-") as tmp:
         without = _loop_figures(seconds, None)
         with_rec = _loop_figures(seconds, tmp)

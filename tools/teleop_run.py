@@ -153,6 +153,8 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
 def bench_loop(duration_s: float = 60.0, bare_s: float = 15.0, realtime_priority: int | None = None) -> dict[str, Any]:
     """60 s at 120 Hz: simulated robot, stand-in devices, scripted operator (takeovers every 5 s); then,
     for comparison, `bare_s` seconds of the same pacing with no work (the machine's own jitter)."""
+    if bare_s < 0:
+        raise ConfigError(f"bare_s (--bare) must be >= 0 s (0: no bare pacing), got {bare_s}")
     report = run_teleop(TeleopRunConfig(scripted=True, duration_s=duration_s, realtime_priority=realtime_priority))
     bare = bare_pacing(bare_s) if bare_s > 0 else None
     return {

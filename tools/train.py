@@ -83,6 +83,8 @@ def train(
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
     kind "demonstration"; their successful episodes); else the sessions themselves. `precision`: the
     learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`)."""
+    if steps < 1:
+        raise ConfigError(f"steps must be >= 1 update, got {steps}")
     torch.manual_seed(seed)
     run = Path(output)
     run.mkdir(parents=True, exist_ok=True)
