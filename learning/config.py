@@ -108,6 +108,16 @@ class ResidualConfig:
         return 1.0 if n <= 0 else min(1.0, max(0.0, 1.0 - (updates - self.penalty_anneal_start) / n))
 
     def __post_init__(self) -> None:
+        if not (self.alpha_arm >= 0.0 and self.alpha_hand >= 0.0):
+            raise ConfigError(
+                f"alpha_arm and alpha_hand (the residual L2 penalties) must be >= 0, "
+                f"got {self.alpha_arm}, {self.alpha_hand}"
+            )
+        if not (self.arm_scale > 0.0 and self.synergy_scale > 0.0 and self.hand_scale > 0.0):
+            raise ConfigError(
+                f"arm_scale, synergy_scale and hand_scale must be > 0, "
+                f"got {self.arm_scale}, {self.synergy_scale}, {self.hand_scale}"
+            )
         if self.arm_mode not in ARM_MODES:
             raise ConfigError(f"arm_mode must be one of {ARM_MODES}, got {self.arm_mode!r}")
         if not 0.0 <= self.carry_keep <= 1.0:

@@ -326,6 +326,16 @@ def test_ladder_config_errors() -> None:
         LadderConfig(penalty_anneal=10, penalty_anneal_start=-1)
     with pytest.raises(Exception, match=r"arm_scale must be in \(0, 0.1\]"):
         LadderConfig(arm_scale=0.0)
+    with pytest.raises(ConfigError, match=r"alpha_arm \(--alpha-arm\) is an L2 penalty weight >= 0, got -1.0"):
+        LadderConfig(alpha_arm=-1.0)
+    with pytest.raises(ConfigError, match=r"alpha_hand \(--alpha-hand\) is an L2 penalty weight >= 0, got nan"):
+        LadderConfig(alpha_hand=float("nan"))
+    from learning.config import ResidualConfig
+
+    with pytest.raises(ConfigError, match="alpha_arm and alpha_hand .* must be >= 0, got 70000.0, -5.0"):
+        ResidualConfig(alpha_hand=-5.0)
+    with pytest.raises(ConfigError, match="arm_scale, synergy_scale and hand_scale must be > 0"):
+        ResidualConfig(synergy_scale=0.0)
 
 
 def _captured_ladder_configs(monkeypatch: pytest.MonkeyPatch) -> list[LadderConfig]:

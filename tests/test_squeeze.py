@@ -71,6 +71,8 @@ def test_squeeze_refuses_what_it_cannot_run(tmp_path) -> None:
         squeeze(tmp_path)
     with pytest.raises(ConfigError, match="need levels and jobs >= 1"):
         squeeze(tmp_path, levels=())
+    with pytest.raises(ConfigError, match=r"shares of the synergy scale in \[0, 1\] \(0: the prior\), got \(-1.0,\)"):
+        squeeze(tmp_path, levels=(-1.0,))
 
 
 def test_squeeze_table_reads_the_rows(tmp_path) -> None:

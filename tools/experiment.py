@@ -138,6 +138,10 @@ class LadderConfig:
                 )
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ConfigError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        for name in ("alpha_arm", "alpha_hand"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0.0:
+                raise ConfigError(f"{name} (--{name.replace('_', '-')}) is an L2 penalty weight >= 0, got {value}")
         from learning.config import METHODS
 
         for m in self.methods or ():

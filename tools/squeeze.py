@@ -126,6 +126,8 @@ def squeeze(
     out = Path(output)
     if jobs < 1 or not levels:
         raise ConfigError(f"need levels and jobs >= 1, got levels={levels}, jobs={jobs}")
+    if not all(0.0 <= v <= 1.0 for v in levels):
+        raise ConfigError(f"squeeze levels are shares of the synergy scale in [0, 1] (0: the prior), got {levels}")
     if not (out / "config.json").is_file():
         raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
     from teleop.sim.registry import PICK_TASKS
