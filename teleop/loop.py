@@ -74,6 +74,10 @@ class LoopConfig:
             raise ConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {self.realtime_priority}")
         if self.horizon is not None and self.horizon < 1:
             raise ConfigError(f"horizon must be >= 1 step (20 Hz) or None for the task's, got {self.horizon}")
+        if self.cpu_affinity is not None:
+            allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+            if not self.cpu_affinity or (allowed is not None and not set(self.cpu_affinity) <= set(allowed)):
+                raise ConfigError(f"cpu_affinity {self.cpu_affinity}: this process may run on CPUs {allowed}")
 
 
 class TeleopLoop:

@@ -275,3 +275,17 @@ def test_a_20hz_deadline_skipped_in_the_last_period_is_counted_lost() -> None:
     assert t["ticks"] + t["skipped_deadlines"] == 60
     assert report.transitions == 9 and t["skipped_control_deadlines"] == 1
     assert report.transitions + t["skipped_control_deadlines"] == 60 // 6
+
+
+def test_loop_config_refuses_cpus_the_process_cannot_use() -> None:
+    import os
+
+    from retarget.errors import ConfigError
+    from teleop.loop import LoopConfig
+
+    allowed = sorted(os.sched_getaffinity(0))
+    assert LoopConfig(cpu_affinity=(allowed[0],)).cpu_affinity == (allowed[0],)
+    with pytest.raises(ConfigError, match=rf"cpu_affinity \(4096,\): this process may run on CPUs \{allowed}"):
+        LoopConfig(cpu_affinity=(4096,))
+    with pytest.raises(ConfigError, match=r"cpu_affinity \(\)"):
+        LoopConfig(cpu_affinity=())

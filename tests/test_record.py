@@ -277,3 +277,17 @@ def test_replay_reproduces_the_operator(recorded, tmp_path) -> None:
     assert again.recording is not None and not verify(again.recording)
     with pytest.raises(Exception, match="choose one"):
         TeleopRunConfig(devices=DevicesConfig(replay=str(path)), scripted=True)
+
+
+def test_a_session_file_that_cannot_be_created_is_a_typed_error(tmp_path: Path) -> None:
+    from teleop.record.recorder import RecordingError
+
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("x")
+    with pytest.raises(RecordingError, match=r"cannot create the session file .*file/s\.mcap: \[Errno"):
+        SessionRecorder(not_a_dir / "s.mcap", SessionMetadata(task="pick_cube", robot="sim")).start()
+    existing = tmp_path / "s.mcap"
+    existing.write_bytes(b"kept")
+    with pytest.raises(RecordingError, match="File exists"):  # never overwritten
+        SessionRecorder(existing, SessionMetadata(task="pick_cube", robot="sim")).start()
+    assert existing.read_bytes() == b"kept"

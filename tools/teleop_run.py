@@ -46,7 +46,8 @@ class TeleopRunConfig:
 
     def __post_init__(self) -> None:
         task_spec(self.task)
-        LoopConfig(horizon=self.horizon)  # (validates it, as the loop will)
+        # (validates them, as the loop will, before anything is loaded)
+        LoopConfig(horizon=self.horizon, cpu_affinity=self.cpu_affinity, realtime_priority=self.realtime_priority)
         if self.scripted and self.devices.replay is not None:
             raise ConfigError("--scripted and --replay both drive the loop: choose one")
         if self.scripted and "real" in (self.devices.glove, self.devices.spacemouse, self.devices.pedal):

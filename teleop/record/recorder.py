@@ -28,7 +28,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, WhirlError
 from retarget.glove import GloveSample
 from teleop.camera import CameraFrame
 from teleop.episode import Outcome
@@ -164,6 +164,10 @@ def _event(ev: MuxEvent) -> dict[str, Any]:
     return {"t": ev.t, "kind": ev.kind, "q_hand": ev.q_hand, "detail": ev.detail}
 
 
+class RecordingError(WhirlError):
+    """A session file cannot be created (its folder is not one, is read-only, or the file already exists)."""
+
+
 def session_path(directory: str | Path, task: str) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return Path(directory) / f"session-{stamp}-{task}-{os.getpid()}.mcap"
@@ -205,8 +209,11 @@ class SessionRecorder(LoopSink):
     def start(self) -> SessionRecorder:
         if self._thread is not None:
             return self
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "xb")  # closed by the writer thread
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "xb")  # closed by the writer thread
+        except OSError as exc:
+            raise RecordingError(f"cannot create the session file {self.path}: {exc}") from exc
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
         w = Writer(self._file, chunk_size=self.config.chunk_size, compression=comp[self.config.compression])
         w.start(profile=S.PROFILE, library=f"{_LIBRARY} {software_version()}")
