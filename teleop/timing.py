@@ -111,8 +111,12 @@ class LoopReport:
             f"max {t['period_error_ms_max']:.3f} ms; overruns {t['overruns']}, deadlines skipped "
             f"{t['skipped_deadlines']}, 20 Hz steps lost {t['skipped_control_deadlines']}",
             f"tick work p50 {t['tick_work_ms_p50']:.3f} ms, p99 {t['tick_work_ms_p99']:.3f} ms",
-            f"glove-to-command latency p50 {t['glove_to_command_ms_p50']:.3f} ms, "
-            f"p99 {t['glove_to_command_ms_p99']:.3f} ms ({t['glove_samples_commanded']} samples)",
+            (
+                f"glove-to-command latency p50 {t['glove_to_command_ms_p50']:.3f} ms, "
+                f"p99 {t['glove_to_command_ms_p99']:.3f} ms ({t['glove_samples_commanded']} samples)"
+                if t["glove_samples_commanded"]
+                else "glove: no sample arrived (the hand held its pose; is the glove's publisher running?)"
+            ),
             f"takeovers {self.takeovers}; transitions {self.transitions} ({self.human_transitions} human)",
         ]
         if self.counters:

@@ -289,3 +289,19 @@ def test_loop_config_refuses_cpus_the_process_cannot_use() -> None:
         LoopConfig(cpu_affinity=(4096,))
     with pytest.raises(ConfigError, match=r"cpu_affinity \(\)"):
         LoopConfig(cpu_affinity=())
+
+
+def test_a_glove_that_never_sends_holds_the_hand_and_says_so() -> None:
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(duration=0.25, clock=clock)
+    loop.glove.poll = lambda: None  # type: ignore[method-assign]  # (a real glove whose publisher is not running)
+    pedal.engaged = True  # the operator holds the pedal: the hand follows the glove, which sends nothing
+    report = loop.run()
+    assert report.timing["glove_samples_commanded"] == 0 and report.timing["ticks"] == 30
+    text = report.format()
+    assert "glove: no sample arrived (the hand held its pose" in text and "nan" not in text
+    q = np.array([q for _, q in sink.hand_commands])
+    assert len(q) == 30
+    np.testing.assert_array_equal(q, np.repeat(q[:1], len(q), axis=0))  # held, every tick
