@@ -22,19 +22,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from retarget.errors import CheckpointError, ConfigError
+from tools.worker_pool import init_worker, worker_pool
 
 if TYPE_CHECKING:
     from learning.config import PriorConfig
@@ -204,10 +202,8 @@ def quick(config: LadderConfig) -> LadderConfig:
 
 
 def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    """One torch thread (and, in a pool's worker, the end with its parent): `tools.worker_pool.init_worker`."""
+    init_worker()
 
 
 def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
@@ -525,8 +521,7 @@ def _run_cells(cfg: LadderConfig, out: Path) -> None:
             r = run_cell(cfg, s, m, str(out))
             _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
     else:
-        ctx = get_context("spawn")
-        with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=ctx, initializer=_worker_init) as pool:
+        with worker_pool(cfg.jobs) as pool:
             for s, info in zip(seeds, pool.map(prepare_seed, [cfg] * len(seeds), seeds, [str(out)] * len(seeds)),
                                strict=True):  # fmt: skip
                 _log(f"seed {s}: {info['demo_successes']}/{info['demo_episodes']} demonstrations succeeded")

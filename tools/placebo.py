@@ -13,14 +13,13 @@ Written to DIR/placebo.json (draws already there are kept); the ladder report sh
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from retarget.errors import ConfigError
+from tools.worker_pool import worker_pool
 
 
 def trained_usage(out: Path) -> tuple[float, float]:
@@ -144,7 +143,7 @@ def placebo(
     if jobs == 1 or n <= 1:
         rows = [evaluate_placebo(str(out), s, d, arm_use, syn_use) for s, d in todo]
     else:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        with worker_pool(jobs) as pool:
             outs, arms, syns = [str(out)] * n, [arm_use] * n, [syn_use] * n
             rows = list(pool.map(evaluate_placebo, outs, seeds_todo, draws_todo, arms, syns))
     done |= {(r["seed"], r["draw"]): r for r in rows}

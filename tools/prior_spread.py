@@ -14,12 +14,11 @@ stdout with the successes of each fit.
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
+from tools.worker_pool import worker_pool
 
 
 def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
@@ -77,7 +76,7 @@ def prior_spread(output: str | Path, fits: int = 6, jobs: int = 2) -> dict[str, 
     if jobs == 1 or len(todo) <= 1:
         rows = [fit_and_evaluate(str(out), s, k) for s, k in todo]
     else:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        with worker_pool(jobs) as pool:
             rows = list(pool.map(fit_and_evaluate, [str(out)] * len(todo), *zip(*todo, strict=True)))
     done |= dict(zip(todo, rows, strict=True))
     result: dict[str, list[dict[str, Any]]] = {}

@@ -10,12 +10,11 @@ Written to DIR/residual_parts.json (cells already there are kept); the ladder re
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
+from tools.worker_pool import worker_pool
 
 #: The single parts evaluated: (name, the residual parts kept).
 PART_VARIANTS = (("arm_only", ("arm",)), ("hand_only", ("hand",)))
@@ -73,7 +72,7 @@ def residual_parts(output: str | Path, methods: tuple[str, ...] = (), jobs: int 
     if jobs == 1 or len(todo) <= 1:
         rows = [evaluate_parts(str(out), *t) for t in todo]
     else:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        with worker_pool(jobs) as pool:
             rows = list(pool.map(evaluate_parts, [str(out)] * len(todo), *zip(*todo, strict=True)))
     done |= {(r["method"], r["seed"], r["variant"]): r for r in rows}
     result = {"cells": [done[k] for k in sorted(done)]}

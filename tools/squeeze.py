@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +29,7 @@ from teleop.action import HAND
 from teleop.mux import PolicyOutput, Transition
 from teleop.observation import FLANGE_POS, HAND_Q, ROBOT_OBS_DIM
 from teleop.sink import LoopSink
+from tools.worker_pool import worker_pool
 
 OBJECT_POS = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # a pick task's object position [m] (base frame)
 
@@ -144,7 +143,7 @@ def squeeze(
     if jobs == 1 or len(todo) <= 1:
         rows = [evaluate_squeeze(str(out), s, v, hidden) for s, v in todo]
     else:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        with worker_pool(jobs) as pool:
             n = len(todo)
             rows = list(pool.map(evaluate_squeeze, [str(out)] * n, *zip(*todo, strict=True), [hidden] * n))
     done |= {_key(r): r for r in rows}

@@ -1,0 +1,67 @@
+"""The experiment commands' worker pool: its workers end with the process that started them."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from tools.worker_pool import die_with_parent
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return stat.split(")")[-1].split()[0] != "Z"  # (a zombie has ended; its parent's reaper is gone)
+
+
+def test_a_worker_ends_when_its_ladder_is_killed(tmp_path: Path) -> None:
+    pid_file = tmp_path / "worker.pid"
+    parent = textwrap.dedent(
+        f"""
+        import os, time
+        from pathlib import Path
+        from tools.worker_pool import worker_pool
+
+        def work():
+            Path({str(pid_file)!r}).write_text(str(os.getpid()))
+            time.sleep(120)
+
+        if __name__ == "__main__":
+            with worker_pool(1) as pool:
+                pool.submit(work).result()
+        """
+    )
+    script = tmp_path / "ladder.py"
+    script.write_text(parent)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, str(script)], env=env, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while not pid_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        worker = int(pid_file.read_text())
+        assert _alive(worker)
+        proc.send_signal(signal.SIGKILL)  # no handler runs: only the kernel can end the worker now
+        proc.wait(10)
+        deadline = time.monotonic() + 10
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(worker)
+    finally:
+        proc.kill()
+
+
+def test_outside_a_pool_it_does_nothing() -> None:
+    assert die_with_parent() is False  # (the test process is nobody's pool worker)
