@@ -44,3 +44,6 @@ def test_policy_output_and_errors(run_dir, tmp_path) -> None:
         RunPolicy(tmp_path)
     with pytest.raises(ConfigError, match="--learn needs --policy"):
         run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, learn=True))
+    # a run trained on pick_cube's observations (36 robot + 7 task state) cannot drive the drawer (4)
+    with pytest.raises(ConfigError, match=r"trained on 43-entry observations .* --task pull_drawer .* gives 40"):
+        run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, policy=str(run_dir), task="pull_drawer"))

@@ -88,6 +88,20 @@ def _policy(config: TeleopRunConfig, task: TaskSpec) -> tuple[Policy, OnlineLear
     return policy, OnlineLearner(policy, cpus=others)
 
 
+def _check_policy_observations(policy: Policy, config: TeleopRunConfig, task_state_dim: int) -> None:
+    """A trained run sees the observation layout it was trained on: the robot's and this task's state."""
+    from teleop.observation import ROBOT_OBS_DIM
+
+    expected = ROBOT_OBS_DIM + task_state_dim
+    trained = getattr(policy, "obs_dim", expected)
+    if trained != expected:
+        raise ConfigError(
+            f"{config.policy} was trained on {trained}-entry observations ({ROBOT_OBS_DIM} robot + "
+            f"{trained - ROBOT_OBS_DIM} task state); --task {config.task} on this robot gives {expected} "
+            f"({task_state_dim} task state): train on sessions of this task"
+        )
+
+
 def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopReport:
     task = task_spec(config.task)
     policy, learner = _policy(config, task)
@@ -108,6 +122,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         from teleop.sim.registry import sim_task
 
         pick = sim_task(d.robot, task)
+        _check_policy_observations(policy, config, 0 if pick is None else len(pick.state()))
         on_tick = None
         if config.scripted:
             assert d.pedal_standin is not None and d.spacemouse_standin is not None
