@@ -120,3 +120,19 @@ def test_bad_counts_are_refused_before_any_work(argv, message, sessions, tmp_pat
     assert main(argv) == 2
     assert re.search(message, capsys.readouterr().err)
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_a_run_is_never_overwritten(sessions, tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    args = ["train", "--sessions", str(sessions), "--prior-steps", "5", "--steps", "2", "--output", str(run)]
+    assert main([*args, "--method", "residual_rl"]) == 0
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert main([*args, "--method", "whirl"]) == 2
+    assert "already holds a residual_rl run: --resume continues it" in capsys.readouterr().err
+    assert main([*args, "--method", "whirl", "--resume"]) == 2
+    assert "--resume continues it as --method residual_rl, not whirl" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # untouched
+    (run / "config.json").write_text("{")
+    assert main([*args, "--method", "residual_rl", "--resume"]) == 2
+    assert "config.json is unreadable" in capsys.readouterr().err

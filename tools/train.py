@@ -67,6 +67,24 @@ def train_prior(sessions: list[str], output: str, steps: int | None, seed: int) 
     return prior, losses
 
 
+def _check_run_folder(run: Path, method: str, resume: bool) -> None:
+    """A folder that holds a run is continued (`resume`, the same method) and never overwritten."""
+    path = run / "config.json"
+    if not path.is_file():
+        return
+    try:
+        held = json.loads(path.read_text())["method"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ConfigError(f"{path} is unreadable: not a `whirl train` run to continue; give another --output") from None
+    if not resume:
+        raise ConfigError(
+            f"{run} already holds a {held} run: --resume continues it, another --output starts a new one "
+            "(a run is never overwritten)"
+        )
+    if held != method:
+        raise ConfigError(f"{run} holds a {held} run: --resume continues it as --method {held}, not {method}")
+
+
 def train(
     sessions: list[str],
     demos: list[str] | None,
@@ -85,8 +103,9 @@ def train(
     learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`)."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
-    torch.manual_seed(seed)
     run = Path(output)
+    _check_run_folder(run, method, resume)
+    torch.manual_seed(seed)
     run.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(method_config(method), seed=seed, bf16=resolve_bf16(precision))
     only_successes: tuple[str, ...] | None = None
