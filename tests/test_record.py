@@ -279,6 +279,12 @@ def test_replay_reproduces_the_operator(recorded, tmp_path) -> None:
         TeleopRunConfig(devices=DevicesConfig(replay=str(path)), scripted=True)
 
 
+def test_a_replay_runs_on_the_task_it_was_recorded_on(recorded, capsys) -> None:
+    path = recorded[0]
+    assert main(["teleop", "--replay", str(path), "--task", "pull_drawer"]) == 2
+    assert f"{path} was recorded on pick_cube: replay it there" in capsys.readouterr().err
+
+
 def test_a_session_file_that_cannot_be_created_is_a_typed_error(tmp_path: Path) -> None:
     from teleop.record.recorder import RecordingError
 

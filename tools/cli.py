@@ -99,13 +99,22 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
     from tools.teleop_run import TeleopRunConfig, run_teleop
 
     duration = a.duration
+    task = a.task or "pick_cube"
+    if a.replay:
+        from teleop.record.reader import session_metadata
+
+        recorded = session_metadata(a.replay).get("task")
+        if recorded and a.task is None:
+            task = recorded
+        elif recorded and a.task != recorded:
+            raise WhirlError(f"{a.replay} was recorded on {recorded}: replay it there (--task {recorded} or no --task)")
     if a.replay and duration is None:
         from teleop.replay import open_replay
 
         duration = open_replay(a.replay)[3] + 0.5
     cfg = TeleopRunConfig(
         devices=_devices_config(a),
-        task=a.task,
+        task=task,
         method=a.method,
         calibration=a.calibration,
         scripted=a.scripted,
@@ -451,7 +460,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--hand-port", default="/dev/ttyUSB0", help="real robot: the LEAP Hand's serial port")
     t.add_argument("--franka-host", default="172.16.0.2", help="real robot: the FR3's FCI address")
     t.add_argument("--meshes", choices=["primitive", "menagerie"], default="primitive", help="simulator models")
-    t.add_argument("--task", default="pick_cube", help="workspace and reset from the paper's tab:workspace")
+    t.add_argument(
+        "--task",
+        default=None,
+        help="workspace and reset from the paper's tab:workspace (default: pick_cube, or a --replay session's own)",
+    )
     t.add_argument("--method", choices=METHODS, default="hybrid")
     t.add_argument("--calibration", help="operator calibration JSON (default: nominal)")
     t.add_argument("--scripted", action="store_true", help="a scripted operator works the stand-ins")
