@@ -61,6 +61,15 @@ class StepPairer:
         return prev, tr
 
 
+def run_task(run_dir: str | Path) -> str | None:
+    """The task a `whirl train` run's sessions were recorded on (None: not recorded, several, or no run there)."""
+    try:
+        task = json.loads((Path(run_dir) / "config.json").read_text()).get("task")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return task if isinstance(task, str) else None
+
+
 def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     run = Path(run_dir)
     for name in ("config.json", "synergy.npz", "prior.pt"):

@@ -66,6 +66,11 @@ def test_prior_measures_the_sessions_task_positions(sessions, tmp_path, monkeypa
     assert main(["train", "--sessions", str(lh), "--method", "bc", "--prior-steps", "3", "--steps", "1",
                  "--output", str(run)]) == 0  # fmt: skip
     assert json.loads((run / "config.json").read_text())["learner"]["prior"]["objects"] == [0, 4]
+    from learning.online import run_task
+
+    assert run_task(run) == "long_horizon" and run_task(tmp_path / "nothing") is None
+    # teleop --policy without --task drives the run's own task (pick_cube's observations would be refused: 43 != 47)
+    assert main(["teleop", "--policy", str(run), "--duration", "0.3"]) == 0
     assert len(reads) == len(set(reads)) == len(list(lh.glob("*.mcap")))  # each session's metadata read once
 
 

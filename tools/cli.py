@@ -100,6 +100,10 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
 
     duration = a.duration
     task = a.task or "pick_cube"
+    if a.policy and a.task is None:  # the task the run was trained on (its config.json names it, since 2026-12-22)
+        from learning.online import run_task
+
+        task = run_task(a.policy) or task
     if a.replay:
         from teleop.record.reader import session_metadata
 

@@ -42,14 +42,16 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> Transiti
     return batch
 
 
-def _task_objects(metadata: Iterable[dict[str, Any]], prior: PriorConfig) -> PriorConfig:
-    """`prior` measuring the positions of the sessions' task (`TASK_STATE_POSITIONS`) from the flange; unchanged
-    when the sessions (their `session_metadata`) name no known task, or several."""
+def _sessions_task(metadata: Iterable[dict[str, Any]]) -> str | None:
+    """The one known task the sessions (their `session_metadata`) were recorded on; None for none or several."""
     tasks = {m.get("task") for m in metadata}
     task = tasks.pop() if len(tasks) == 1 else None
-    if task not in TASK_STATE_POSITIONS:
-        return prior
-    return dataclasses.replace(prior, objects=TASK_STATE_POSITIONS[task])
+    return task if task in TASK_STATE_POSITIONS else None
+
+
+def _task_objects(task: str | None, prior: PriorConfig) -> PriorConfig:
+    """`prior` measuring the positions of `task` (`TASK_STATE_POSITIONS`) from the flange; unchanged for None."""
+    return prior if task is None else dataclasses.replace(prior, objects=TASK_STATE_POSITIONS[task])
 
 
 def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
@@ -59,7 +61,7 @@ def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
 
 
 def train_prior(sessions: list[str], output: str, steps: int | None, seed: int) -> tuple[BehaviourPrior, list[float]]:
-    cfg = _task_objects(map(session_metadata, session_files(sessions)), LearnerConfig().prior)
+    cfg = _task_objects(_sessions_task(map(session_metadata, session_files(sessions))), LearnerConfig().prior)
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
     prior, losses = fit_prior(_load(sessions), cfg, seed)
@@ -122,8 +124,11 @@ def train(
     data = _load(sessions)
     demo_batch = _load(demos, only_successes) if demos else data
     task_meta = (meta[Path(f)] if Path(f) in meta else session_metadata(f) for f in session_files(demos or sessions))
-    config = dataclasses.replace(config, prior=_task_objects(task_meta, config.prior))
-    resolved = {"method": method, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)}
+    task = _sessions_task(task_meta)
+    config = dataclasses.replace(config, prior=_task_objects(task, config.prior))
+    resolved = {
+        "method": method, "task": task, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)
+    }  # fmt: skip
     write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"
     if resume and syn_path.is_file() and prior_path.is_file():
