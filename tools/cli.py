@@ -467,7 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--task",
         default=None,
-        help="workspace and reset from the paper's tab:workspace (default: pick_cube, or a --replay session's own)",
+        help="workspace and reset from the paper's tab:workspace (default: pick_cube, or the --replay session's "
+        "or the --policy run's own)",
     )
     t.add_argument("--method", choices=METHODS, default="hybrid")
     t.add_argument("--calibration", help="operator calibration JSON (default: nominal)")
