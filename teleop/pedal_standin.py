@@ -32,9 +32,10 @@ class InjectedInputDevice:
 
     `press`/`release`/`tap`/`repeat` schedule events (default: now); `bounces=n` adds n chatter cycles
     `bounce_interval_s` apart before the contact settles (press: down, up, down, ...; release: up, down, up, ...)
-    and the methods return the time the contact settles. An edge asked for while the key's previous edge is
-    still bouncing starts once that one has settled (a foot cannot lift off a switch that is still closing:
-    otherwise a release asked for in the same instant as a press would settle first and leave the key down).
+    and the methods return the time the contact settles. An edge asked for before the key's previous edge has
+    settled (while it bounces, or stamped a moment before it began) starts once that one has settled (a foot
+    cannot lift off a switch that is still closing: otherwise a release asked for in the same instant as a
+    press would settle first and leave the key down).
     `overflow()` drops everything pending and queues SYN_DROPPED (as a kernel buffer overrun does);
     `active_keys()` then tells the truth. `unplug()` makes reads (and grab/ungrab) fail with ENODEV from its
     time on.
@@ -95,9 +96,12 @@ class InjectedInputDevice:
             )
         t = self._now(t)
         code = self._code(key)
-        start, settled = self._edge.get(code, (math.inf, -math.inf))
-        if start <= t < settled:
-            t = settled
+        # An edge asked for before the key's previous edge has settled starts once it has: also one asked for a
+        # moment *before* that edge began (a release stamped with the simulator's clock, up to one physics step
+        # behind the loop's, in the tick of a press): its events would otherwise precede the press's and leave
+        # the key down with nobody on it.
+        _, settled = self._edge.get(code, (math.inf, -math.inf))
+        t = max(t, settled)
         for i in range(bounces):
             self.key_event(level, t + 2 * i * bounce_interval_s, key=key)
             self.key_event(1 - level, t + (2 * i + 1) * bounce_interval_s, key=key)

@@ -90,6 +90,20 @@ def test_release_in_the_instant_of_a_bouncing_press_ends_up():
         assert dev.release(0.7) == 0.7
 
 
+def test_release_stamped_just_before_the_press_ends_up():
+    """The simulated operator presses at the loop's tick time and, when that tick ends the episode, lets go at
+    the simulator's clock, up to a physics step behind it (`SimRig.advance` stops at or before the tick). The
+    release starts after the press settled, so the pedal ends up. (It stayed down for the rest of a training
+    run: the drawer ladder's residual_rl seed 7, 11 episodes of 450 steps with nobody driving.)"""
+    clock, dev, pedal = make("momentary")
+    with pedal:
+        settled = dev.press(0.1, bounces=2)
+        assert dev.release(0.1 - 0.0015, bounces=1) == pytest.approx(settled + 0.004)
+        clock.t = 0.5
+        s = pedal.read()
+        assert dev.active_keys() == [] and not s.pressed and not s.engaged
+
+
 def test_bounce_burst_drained_in_one_read_counts_one_press():
     clock, dev, pedal = make("toggle")
     with pedal:
