@@ -201,11 +201,6 @@ def quick(config: LadderConfig) -> LadderConfig:
 # -- the work of one seed / one cell (run in worker processes) ---------------------------------------------
 
 
-def _worker_init() -> None:
-    """One torch thread (and, in a pool's worker, the end with its parent): `tools.worker_pool.init_worker`."""
-    init_worker()
-
-
 def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     """Demonstrations, synergy basis and prior for one seed (skipped when already there)."""
     import torch
@@ -220,7 +215,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     info = _read_json(done)
     if info is not None:
         return info
-    _worker_init()
+    init_worker()
     demos_dir = sdir / "demos"
     if demos_dir.is_dir():  # a preparation cut short: its partial session must not join the new demonstrations
         _log(f"seed {seed}: preparation was cut short; recording its demonstrations again")
@@ -270,7 +265,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     if done is not None and ("residual_usage" in done or (method != "bc" and not path.with_suffix(".pt").is_file())):
         return done
     if done is not None:
-        _worker_init()
+        init_worker()
         agent, _ = _cell_agent(cfg, seed, method, out)
         try:
             if method != "bc":
@@ -287,7 +282,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         _write_json(path, done)
         return done
     path.parent.mkdir(parents=True, exist_ok=True)
-    _worker_init()
+    init_worker()
     torch.manual_seed(seed)
     agent, demos = _cell_agent(cfg, seed, method, out)
     config, res, prior = agent.config, agent.config.residual, agent.prior

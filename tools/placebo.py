@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from retarget.errors import ConfigError
-from tools.worker_pool import worker_pool
+from tools.worker_pool import init_worker, worker_pool
 
 
 def trained_usage(out: Path) -> tuple[float, float]:
@@ -81,9 +81,9 @@ def placebo_agent(out: str, seed: int, draw: int, arm_use: float, synergy_use: f
 
 def evaluate_placebo(out: str, seed: int, draw: int, arm_use: float, synergy_use: float) -> dict[str, Any]:
     from teleop.sim.stage import count_failure_stages
-    from tools.experiment import _evaluate, _worker_init, load_ladder_config
+    from tools.experiment import _evaluate, load_ladder_config
 
-    _worker_init()
+    init_worker()
     agent, factors = placebo_agent(out, seed, draw, arm_use, synergy_use)
     ev, usage, wall = _evaluate(load_ladder_config(out), seed, "placebo", agent)
     eps = ev["episodes"]

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
-from tools.worker_pool import worker_pool
+from tools.worker_pool import init_worker, worker_pool
 
 
 def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
@@ -30,9 +30,9 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     from learning.prior import fit_prior
     from learning.synergy import SynergyBasis
     from teleop.record.reader import load_transitions
-    from tools.experiment import _evaluate, _worker_init, load_ladder_config
+    from tools.experiment import _evaluate, load_ladder_config
 
-    _worker_init()
+    init_worker()
     cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
     demos = load_transitions(sdir / "demos", outcomes=("success",))
     torch.manual_seed(fit_seed)  # (as the ladder's preparation does, with fit seed = seed)

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
-from tools.worker_pool import worker_pool
+from tools.worker_pool import init_worker, worker_pool
 
 #: The single parts evaluated: (name, the residual parts kept).
 PART_VARIANTS = (("arm_only", ("arm",)), ("hand_only", ("hand",)))
@@ -22,9 +22,9 @@ PART_VARIANTS = (("arm_only", ("arm",)), ("hand_only", ("hand",)))
 
 def evaluate_parts(out: str, method: str, seed: int, variant: str) -> dict[str, Any]:
     from teleop.sim.stage import count_failure_stages
-    from tools.experiment import _cell_agent, _evaluate, _worker_init, load_ladder_config
+    from tools.experiment import _cell_agent, _evaluate, load_ladder_config
 
-    _worker_init()
+    init_worker()
     cfg = load_ladder_config(out)
     agent, _ = _cell_agent(cfg, seed, method, out)
     agent.load(Path(out) / "cells" / f"{method}_seed{seed}.pt")

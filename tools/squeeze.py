@@ -29,7 +29,7 @@ from teleop.action import HAND
 from teleop.mux import PolicyOutput, Transition
 from teleop.observation import FLANGE_POS, HAND_Q, ROBOT_OBS_DIM
 from teleop.sink import LoopSink
-from tools.worker_pool import worker_pool
+from tools.worker_pool import init_worker, worker_pool
 
 OBJECT_POS = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # a pick task's object position [m] (base frame)
 
@@ -82,10 +82,10 @@ def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) ->
     from learning.residual_usage import ResidualUsage
     from learning.synergy import SynergyBasis
     from teleop.sim.stage import count_failure_stages
-    from tools.experiment import _worker_init, load_ladder_config
+    from tools.experiment import load_ladder_config
     from tools.sim_session import run_sim_session
 
-    _worker_init()
+    init_worker()
     cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
     from learning.config import ResidualConfig
 
