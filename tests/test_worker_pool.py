@@ -8,11 +8,12 @@ import subprocess
 import sys
 import textwrap
 import time
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import pytest
 
-from tools.worker_pool import die_with_parent
+from tools.worker_pool import die_with_parent, worker_pool
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 
@@ -65,3 +66,23 @@ def test_a_worker_ends_when_its_ladder_is_killed(tmp_path: Path) -> None:
 
 def test_outside_a_pool_it_does_nothing() -> None:
     assert die_with_parent() is False  # (the test process is nobody's pool worker)
+
+
+def test_an_interrupted_pool_drops_its_queue_and_ends_its_workers() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt), worker_pool(1) as pool:
+        worker = pool.submit(os.getpid).result()
+        jobs = [pool.submit(time.sleep, 60) for _ in range(3)]
+        time.sleep(0.5)  # (the first has started)
+        raise KeyboardInterrupt  # Ctrl-C in the ladder's wait for its cells
+    assert time.monotonic() - t0 < 30  # without the stop: the three sleeps first, 180 s
+    assert not _alive(worker)
+    for job in jobs:  # none ran to its end: cancelled in the queue, or its worker ended under it
+        assert job.cancelled() or isinstance(job.exception(timeout=10), BrokenProcessPool)
+    assert jobs[2].cancelled()
+
+
+def test_a_pool_left_normally_waits_for_its_jobs() -> None:
+    with worker_pool(2) as pool:
+        jobs = [pool.submit(pow, 2, k) for k in range(6)]
+    assert [j.result(timeout=0) for j in jobs] == [1, 2, 4, 8, 16, 32]
