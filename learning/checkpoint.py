@@ -18,8 +18,9 @@ from typing import IO, Any
 
 from retarget.errors import CheckpointError
 
-#: What torch / numpy raise on a file that is truncated or not theirs (beyond OSError for a missing one).
-_READ_ERRORS = (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, KeyError)
+#: What torch / numpy raise on a file that is truncated or not theirs. OSError too: torch 2.13 reads a zip cut
+#: short as "[Errno 22] Invalid argument" (a missing file is told apart before the load).
+_READ_ERRORS = (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, KeyError, OSError)
 
 
 def write_atomic(path: str | Path, write: Callable[[IO[bytes]], object]) -> None:

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
-from learning.config import method_config
+from learning.config import METHODS, method_config
 from learning.precision import native_bf16
 from learning.prior import BehaviourPrior
 from learning.replay import Replay
@@ -75,11 +75,19 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     for name in ("config.json", "synergy.npz", "prior.pt"):
         if not (run / name).is_file():
             raise ConfigError(f"{run} is not a whirl run folder: no {name} (make one with `whirl train`)")
-    meta = json.loads((run / "config.json").read_text())
+    try:
+        meta = json.loads((run / "config.json").read_text())
+        method = meta["method"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ConfigError(
+            f"{run / 'config.json'} is unreadable (truncated or edited?): not a `whirl train` run's config"
+        ) from None
+    if method not in METHODS:
+        raise ConfigError(f"{run / 'config.json'}: unknown method {method!r}; valid: {', '.join(METHODS)}")
     synergy, prior = SynergyBasis.load(run / "synergy.npz"), BehaviourPrior.load(run / "prior.pt")
     obs_dim = int(prior.policy.obs_norm.mean.numel())
     # (the online learner's matmuls: bf16 compute copies where the CPU has hardware bf16, `learning.precision`)
-    config = dataclasses.replace(method_config(meta["method"]), bf16=native_bf16())
+    config = dataclasses.replace(method_config(method), bf16=native_bf16())
     agent = WhirlAgent(config, obs_dim, synergy, prior)
     if (run / "agent.pt").is_file():
         agent.load(run / "agent.pt")

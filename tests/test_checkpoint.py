@@ -60,9 +60,15 @@ def test_torch_round_trip_and_typed_errors(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="no checkpoint file"):
         load_torch(tmp_path / "missing.pt")
     raw = path.read_bytes()
-    path.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(CheckpointError, match=r"x\.pt: unreadable checkpoint .*truncated"):
-        load_torch(path)
+    for cut in (len(raw) // 2, 64, len(raw) - 1):  # (torch raises RuntimeError or OSError, by where the cut falls)
+        path.write_bytes(raw[:cut])
+        with pytest.raises(CheckpointError, match=r"x\.pt: unreadable checkpoint .*truncated"):
+            load_torch(path)
+    big = tmp_path / "big.pt"  # a file of real size cut short (torch 2.13: "[Errno 22] Invalid argument")
+    save_torch({"w": torch.zeros(4096)}, big)
+    big.write_bytes(big.read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match=r"big\.pt: unreadable checkpoint .*truncated"):
+        load_torch(big)
     path.write_text("not a torch file")
     with pytest.raises(CheckpointError, match="unreadable"):
         load_torch(path)

@@ -42,6 +42,16 @@ def test_policy_output_and_errors(run_dir, tmp_path) -> None:
     assert np.abs(out.action[:6] - out.prior_action[:6]).max() <= 1.5e-3 + 1e-9  # the arm residual's scale
     with pytest.raises(ConfigError, match="not a whirl run folder"):
         RunPolicy(tmp_path)
+    import shutil
+
+    edited = tmp_path / "edited"
+    shutil.copytree(run_dir, edited)
+    (edited / "config.json").write_text('{"method": "whirl",')  # cut short
+    with pytest.raises(ConfigError, match=r"edited/config\.json is unreadable \(truncated or edited\?\)"):
+        RunPolicy(edited)
+    (edited / "config.json").write_text('{"method": "sac"}')
+    with pytest.raises(ConfigError, match="unknown method 'sac'; valid: bc, resfit, residual_rl, whirl, whirl_ai0"):
+        RunPolicy(edited)
     with pytest.raises(ConfigError, match="--learn needs --policy"):
         run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, learn=True))
     # a run trained on pick_cube's observations (36 robot + 7 task state) cannot drive the drawer (4)

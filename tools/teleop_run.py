@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import json
 import platform
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from calibration.calibration import Calibration
@@ -203,10 +201,3 @@ COMPARE_KEYS = (
 def compare_loop(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     parts = [f"{k} {current['loop'][k]:.3g}/{baseline['loop'][k]:.3g}" for k in COMPARE_KEYS if k in baseline["loop"]]
     return "comparison with baseline (current / baseline): " + ", ".join(parts)
-
-
-def save_json(result: dict[str, Any], path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
-    return path
