@@ -10,7 +10,6 @@ The JSON records how far the projection moved the targets.
 
 from __future__ import annotations
 
-import json
 import math
 import platform
 import time
@@ -31,8 +30,6 @@ from retarget.hybrid import HybridRetargeter
 from retarget.leap_model import LeapHandModel
 from retarget.synthetic_glove import SyntheticGlove
 from retarget.thumb_ik import ThumbIKConfig
-
-DEFAULT_BASELINE = Path(".whirl-bench") / "retarget.json"
 
 
 @dataclass(frozen=True)
@@ -184,10 +181,3 @@ def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
         parts = [f"{k} {m[k]:.3g}/{b[k]:.3g}" for k in m if k in b]
         lines.append(f"  {name}: " + ", ".join(parts))
     return "\n".join(lines)
-
-
-def save_json(result: dict[str, Any], path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
-    return path

@@ -118,3 +118,15 @@ def format_result(r: dict[str, Any]) -> str:
         f"period error p99 {b['period_error_ms_p99']:.3f} ms, max {b['period_error_ms_max']:.3f} ms, "
         f"overruns {b['overruns']} ({b['ticks']} ticks); page load {r['page_load_s']:.1f} s"
     )
+
+
+def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """Current / baseline: the loop's period error and overruns, server only and with the tabs, and the page load."""
+    from tools.baseline import ratios
+
+    keys = ("period_error_ms_p50", "period_error_ms_p99", "period_error_ms_max", "overruns")
+    lines = ["comparison with baseline (current / baseline):"]
+    for part in ("loop_ui_server_only", "loop_with_tabs"):
+        lines.append(f"  {part}: " + ratios(current[part], baseline[part], keys))
+    lines.append("  " + ratios(current, baseline, ("page_load_s", "tabs")))
+    return "\n".join(lines)

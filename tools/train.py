@@ -203,6 +203,29 @@ def bench_learner(steps: int = 100, precision: str = "auto") -> dict[str, Any]:
     return run_bench(steps=steps, precisions=precisions)
 
 
+def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """Current / baseline per (threads, precision) run and method: updates/s and the p50 / p99 update times."""
+    from tools.baseline import ratios
+
+    def key(run: dict[str, Any]) -> tuple[int, str]:
+        return int(run["threads"]), str(run.get("precision", "bf16" if run.get("bf16") else "fp32"))
+
+    base = {key(r): r for r in baseline["runs"]}
+    lines = ["comparison with baseline (current / baseline):"]
+    for run in current["runs"]:
+        threads, precision = key(run)
+        old = base.get((threads, precision))
+        for m in ("whirl", "residual_rl"):
+            if m not in run:
+                continue
+            head = f"  threads {threads} {precision} {m}: "
+            if old is None or m not in old:
+                lines.append(head + "not in baseline")
+            else:
+                lines.append(head + ratios(run[m], old[m], ("updates_per_s", "p50_ms", "p99_ms")))
+    return "\n".join(lines)
+
+
 def format_bench(r: dict[str, Any]) -> str:
     lines = [f"cpu {r.get('cpu', '?')} ({r.get('cpu_capability', '?')}), hardware bf16: {r.get('native_bf16', '?')}"]
     for run in r["runs"]:

@@ -1,0 +1,87 @@
+"""Bench baselines: --save / --compare on every bench, a bad baseline refused before the bench runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from retarget.errors import WhirlError
+from tools.baseline import machine_note, read_baseline, save_baseline
+from tools.cli import main
+from tools.train import compare_bench
+
+
+def _never(*args, **kwargs):  # type: ignore[no-untyped-def]
+    raise AssertionError("the bench ran before its baseline was checked")
+
+
+@pytest.mark.parametrize(
+    ("bench", "module", "fn"),
+    [
+        ("loop", "tools.teleop_run", "bench_loop"),
+        ("learner", "tools.train", "bench_learner"),
+        ("record", "tools.bench_record", "run"),
+        ("ui", "tools.bench_ui", "run"),
+        ("retarget", "tools.bench_retarget", "run"),
+    ],
+)
+def test_a_bad_baseline_is_refused_before_the_bench_runs(
+    bench: str, module: str, fn: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module(module), fn, _never)
+    cases = {
+        "missing.json": "no baseline to compare with at",
+        "cut.json": "is not a readable JSON baseline (JSONDecodeError",
+        "foreign.json": f"is not a `whirl bench {bench}` result (no ",
+        "list.json": f"is not a `whirl bench {bench}` result",
+    }
+    (tmp_path / "cut.json").write_text('{"loop": {"ticks": 3')
+    (tmp_path / "foreign.json").write_text('{"something": 1}')
+    (tmp_path / "list.json").write_text("[1, 2]")
+    for name, message in cases.items():
+        assert main(["bench", bench, "--compare", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and name in err and f"whirl bench {bench} --save" in err, err
+
+
+def test_the_default_baseline_path_and_a_round_trip(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    result = {"loop": {"ticks": 120}, "cpu": "x"}
+    path = save_baseline(result, "", "loop")
+    assert path == Path(".whirl-bench/loop.json") and json.loads(path.read_text()) == result
+    assert read_baseline("", "loop", ("loop",)) == result
+    assert read_baseline(None, "loop", ("loop",)) is None  # no --compare
+    with pytest.raises(WhirlError, match=r"\.whirl-bench/record\.json; run `whirl bench record --save` first"):
+        read_baseline("", "record", ("kills",))
+
+
+def test_learner_comparison_pairs_runs_by_threads_and_precision() -> None:
+    def run(threads: int, precision: str, whirl: float, rrl: float | None) -> dict:
+        r = {"threads": threads, "precision": precision, "bf16": precision == "bf16"}
+        r["whirl"] = {"updates_per_s": whirl, "p50_ms": 1e3 / whirl, "p99_ms": 1.1e3 / whirl}
+        if rrl is not None:
+            r["residual_rl"] = {"updates_per_s": rrl, "p50_ms": 1e3 / rrl, "p99_ms": 1.2e3 / rrl}
+        return r
+
+    base = {"runs": [run(1, "fp32", 10.0, 40.0), run(2, "fp32", 16.0, None)]}
+    cur = {"runs": [run(2, "fp32", 20.0, 50.0), run(1, "fp32", 12.5, 40.0), run(1, "bf16", 25.0, None)]}
+    lines = compare_bench(cur, base).splitlines()
+    assert lines[1] == "  threads 2 fp32 whirl: updates_per_s 20/16, p50_ms 50/62.5, p99_ms 55/68.8"
+    assert lines[2] == "  threads 2 fp32 residual_rl: not in baseline"
+    assert lines[3] == "  threads 1 fp32 whirl: updates_per_s 12.5/10, p50_ms 80/100, p99_ms 88/110"
+    assert lines[4] == "  threads 1 fp32 residual_rl: updates_per_s 40/40, p50_ms 25/25, p99_ms 30/30"
+    assert lines[5] == "  threads 1 bf16 whirl: not in baseline"
+    # (a baseline from before `precision` was recorded: its bf16 flag says which)
+    old = {"runs": [{k: v for k, v in run(1, "fp32", 10.0, 40.0).items() if k != "precision"}]}
+    assert "threads 1 fp32 whirl: updates_per_s 12.5/10" in compare_bench(cur, old)
+
+
+def test_a_baseline_from_another_cpu_is_flagged() -> None:
+    assert machine_note({"cpu": "AMD EPYC"}, {"cpu": "AMD EPYC"}) == ""
+    assert machine_note({"cpu": "AMD EPYC"}, {}) == ""
+    note = machine_note({"cpu": "AMD EPYC"}, {"cpu": "Intel Xeon"})
+    assert note == "note: the baseline ran on 'Intel Xeon', this run on 'AMD EPYC'; their timings do not compare\n"
