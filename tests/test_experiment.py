@@ -133,6 +133,14 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
         assert dropped == pytest.approx(0.0, abs=1e-6), (m, v)  # the dropped part really is absent
     with pytest.raises(ConfigError, match=r"no trained cells of \['whirl_ai0'\].*trained methods there"):
         residual_parts(tmp_path, methods=("whirl_ai0",))
+    # The intervention head scored on new HIL rollouts of the trained whirl cell, against its initialisation.
+    from tools.intervention_head import intervention_head
+
+    (head,) = intervention_head(tmp_path, episodes=1, jobs=1)["cells"]
+    assert (head["method"], head["seed"], head["episodes"]) == ("whirl", 0, 1) and head["steps"] > 0
+    assert head["init"]["steps"] == head["steps"]  # (the same rollouts, scored by the untrained model)
+    for s in (head, head["init"]):
+        assert all(s[k] is None or 0.0 <= s[k] <= 1.0 for k in ("auc_next", "auc_within", "auc_u_within"))
     # The placebo: the prior plus an untrained residual scaled to the trained residuals' use (on the demonstration
     # states; its own use in the evaluation is measured and comes out near it).
     from tools.placebo import placebo, trained_usage
@@ -235,8 +243,8 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     for m in ("resfit", "whirl"):
         assert "residual_usage" in json.loads((tmp_path / "cells" / f"{m}_seed0.json").read_text())
     # A resume that would mix settings is refused, naming what changed; the run's own changes are free.
-    with pytest.raises(ConfigError, match=r"steps: 120 -> 121.*only seeds, first_seed, methods"):
-        run_ladder(dataclasses.replace(cfg, steps=121), tmp_path)
+    with pytest.raises(ConfigError, match=rf"steps: {cfg.steps} -> {cfg.steps + 1}.*only seeds, first_seed, methods"):
+        run_ladder(dataclasses.replace(cfg, steps=cfg.steps + 1), tmp_path)
     assert run_ladder(dataclasses.replace(cfg, methods=("bc",)), tmp_path)["success"][0]["method"] == "bc"
     # A config.json from before `prior_relative` is read as what those runs did (absolute prior targets), so a
     # resume with today's default is refused.
@@ -433,6 +441,58 @@ def test_a_ladder_call_that_fails_is_logged_with_its_error(tmp_path: Path, monke
     text = _wall_text({"wall_s": 600.0, "invocations": [{**call, "wall_s": 300.0, "git_commit": "0495d4c"}, ok]})
     each = "5.0 min at 0495d4c (0 cells) (failed), 10.0 min at 0495d4c (1 cells)"
     assert text == f"Wall time: 15.0 min over 2 invocations ({each})."
+
+
+def test_a_failed_cell_lets_the_others_run_then_is_raised(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import tools.experiment as ex
+    from tools.experiment import read_invocations
+
+    ran: list[tuple[int, str]] = []
+
+    def cell(cfg, seed, method, out):  # type: ignore[no-untyped-def]
+        ran.append((seed, method))
+        if (seed, method) == (0, "residual_rl"):
+            raise ValueError("a bug in one cell")
+        return {"eval": {"successes": 1, "episodes": 2}}
+
+    monkeypatch.setattr(ex, "prepare_seed", lambda cfg, seed, out: {})
+    monkeypatch.setattr(ex, "run_cell", cell)
+    cfg = dataclasses.replace(quick(LadderConfig(task="pick_cube")), jobs=1, seeds=2)
+    with pytest.raises(ValueError, match="a bug in one cell"):
+        run_ladder(cfg, tmp_path, command=["whirl", "experiment", "ladder"])
+    assert len(ran) == 8 and set(ran) == {(s, m) for s in (0, 1) for m in ("bc", "resfit", "residual_rl", "whirl")}
+    err = capsys.readouterr().err
+    assert "cell residual_rl seed 0 FAILED: ValueError: a bug in one cell" in err
+    assert "1 of 8 cells failed (residual_rl seed 0); the others are done" in err
+    assert read_invocations(tmp_path)[0]["error"] == "ValueError: a bug in one cell"
+
+
+def test_a_ladder_killed_with_sigterm_is_logged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import signal
+    import threading
+
+    import tools.experiment as ex
+    from tools.experiment import read_invocations
+    from tools.worker_pool import Terminated
+
+    if threading.current_thread() is not threading.main_thread():  # (the SIGTERM would end the test process)
+        pytest.skip("signal handlers are set from the main thread only")
+
+    def killed(cfg, seed, out):  # type: ignore[no-untyped-def]
+        os.kill(os.getpid(), signal.SIGTERM)  # (`kill PID` on the ladder)
+        raise AssertionError("SIGTERM did not interrupt the ladder")
+
+    monkeypatch.setattr(ex, "prepare_seed", killed)
+    cfg = dataclasses.replace(quick(LadderConfig(task="pick_cube")), jobs=1)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Terminated):
+        run_ladder(cfg, tmp_path, command=["whirl", "experiment", "ladder"])
+    (call,) = read_invocations(tmp_path)
+    assert call["error"] == "Terminated: signal SIGTERM" and call["cells"] == []
+    assert signal.getsignal(signal.SIGTERM) is before  # (the handler is the ladder's only while it runs)
 
 
 def test_the_report_names_the_seeds_the_folder_holds() -> None:

@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from retarget import METHODS
 from retarget.errors import WhirlError
+from tools.baseline import read_baseline
+from tools.worker_pool import Terminated
 
 
 def _cmd_retarget(a: argparse.Namespace) -> int:
@@ -51,17 +56,29 @@ def _cmd_calibrate_fit(a: argparse.Namespace) -> int:
 def _cmd_bench_retarget(a: argparse.Namespace) -> int:
     from tools import bench_retarget as B
 
+    base = read_baseline(a.compare, "retarget", ("methods",))
     result = B.run(a.input, tuple(a.methods), peer=not a.no_peer, dex_urdf=a.dex_urdf, unit_ablation=a.unit_ablation)
     print(B.format_table(result))
+    return _bench_outputs(a, "retarget", result, base, B.compare)
+
+
+def _bench_outputs(
+    a: argparse.Namespace,
+    bench: str,
+    result: dict[str, Any],
+    base: dict[str, Any] | None,
+    compare: Callable[[dict[str, Any], dict[str, Any]], str],
+) -> int:
+    """--json, --compare (with `base`, read before the bench ran) and --save of a bench's result."""
+    from tools.baseline import machine_note, save_baseline, stamp, write_json
+
+    stamp(result)
     if a.json:
-        print(f"wrote {B.save_json(result, a.json)}")
-    if a.compare is not None:
-        path = Path(a.compare or B.DEFAULT_BASELINE)
-        if not path.is_file():
-            raise WhirlError(f"no baseline to compare with at {path}; run with --save first")
-        print(B.compare(result, json.loads(path.read_text())))
+        print(f"wrote {write_json(result, a.json)}")
+    if base is not None:
+        print(machine_note(result, base) + compare(result, base))
     if a.save is not None:
-        print(f"saved baseline {B.save_json(result, a.save or B.DEFAULT_BASELINE)}")
+        print(f"saved baseline {save_baseline(result, a.save, bench)}")
     return 0
 
 
@@ -151,6 +168,7 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
 def _cmd_bench_loop(a: argparse.Namespace) -> int:
     from tools import teleop_run as T
 
+    base = read_baseline(a.compare, "loop", ("loop",))
     result = T.bench_loop(a.duration, a.bare, a.rt_priority)
     t = result["loop"]
     print(
@@ -168,17 +186,7 @@ def _cmd_bench_loop(a: argparse.Namespace) -> int:
             f"{b['period_error_ms_p50']:.3f} ms p99 {b['period_error_ms_p99']:.3f} ms max "
             f"{b['period_error_ms_max']:.3f} ms, {b['late_over_2ms']} ticks late > 2 ms"
         )
-    if a.json:
-        print(f"wrote {T.save_json(result, a.json)}")
-    default = Path(".whirl-bench") / "loop.json"
-    if a.compare is not None:
-        path = Path(a.compare or default)
-        if not path.is_file():
-            raise WhirlError(f"no baseline to compare with at {path}; run with --save first")
-        print(T.compare_loop(result, json.loads(path.read_text())))
-    if a.save is not None:
-        print(f"saved baseline {T.save_json(result, a.save or default)}")
-    return 0
+    return _bench_outputs(a, "loop", result, base, T.compare_loop)
 
 
 def _cmd_sessions_info(a: argparse.Namespace) -> int:
@@ -213,22 +221,11 @@ def _cmd_sessions_recover(a: argparse.Namespace) -> int:
 
 def _cmd_bench_record(a: argparse.Namespace) -> int:
     from tools import bench_record as B
-    from tools.teleop_run import save_json
 
+    base = read_baseline(a.compare, "record", ("loop_without_recording", "loop_with_recording", "kills"))
     result = B.run(a.seconds, a.kills)
     print(B.format_result(result))
-    if a.json:
-        print(f"wrote {save_json(result, a.json)}")
-    default = Path(".whirl-bench") / "record.json"
-    if a.compare is not None:
-        path = Path(a.compare or default)
-        if not path.is_file():
-            raise WhirlError(f"no baseline to compare with at {path}; run with --save first")
-        base = json.loads(path.read_text())
-        print("baseline:\n" + B.format_result(base))
-    if a.save is not None:
-        print(f"saved baseline {save_json(result, a.save or default)}")
-    return 0
+    return _bench_outputs(a, "record", result, base, lambda _r, b: "baseline:\n" + B.format_result(b))
 
 
 def _cmd_synergies_fit(a: argparse.Namespace) -> int:
@@ -264,25 +261,21 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
 
 def _cmd_bench_ui(a: argparse.Namespace) -> int:
-    from tools.bench_ui import format_result, run
-    from tools.teleop_run import save_json
+    from tools.bench_ui import compare, format_result, run
 
+    base = read_baseline(a.compare, "ui", ("loop_with_tabs", "loop_ui_server_only"))
     result = run(a.seconds, a.tabs, pinned=not a.no_pin)
     print(format_result(result))
-    if a.json:
-        print(f"wrote {save_json(result, a.json)}")
-    return 0
+    return _bench_outputs(a, "ui", result, base, compare)
 
 
 def _cmd_bench_learner(a: argparse.Namespace) -> int:
-    from tools.teleop_run import save_json
-    from tools.train import bench_learner, format_bench
+    from tools.train import bench_learner, compare_bench, format_bench
 
+    base = read_baseline(a.compare, "learner", ("runs",))
     result = bench_learner(a.steps, a.precision)
     print(format_bench(result))
-    if a.json:
-        print(f"wrote {save_json(result, a.json)}")
-    return 0
+    return _bench_outputs(a, "learner", result, base, compare_bench)
 
 
 def _cmd_glove_synth(a: argparse.Namespace) -> int:
@@ -341,6 +334,13 @@ def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
 
     for r in residual_parts(a.output, tuple(a.methods or ()), a.jobs)["cells"]:
         print(f"{r['method']} seed {r['seed']} {r['variant']}: {r['successes']}/{r['episodes']}")
+    return 0
+
+
+def _cmd_experiment_intervention_head(a: argparse.Namespace) -> int:
+    from tools.intervention_head import intervention_head
+
+    intervention_head(a.output, a.episodes, a.horizon, a.jobs, a.steer)
     return 0
 
 
@@ -410,10 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--dex-urdf", help="LEAP URDF for dex-retargeting (default $WHIRL_SHARED/urdf/leap_hand/...)")
     br.add_argument("--unit-ablation", action="store_true", help="add hybrid_m: thumb residual in metres, not cm")
     br.add_argument("--json", help="write the result JSON here")
-    br.add_argument(
-        "--save", nargs="?", const="", default=None, help="store as baseline (default .whirl-bench/retarget.json)"
-    )
-    br.add_argument("--compare", nargs="?", const="", default=None, help="compare with a stored baseline")
+    _baseline_args(br, "retarget")
     br.set_defaults(func=_cmd_bench_retarget)
 
     bl = bsub.add_parser("loop", help="120 Hz loop timing with the simulator and stand-in devices")
@@ -421,8 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--bare", type=float, default=15.0, help="seconds of work-free pacing to compare (0: none)")
     bl.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority for the loop thread (root/CAP_SYS_NICE)")
     bl.add_argument("--json", help="write the result JSON here")
-    bl.add_argument("--save", nargs="?", const="", default=None, help="store as baseline (.whirl-bench/loop.json)")
-    bl.add_argument("--compare", nargs="?", const="", default=None, help="compare with a stored baseline")
+    _baseline_args(bl, "loop")
     bl.set_defaults(func=_cmd_bench_loop)
 
     bln = bsub.add_parser("learner", help="WHIRL and residual_rl update rates (paper sizes, batch 128)")
@@ -432,6 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="auto: fp32, and bf16 where the CPU has it in hardware (emulated bf16 is ~60x slower)",
     )  # fmt: skip
     bln.add_argument("--json", help="write the result JSON here")
+    _baseline_args(bln, "learner")
     bln.set_defaults(func=_cmd_bench_learner)
 
     bui = bsub.add_parser("ui", help="loop timing with the live mirror open in headless Chromium tabs")
@@ -439,14 +436,14 @@ def build_parser() -> argparse.ArgumentParser:
     bui.add_argument("--tabs", type=int, default=2)
     bui.add_argument("--no-pin", action="store_true", help="leave loop and browser on any CPU")
     bui.add_argument("--json", help="write the result JSON here")
+    _baseline_args(bui, "ui")
     bui.set_defaults(func=_cmd_bench_ui)
 
     bre = bsub.add_parser("record", help="recording cost, SIGKILL loss, read speed")
     bre.add_argument("--seconds", type=float, default=30.0, help="each loop run, without and with recording")
     bre.add_argument("--kills", type=int, default=20)
     bre.add_argument("--json", help="write the result JSON here")
-    bre.add_argument("--save", nargs="?", const="", default=None, help="store as baseline (.whirl-bench/record.json)")
-    bre.add_argument("--compare", nargs="?", const="", default=None, help="compare with a stored baseline")
+    _baseline_args(bre, "record")
     bre.set_defaults(func=_cmd_bench_record)
 
     t = sub.add_parser("teleop", help="run the teleoperation loop (default: simulator + stand-in devices)")
@@ -623,6 +620,20 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--methods", nargs="+", choices=trained, help="default: every trained method there")
     rp.add_argument("--jobs", type=int, default=2, help="worker processes")
     rp.set_defaults(func=_cmd_experiment_residual_parts)
+    ih = exsub.add_parser(
+        "intervention-head",
+        help="score each trained world model's p_intv against the operator's takeovers in new HIL rollouts "
+        "(intervention_head.json)",
+    )
+    ih.add_argument("--output", required=True, help="the ladder's output folder")
+    ih.add_argument("--episodes", type=int, default=20, help="HIL rollouts per cell")
+    ih.add_argument("--horizon", type=int, default=10, help="steps ahead for auc_within (10: 0.5 s)")
+    ih.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ih.add_argument(
+        "--steer", type=int, default=0,
+        help="N: also N HIL rollouts each of the prior, the trained actor and a residual that minimises p_intv",
+    )  # fmt: skip
+    ih.set_defaults(func=_cmd_experiment_intervention_head)
     pl = exsub.add_parser(
         "placebo", help="each seed's prior plus an untrained random residual of the trained ones' size (placebo.json)"
     )
@@ -656,6 +667,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _baseline_args(p: argparse.ArgumentParser, bench: str) -> None:
+    p.add_argument(
+        "--save", nargs="?", const="", default=None, help=f"store as baseline (default .whirl-bench/{bench}.json)"
+    )
+    p.add_argument(
+        "--compare", nargs="?", const="", default=None, help="compare with a stored baseline (read before the run)"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -663,6 +683,9 @@ def main(argv: list[str] | None = None) -> int:
     except WhirlError as exc:
         print(f"whirl: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:  # (an experiment's SIGTERM: already cleaned up and logged)
+        print("whirl: terminated (SIGTERM)", file=sys.stderr)
+        return 128 + int(signal.SIGTERM)
 
 
 if __name__ == "__main__":

@@ -21,10 +21,12 @@ PNG figures) is written by `tools.ladder_report` from the cell files.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,10 +34,10 @@ from typing import TYPE_CHECKING, Any
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from retarget.errors import CheckpointError, ConfigError
-from tools.worker_pool import init_worker, worker_pool
+from tools.worker_pool import init_worker, sigterm_raises, worker_pool
 
 if TYPE_CHECKING:
-    from learning.config import PriorConfig
+    from learning.config import PriorConfig, ResidualConfig
     from teleop.sim.shift import ObjectShift
     from tools.sim_session import EpisodeLog, SimSessionConfig
 
@@ -140,8 +142,12 @@ class LadderConfig:
             value = getattr(self, name)
             if value is not None and not value >= 0.0:
                 raise ConfigError(f"{name} (--{name.replace('_', '-')}) is an L2 penalty weight >= 0, got {value}")
-        from learning.config import METHODS
+        from learning.config import METHODS, ResidualConfig
 
+        try:  # (the learner's own checks of the combination, before any seed is prepared)
+            self.residual_config(ResidualConfig())
+        except ConfigError as e:
+            raise ConfigError(f"the ladder's residual settings: {e}") from None
         for m in self.methods or ():
             if m not in METHODS:
                 raise ConfigError(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
@@ -150,6 +156,13 @@ class LadderConfig:
     def n_demos(self) -> int:
         assert self.demos is not None  # (resolved in __post_init__)
         return self.demos
+
+    def residual_config(self, base: ResidualConfig) -> ResidualConfig:
+        """The learner's residual config with this ladder's overrides (penalties, anneal, arm scale and mode)."""
+        keep: dict[str, Any] = {"alpha_arm": self.alpha_arm, "alpha_hand": self.alpha_hand, "arm_scale": self.arm_scale,
+                "penalty_anneal_updates": self.penalty_anneal, "penalty_anneal_start": self.penalty_anneal_start,
+                "arm_mode": self.arm_mode, "carry_keep": self.carry_keep}  # fmt: skip
+        return dataclasses.replace(base, **{k: v for k, v in keep.items() if v is not None})
 
     def prior_config(self, base: PriorConfig) -> PriorConfig:
         """The learner's prior config with this ladder's prior settings (the ladder and `prior-spread` fit so)."""
@@ -193,9 +206,9 @@ class LadderConfig:
 
 
 def quick(config: LadderConfig) -> LadderConfig:
-    """A tiny budget for CI smoke tests: one seed, 2 demos, 64 prior steps, 120 online steps, 2 evaluations
-    (the cells still run in `config.jobs` workers)."""
-    return dataclasses.replace(config, seeds=1, demos=2, prior_steps=64, steps=120, eval_episodes=2, min_rows=32)
+    """A tiny budget for CI smoke tests: one seed, 2 demos, 64 prior steps, 60 online steps (one training episode),
+    2 evaluations (the cells still run in `config.jobs` workers)."""
+    return dataclasses.replace(config, seeds=1, demos=2, prior_steps=64, steps=60, eval_episodes=2, min_rows=32)
 
 
 # -- the work of one seed / one cell (run in worker processes) ---------------------------------------------
@@ -324,6 +337,15 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     return result
 
 
+def trained_cell_agent(out: str | Path, seed: int, method: str) -> tuple[LadderConfig, Any, Any]:
+    """(the ladder's config, a trained cell's agent loaded from cells/<method>_seed<s>.pt, the seed's
+    demonstrations): what the controls (diagnose, residual-parts, intervention-head) start from."""
+    cfg = load_ladder_config(out)
+    agent, demos = _cell_agent(cfg, seed, method, str(out))
+    agent.load(Path(out) / "cells" / f"{method}_seed{seed}.pt")
+    return cfg, agent, demos
+
+
 def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[Any, Any]:
     """(the cell's untrained agent over its seed's prior and synergy basis, the seed's demonstrations)."""
     from learning.agent import WhirlAgent
@@ -336,18 +358,7 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
     synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
     demos = load_transitions(sdir / "demos", outcomes=("success",))
     config = dataclasses.replace(method_config(method), seed=seed, bf16=bool(cfg.bf16))
-    res = config.residual
-    res = dataclasses.replace(
-        res,
-        alpha_arm=res.alpha_arm if cfg.alpha_arm is None else cfg.alpha_arm,
-        alpha_hand=res.alpha_hand if cfg.alpha_hand is None else cfg.alpha_hand,
-        penalty_anneal_updates=res.penalty_anneal_updates if cfg.penalty_anneal is None else cfg.penalty_anneal,
-        penalty_anneal_start=res.penalty_anneal_start if cfg.penalty_anneal_start is None else cfg.penalty_anneal_start,
-        arm_scale=res.arm_scale if cfg.arm_scale is None else cfg.arm_scale,
-        arm_mode=res.arm_mode if cfg.arm_mode is None else cfg.arm_mode,
-        carry_keep=res.carry_keep if cfg.carry_keep is None else cfg.carry_keep,
-    )
-    config = dataclasses.replace(config, residual=res)
+    config = dataclasses.replace(config, residual=cfg.residual_config(config.residual))
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
 
 
@@ -488,7 +499,8 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
     cells_before = {p.stem for p in (out / "cells").glob("*.json")}
     error = None
     try:
-        _run_cells(cfg, out)
+        with sigterm_raises():  # (a ladder killed with SIGTERM is logged too, and its workers stopped)
+            _run_cells(cfg, out)
     except BaseException as exc:  # (a call that fails, or is interrupted, took its time too: logged, then raised)
         error = f"{type(exc).__name__}: {exc}"
         raise
@@ -507,14 +519,25 @@ def _run_cells(cfg: LadderConfig, out: Path) -> None:
     # The slow cells (world model) first, so the workers finish together.
     cost = {"whirl": 4, "whirl_ai0": 4, "residual_rl": 2, "resfit": 2, "bc": 1}
     cells.sort(key=lambda c: -cost.get(c[1], 1))
+    failed: list[tuple[int, str, Exception]] = []
+
+    def collect(s: int, m: str, result: Callable[[], dict[str, Any]]) -> None:
+        """A cell that fails is logged and the others go on; the first failure is raised once all have run."""
+        try:
+            r = result()
+        except Exception as e:  # (not KeyboardInterrupt / Terminated: those stop the ladder at once)
+            _log(f"cell {m} seed {s} FAILED: {type(e).__name__}: {e}")
+            failed.append((s, m, e))
+            return
+        _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
+
     if cfg.jobs == 1:
         for s in seeds:
             _log(f"seed {s}: demonstrations and prior")
             prepare_seed(cfg, s, str(out))
         for s, m in cells:
             _log(f"cell {m} seed {s}")
-            r = run_cell(cfg, s, m, str(out))
-            _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
+            collect(s, m, functools.partial(run_cell, cfg, s, m, str(out)))
     else:
         with worker_pool(cfg.jobs) as pool:
             for s, info in zip(seeds, pool.map(prepare_seed, [cfg] * len(seeds), seeds, [str(out)] * len(seeds)),
@@ -522,8 +545,11 @@ def _run_cells(cfg: LadderConfig, out: Path) -> None:
                 _log(f"seed {s}: {info['demo_successes']}/{info['demo_episodes']} demonstrations succeeded")
             futures = {pool.submit(run_cell, cfg, s, m, str(out)): (s, m) for s, m in cells}
             for fut, (s, m) in futures.items():
-                r = fut.result()
-                _log(f"cell {m} seed {s}: eval {r['eval']['successes']}/{r['eval']['episodes']}")
+                collect(s, m, fut.result)
+    if failed:
+        names = ", ".join(f"{m} seed {s}" for s, m, _ in failed)
+        _log(f"{len(failed)} of {len(cells)} cells failed ({names}); the others are done. The first failure:")
+        raise failed[0][2]
 
 
 #: Each `whirl experiment ladder` call on a folder, in order: its command, commit, wall time and the cells it ran.

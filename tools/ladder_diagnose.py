@@ -49,13 +49,11 @@ def diagnose_cell(
     from teleop.action import HAND
     from teleop.observation import FLANGE_POS
     from teleop.sim.registry import PICK_TASKS
-    from tools.experiment import _cell_agent, load_ladder_config
+    from tools.experiment import trained_cell_agent
     from tools.squeeze import OBJECT_POS
 
-    cfg = load_ladder_config(out)
     cell = json.loads((out / "cells" / f"{method}_seed{seed}.json").read_text())
-    agent, demos = _cell_agent(cfg, seed, method, str(out))  # (the cell's config, penalties and anneal included)
-    agent.load(out / "cells" / f"{method}_seed{seed}.pt")
+    cfg, agent, demos = trained_cell_agent(out, seed, method)  # (the cell's config, penalties and anneal included)
     prior, res = agent.prior, agent.config.residual
     a_bc_np, _ = prior_actions(demos, prior, arm_carry(res))  # (with an increment arm residual, its bases)
     a_bc = torch.as_tensor(a_bc_np, dtype=torch.float32)

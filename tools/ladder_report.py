@@ -31,6 +31,7 @@ from learning.metrics import (
     wilson_interval,
 )
 from retarget.errors import ConfigError
+from tools.intervention_head import head_lines, head_table
 from tools.ladder_diagnose import diagnose_table
 from tools.placebo import placebo_table
 from tools.residual_parts import parts_table
@@ -258,6 +259,7 @@ def write_report(
         "placebo": placebo_table(out),  # (`whirl experiment placebo`, if it was run)
         "squeeze": squeeze_table(out),  # (`whirl experiment squeeze`, if it was run)
         "diagnose": diagnose_table(out),  # (`whirl experiment diagnose`, if it was run)
+        "intervention_head": head_table(out),  # (`whirl experiment intervention-head`, if it was run)
         "failure_stages": failure_stages(cells, methods),
         "physics_faults": physics_faults(cells),
         "pedal_check": pedal_check(cells, methods),
@@ -526,6 +528,7 @@ def _markdown(r: dict[str, Any]) -> str:
 
         methods = "; ".join(f"{LABELS.get(row['method'], row['method'])} {wins_on(row)}" for row in r["success"])
         lines += ["", f"Pooled over those seeds, of {n}: placebo draws {', '.join(map(str, pooled))}; {methods}."]
+    lines += head_lines(r.get("intervention_head") or [], LABELS)
     squeezed = r.get("squeeze") or []
     if squeezed:
         levels = sorted({lv for row in squeezed for lv in row["levels"]}, key=lambda lv: (float(lv.split()[0]), lv))

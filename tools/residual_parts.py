@@ -22,12 +22,10 @@ PART_VARIANTS = (("arm_only", ("arm",)), ("hand_only", ("hand",)))
 
 def evaluate_parts(out: str, method: str, seed: int, variant: str) -> dict[str, Any]:
     from teleop.sim.stage import count_failure_stages
-    from tools.experiment import _cell_agent, _evaluate, load_ladder_config
+    from tools.experiment import _evaluate, trained_cell_agent
 
     init_worker()
-    cfg = load_ladder_config(out)
-    agent, _ = _cell_agent(cfg, seed, method, out)
-    agent.load(Path(out) / "cells" / f"{method}_seed{seed}.pt")
+    cfg, agent, _ = trained_cell_agent(out, seed, method)
     ev, usage, wall = _evaluate(cfg, seed, method, agent, parts=dict(PART_VARIANTS)[variant])
     eps = ev["episodes"]
     print(f"{method} seed {seed} {variant}: {ev['summary']['successes']}/{len(eps)} ({wall:.0f} s)", flush=True)
