@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -534,3 +535,26 @@ def test_the_ladder_takes_the_update_to_data_ratio(
     assert seen[-1].updates_per_step == 3
     assert main(["experiment", "ladder", "--updates-per-step", "0", "--output", str(tmp_path)]) == 2
     assert "updates_per_step must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_a_seed_without_its_prior_is_prepared_again_and_checked(tmp_path: Path) -> None:
+    """A committed results folder keeps seed<k>/prepared.json but not the prior or the demonstrations: adding a
+    method to it prepares the seed again, and refuses if that does not record the same demonstrations."""
+    from tools.experiment import prepare_seed
+
+    cfg = quick(LadderConfig(task="pick_cube"))
+    sdir = tmp_path / "seed0"
+    first = prepare_seed(cfg, 0, str(tmp_path))
+    (sdir / "prior.pt").unlink()
+    shutil.rmtree(sdir / "demos")
+    again = prepare_seed(cfg, 0, str(tmp_path))
+    assert (sdir / "prior.pt").is_file() and list((sdir / "demos").glob("*.mcap"))
+    assert {k: again[k] for k in first} == first  # the recorded preparation is kept, the new prior loss beside it
+    assert again["reprepared_prior_final_loss"] == pytest.approx(first["prior_final_loss"], rel=1e-3)
+    # a preparation on record that these demonstrations do not reproduce: refused, the seed left unprepared
+    tampered = {**first, "demo_transitions": first["demo_transitions"] + 1}
+    (sdir / "prepared.json").write_text(json.dumps(tampered))
+    (sdir / "prior.pt").unlink()
+    with pytest.raises(ConfigError, match="did not reproduce its prepared.json.*demo_transitions: recorded"):
+        prepare_seed(cfg, 0, str(tmp_path))
+    assert not (sdir / "prior.pt").exists()

@@ -226,8 +226,11 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     sdir = Path(out) / f"seed{seed}"
     done = sdir / "prepared.json"
     info = _read_json(done)
-    if info is not None:
+    missing = [n for n in PREPARED_FILES if not (sdir / n).exists()]
+    if info is not None and not missing:
         return info
+    if info is not None:  # a committed results folder keeps prepared.json and the basis, not the prior or demos
+        _log(f"seed {seed}: {', '.join(missing)} missing; preparing again, checked against its prepared.json")
     init_worker()
     demos_dir = sdir / "demos"
     if demos_dir.is_dir():  # a preparation cut short: its partial session must not join the new demonstrations
@@ -257,8 +260,35 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
         "prior_final_loss": losses[-1] if losses else float("nan"),
         "prior_wall_s": time.perf_counter() - t0 - t_demos,
     }
+    if before := _read_json(done):
+        check_reprepared(before, info, sdir)
+        info = {**before, "reprepared_prior_final_loss": info["prior_final_loss"]}
     _write_json(done, info)
     return info
+
+
+#: What `prepare_seed` leaves in seed<k>/ besides prepared.json; a missing one is made again.
+PREPARED_FILES = ("demos", "synergy.npz", "prior.pt")
+
+
+def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path) -> None:
+    """A seed prepared again (its prior or demonstrations were not kept) must have recorded the same demonstrations:
+    cells trained on the earlier ones would otherwise be mixed with cells on these. On a mismatch the new prior is
+    removed (the seed stays unprepared) and a ConfigError names what differs. The prior's fit may differ in the last
+    bits across CPUs; its final loss is kept beside the recorded one."""
+    keys = ("demo_episodes", "demo_successes", "demo_transitions")
+    diff = {k: (before.get(k), now[k]) for k in keys if before.get(k) != now[k]}
+    if diff:
+        (sdir / "prior.pt").unlink(missing_ok=True)
+        raise ConfigError(
+            f"{sdir}: preparing again did not reproduce its prepared.json ("
+            + ", ".join(f"{k}: recorded {a}, now {b}" for k, (a, b) in diff.items())
+            + "); its earlier cells cannot be mixed with new ones: use a new --output"
+        )
+    _log(
+        f"{sdir.name}: prepared again, same demonstrations; prior final loss {now['prior_final_loss']:.6g} "
+        f"(recorded {before.get('prior_final_loss')})"
+    )
 
 
 def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, Any]:
