@@ -550,11 +550,16 @@ def test_a_seed_without_its_prior_is_prepared_again_and_checked(tmp_path: Path) 
     again = prepare_seed(cfg, 0, str(tmp_path))
     assert (sdir / "prior.pt").is_file() and list((sdir / "demos").glob("*.mcap"))
     assert {k: again[k] for k in first} == first  # the recorded preparation is kept, the new prior loss beside it
-    assert again["reprepared_prior_final_loss"] == pytest.approx(first["prior_final_loss"], rel=1e-3)
+    assert again["reprepared_prior_final_loss"] == pytest.approx(first["prior_final_loss"], rel=1e-4)
     # a preparation on record that these demonstrations do not reproduce: refused, the seed left unprepared
     tampered = {**first, "demo_transitions": first["demo_transitions"] + 1}
     (sdir / "prepared.json").write_text(json.dumps(tampered))
     (sdir / "prior.pt").unlink()
     with pytest.raises(ConfigError, match="did not reproduce its prepared.json.*demo_transitions: recorded"):
+        prepare_seed(cfg, 0, str(tmp_path))
+    assert not (sdir / "prior.pt").exists()
+    # the same demonstrations, but a prior that fit otherwise (another CPU): refused too
+    (sdir / "prepared.json").write_text(json.dumps({**first, "prior_final_loss": 1.01 * first["prior_final_loss"]}))
+    with pytest.raises(ConfigError, match="prior_final_loss: recorded"):
         prepare_seed(cfg, 0, str(tmp_path))
     assert not (sdir / "prior.pt").exists()

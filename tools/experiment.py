@@ -271,13 +271,17 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
 PREPARED_FILES = ("demos", "synergy.npz", "prior.pt")
 
 
-def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path) -> None:
-    """A seed prepared again (its prior or demonstrations were not kept) must have recorded the same demonstrations:
-    cells trained on the earlier ones would otherwise be mixed with cells on these. On a mismatch the new prior is
-    removed (the seed stays unprepared) and a ConfigError names what differs. The prior's fit may differ in the last
-    bits across CPUs; its final loss is kept beside the recorded one."""
+def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path, rel_loss: float = 1e-4) -> None:
+    """A seed prepared again (its prior or demonstrations were not kept) must have recorded the same demonstrations
+    and fit the same prior (its final loss within `rel_loss`): cells on the earlier prior would otherwise be mixed
+    with cells on this one. On the same kind of CPU the fit repeats to float precision; on another (AVX-512 against
+    AVX2) it can drift by percents. On a mismatch the new prior is removed (the seed stays unprepared) and a
+    ConfigError names what differs."""
     keys = ("demo_episodes", "demo_successes", "demo_transitions")
     diff = {k: (before.get(k), now[k]) for k in keys if before.get(k) != now[k]}
+    old_loss, new_loss = before.get("prior_final_loss"), now["prior_final_loss"]
+    if not isinstance(old_loss, float) or not abs(new_loss - old_loss) <= rel_loss * abs(old_loss):
+        diff["prior_final_loss"] = (old_loss, new_loss)
     if diff:
         (sdir / "prior.pt").unlink(missing_ok=True)
         raise ConfigError(
@@ -285,10 +289,7 @@ def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path) ->
             + ", ".join(f"{k}: recorded {a}, now {b}" for k, (a, b) in diff.items())
             + "); its earlier cells cannot be mixed with new ones: use a new --output"
         )
-    _log(
-        f"{sdir.name}: prepared again, same demonstrations; prior final loss {now['prior_final_loss']:.6g} "
-        f"(recorded {before.get('prior_final_loss')})"
-    )
+    _log(f"{sdir.name}: prepared again, same demonstrations; prior final loss {new_loss:.7g} (recorded {old_loss:.7g})")
 
 
 def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, Any]:
