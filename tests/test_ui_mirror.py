@@ -418,20 +418,21 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
             release = page.get_by_role("button", name="Pedal: release")
             release.dispatch_event("click")  # straight to the button: a pointer click can miss a re-rendering panel
             assert wait_for(lambda: loop.mux.mode is Mode.AUTONOMOUS, 10), "second click did not release"
-            # Record one episode and mark it a success.
+            # Record one episode and mark it a success (liveness bounds of 30 s: seen to need more than 10 on a
+            # loaded machine).
             page.get_by_role("button", name="Start episode").dispatch_event(
                 "click"
             )  # straight to the button: a pointer click can miss a re-rendering panel
-            assert wait_for(lambda: state.snapshot().recording, 10)
+            assert wait_for(lambda: state.snapshot().recording, 30)
             page.wait_for_timeout(300)
             page.get_by_role("button", name="Mark success").dispatch_event(
                 "click"
             )  # straight to the button: a pointer click can miss a re-rendering panel
-            assert wait_for(lambda: Outcome.SUCCESS in loop.outcomes, 10)
+            assert wait_for(lambda: Outcome.SUCCESS in loop.outcomes, 30)
             page.get_by_role("button", name="Stop episode").dispatch_event(
                 "click"
             )  # straight to the button: a pointer click can miss a re-rendering panel
-            assert wait_for(lambda: not state.snapshot().recording, 10)
+            assert wait_for(lambda: not state.snapshot().recording, 30)
             stage("record")
             status = page.get_by_text("Mode:").first.inner_text()
             figures["status_seen"] = status
