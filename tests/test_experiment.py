@@ -562,4 +562,17 @@ def test_a_seed_without_its_prior_is_prepared_again_and_checked(tmp_path: Path) 
     (sdir / "prepared.json").write_text(json.dumps({**first, "prior_final_loss": 1.01 * first["prior_final_loss"]}))
     with pytest.raises(ConfigError, match="prior_final_loss: recorded"):
         prepare_seed(cfg, 0, str(tmp_path))
-    assert not (sdir / "prior.pt").exists()
+    assert not (sdir / "prior.pt").exists() and not (sdir / "demos").exists()
+    # the same counts, but other demonstrations (the expert or the simulator changed since): their basis differs
+    # from the recorded one, which is left as it was, and the prior is not fit
+    from learning.synergy import SynergyBasis
+
+    (sdir / "prepared.json").write_text(json.dumps(first))
+    basis = SynergyBasis.load(sdir / "synergy.npz")
+    other = SynergyBasis(basis.components, basis.mean + 1e-3, basis.explained_variance, basis.explained_ratio)
+    other.save(sdir / "synergy.npz")
+    recorded = (sdir / "synergy.npz").read_bytes()
+    with pytest.raises(ConfigError, match=r"other demonstrations than its synergy.npz.*mean: max \|difference\| 0.001"):
+        prepare_seed(cfg, 0, str(tmp_path))
+    assert (sdir / "synergy.npz").read_bytes() == recorded
+    assert not (sdir / "prior.pt").exists() and not (sdir / "demos").exists()

@@ -38,6 +38,7 @@ from tools.worker_pool import init_worker, sigterm_raises, worker_pool
 
 if TYPE_CHECKING:
     from learning.config import PriorConfig, ResidualConfig
+    from learning.synergy import SynergyBasis
     from teleop.sim.shift import ObjectShift
     from tools.sim_session import EpisodeLog, SimSessionConfig
 
@@ -219,7 +220,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     import torch
 
     from learning.prior import fit_prior
-    from learning.synergy import fit_synergies
+    from learning.synergy import SynergyBasis, fit_synergies
     from teleop.record.reader import load_transitions
     from tools.sim_session import record_demos
 
@@ -229,8 +230,11 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     missing = [n for n in PREPARED_FILES if not (sdir / n).exists()]
     if info is not None and not missing:
         return info
+    recorded_basis = None
     if info is not None:  # a committed results folder keeps prepared.json and the basis, not the prior or demos
         _log(f"seed {seed}: {', '.join(missing)} missing; preparing again, checked against its prepared.json")
+        if (sdir / "synergy.npz").is_file():
+            recorded_basis = SynergyBasis.load(sdir / "synergy.npz")
     init_worker()
     demos_dir = sdir / "demos"
     if demos_dir.is_dir():  # a preparation cut short: its partial session must not join the new demonstrations
@@ -246,7 +250,10 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
 
     lc = LearnerConfig()
     synergy = fit_synergies(batch, lc.residual.synergies)
-    synergy.save(sdir / "synergy.npz")
+    if recorded_basis is None:
+        synergy.save(sdir / "synergy.npz")
+    else:  # (kept as recorded: the seed's cells were trained on it)
+        check_same_basis(recorded_basis, synergy, sdir)
     torch.manual_seed(seed)
     prior, losses = fit_prior(batch, cfg.prior_config(lc.prior), seed)
     prior.save(sdir / "prior.pt")
@@ -275,21 +282,52 @@ def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path, re
     """A seed prepared again (its prior or demonstrations were not kept) must have recorded the same demonstrations
     and fit the same prior (its final loss within `rel_loss`): cells on the earlier prior would otherwise be mixed
     with cells on this one. On the same kind of CPU the fit repeats to float precision; on another (AVX-512 against
-    AVX2) it can drift by percents. On a mismatch the new prior is removed (the seed stays unprepared) and a
-    ConfigError names what differs."""
+    AVX2) it can drift by percents. On a mismatch the new prior and demonstrations are removed (the seed stays
+    unprepared, its recorded files as they were) and a ConfigError names what differs."""
     keys = ("demo_episodes", "demo_successes", "demo_transitions")
     diff = {k: (before.get(k), now[k]) for k in keys if before.get(k) != now[k]}
     old_loss, new_loss = before.get("prior_final_loss"), now["prior_final_loss"]
     if not isinstance(old_loss, float) or not abs(new_loss - old_loss) <= rel_loss * abs(old_loss):
         diff["prior_final_loss"] = (old_loss, new_loss)
     if diff:
-        (sdir / "prior.pt").unlink(missing_ok=True)
+        _unprepare(sdir)
         raise ConfigError(
             f"{sdir}: preparing again did not reproduce its prepared.json ("
             + ", ".join(f"{k}: recorded {a}, now {b}" for k, (a, b) in diff.items())
             + "); its earlier cells cannot be mixed with new ones: use a new --output"
         )
     _log(f"{sdir.name}: prepared again, same demonstrations; prior final loss {new_loss:.7g} (recorded {old_loss:.7g})")
+
+
+def check_same_basis(recorded: SynergyBasis, now: SynergyBasis, sdir: Path, atol: float = 1e-6) -> None:
+    """The synergy basis of the demonstrations recorded again must be the seed's recorded one (PCA of the same
+    postures repeats to float precision; its sign is fixed by `fit_synergies`): the counts in prepared.json can
+    match while the demonstrations differ (a change to the expert or the simulator since). Otherwise the new
+    demonstrations are removed, the recorded basis is left as it was, and a ConfigError says by how much they
+    differ."""
+    import numpy as np
+
+    diff = {}
+    for name in ("components", "mean", "explained_variance"):
+        a, b = np.asarray(getattr(recorded, name)), np.asarray(getattr(now, name))
+        if a.shape != b.shape:
+            diff[name] = f"shape {a.shape} recorded, {b.shape} now"
+        elif not np.allclose(a, b, rtol=1e-6, atol=atol):
+            diff[name] = f"max |difference| {float(np.abs(a - b).max()):.3g}"
+    if diff:
+        _unprepare(sdir)
+        raise ConfigError(
+            f"{sdir}: preparing again recorded other demonstrations than its synergy.npz was fit on ("
+            + ", ".join(f"{k}: {v}" for k, v in diff.items())
+            + "); its earlier cells cannot be mixed with new ones: use a new --output"
+        )
+
+
+def _unprepare(sdir: Path) -> None:
+    """Remove what a refused re-preparation made (its prior and demonstrations); prepared.json and the recorded
+    synergy.npz are not touched."""
+    (sdir / "prior.pt").unlink(missing_ok=True)
+    shutil.rmtree(sdir / "demos", ignore_errors=True)
 
 
 def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, Any]:
