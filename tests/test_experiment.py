@@ -140,6 +140,14 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     (head,) = intervention_head(tmp_path, episodes=1, jobs=1)["cells"]
     assert (head["method"], head["seed"], head["episodes"]) == ("whirl", 0, 1) and head["steps"] > 0
     assert head["init"]["steps"] == head["steps"]  # (the same rollouts, scored by the untrained model)
+    assert head["wall_s"] > 0.0  # (what scoring a cell cost)
+    # --steer on a scored cell runs only the steering rollouts, every policy on the same placements.
+    (steered,) = intervention_head(tmp_path, episodes=1, jobs=1, steer=1)["cells"]
+    assert {k: v for k, v in steered.items() if k != "steer"} == head  # (the scores are kept, not measured again)
+    assert set(steered["steer"]) == {"prior", "trained", "head_greedy", "wm_greedy"}
+    placements = [r["placements"] for r in steered["steer"].values()]
+    assert all(r["episodes"] == 1 and r["wall_s"] > 0.0 for r in steered["steer"].values())
+    assert all(p == placements[0] for p in placements) and len(placements[0]) == 1
     for s in (head, head["init"]):
         assert all(s[k] is None or 0.0 <= s[k] <= 1.0 for k in ("auc_next", "auc_within", "auc_u_within"))
     # The placebo: the prior plus an untrained residual scaled to the trained residuals' use (on the demonstration

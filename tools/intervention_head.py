@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -221,6 +222,7 @@ def steer_cell(
     }
     rows = {}
     for name in names:
+        t0 = time.perf_counter()
         policy = make[name]()
         rep = run_sim_session(
             SimSessionConfig(task=cfg.task, episodes=episodes, role="intervene", operator=True,
@@ -233,7 +235,7 @@ def steer_cell(
             "episodes": len(eps), "successes": rep.successes, "steps": steps, "human_steps": human,
             "takeovers": sum(rep.operator_takeovers.values()), "operator_takeovers": rep.operator_takeovers,
             "takeovers_per_1000_autonomous": 1000 * sum(rep.operator_takeovers.values()) / max(1, steps - human),
-            "placements": [e.placement for e in eps],
+            "placements": [e.placement for e in eps], "wall_s": round(time.perf_counter() - t0, 1),
         }  # fmt: skip
     return rows
 
@@ -261,6 +263,7 @@ def score_cell(out: str, method: str, seed: int, episodes: int, horizon: int, st
     from tools.sim_session import SimSessionConfig, run_sim_session
 
     init_worker()
+    t0 = time.perf_counter()
     cfg, agent, _ = trained_cell_agent(out, seed, method)
     start = WhirlAgent(agent.config, agent.obs_dim, agent.actor.synergy, agent.prior)  # (seeded: the cell's start)
     with tempfile.TemporaryDirectory(prefix="whirl-head-") as tmp:
@@ -274,6 +277,7 @@ def score_cell(out: str, method: str, seed: int, episodes: int, horizon: int, st
     row = {"method": method, "seed": seed, "episodes": len(rep.episodes), "horizon": horizon,
            "successes": rep.successes, "operator_takeovers": rep.operator_takeovers, **trained,
            "init": score_head(start, batch, horizon, authority=False)}  # fmt: skip
+    row["wall_s"] = round(time.perf_counter() - t0, 1)  # (the rollouts and both scorings; not the steer rollouts)
     print(
         f"{method} seed {seed}: {trained['steps']} steps, {trained['takeovers_next']} takeovers; AUC next "
         f"{_fmt(trained['auc_next'])} (init {_fmt(row['init']['auc_next'])}), within {horizon} "
