@@ -563,12 +563,13 @@ def test_a_seed_without_its_prior_is_prepared_again_and_checked(tmp_path: Path) 
     tampered = {**first, "demo_transitions": first["demo_transitions"] + 1}
     (sdir / "prepared.json").write_text(json.dumps(tampered))
     (sdir / "prior.pt").unlink()
-    with pytest.raises(ConfigError, match="did not reproduce its prepared.json.*demo_transitions: recorded"):
+    with pytest.raises(ConfigError, match="did not reproduce its prepared.json.*demo_transitions: recorded") as err:
         prepare_seed(cfg, 0, str(tmp_path))
+    assert "the demonstrations are the recorded ones" not in str(err.value)
     assert not (sdir / "prior.pt").exists()
     # the same demonstrations, but a prior that fit otherwise (another CPU): refused too
     (sdir / "prepared.json").write_text(json.dumps({**first, "prior_final_loss": 1.01 * first["prior_final_loss"]}))
-    with pytest.raises(ConfigError, match="prior_final_loss: recorded"):
+    with pytest.raises(ConfigError, match="prior_final_loss: recorded.*the demonstrations are the recorded ones"):
         prepare_seed(cfg, 0, str(tmp_path))
     assert not (sdir / "prior.pt").exists() and not (sdir / "demos").exists()
     # the same counts, but other demonstrations (the expert or the simulator changed since): their basis differs

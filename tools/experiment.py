@@ -291,10 +291,18 @@ def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path, re
         diff["prior_final_loss"] = (old_loss, new_loss)
     if diff:
         _unprepare(sdir)
+        hint = ""
+        if list(diff) == ["prior_final_loss"] and (sdir / "synergy.npz").is_file():
+            from learning.precision import cpu_model
+
+            hint = (  # (the basis was checked first: the demonstrations' postures are the recorded ones)
+                f"; the demonstrations are the recorded ones (same counts and synergy basis), so the prior's fit"
+                f" differs, most likely by another CPU's fp32 rounding (this one: {cpu_model()})"
+            )
         raise ConfigError(
             f"{sdir}: preparing again did not reproduce its prepared.json ("
             + ", ".join(f"{k}: recorded {a}, now {b}" for k, (a, b) in diff.items())
-            + "); its earlier cells cannot be mixed with new ones: use a new --output"
+            + f"){hint}; its earlier cells cannot be mixed with new ones: use a new --output"
         )
     _log(f"{sdir.name}: prepared again, same demonstrations; prior final loss {new_loss:.7g} (recorded {old_loss:.7g})")
 
