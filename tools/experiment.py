@@ -268,7 +268,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
         "prior_wall_s": time.perf_counter() - t0 - t_demos,
     }
     if before := _read_json(done):
-        check_reprepared(before, info, sdir)
+        check_reprepared(before, info, sdir, basis_checked=recorded_basis is not None)
         info = {**before, "reprepared_prior_final_loss": info["prior_final_loss"]}
     _write_json(done, info)
     return info
@@ -278,12 +278,15 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
 PREPARED_FILES = ("demos", "synergy.npz", "prior.pt")
 
 
-def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path, rel_loss: float = 1e-4) -> None:
+def check_reprepared(
+    before: dict[str, Any], now: dict[str, Any], sdir: Path, rel_loss: float = 1e-4, basis_checked: bool = False
+) -> None:
     """A seed prepared again (its prior or demonstrations were not kept) must have recorded the same demonstrations
     and fit the same prior (its final loss within `rel_loss`): cells on the earlier prior would otherwise be mixed
     with cells on this one. On the same kind of CPU the fit repeats to float precision; on another (AVX-512 against
     AVX2) it can drift by percents. On a mismatch the new prior and demonstrations are removed (the seed stays
-    unprepared, its recorded files as they were) and a ConfigError names what differs."""
+    unprepared, its recorded files as they were) and a ConfigError names what differs (with `basis_checked`, the
+    demonstrations' synergy basis matched the recorded one: only the prior's fit differs)."""
     keys = ("demo_episodes", "demo_successes", "demo_transitions")
     diff = {k: (before.get(k), now[k]) for k in keys if before.get(k) != now[k]}
     old_loss, new_loss = before.get("prior_final_loss"), now["prior_final_loss"]
@@ -292,10 +295,10 @@ def check_reprepared(before: dict[str, Any], now: dict[str, Any], sdir: Path, re
     if diff:
         _unprepare(sdir)
         hint = ""
-        if list(diff) == ["prior_final_loss"] and (sdir / "synergy.npz").is_file():
+        if list(diff) == ["prior_final_loss"] and basis_checked:
             from learning.precision import cpu_model
 
-            hint = (  # (the basis was checked first: the demonstrations' postures are the recorded ones)
+            hint = (
                 f"; the demonstrations are the recorded ones (same counts and synergy basis), so the prior's fit"
                 f" differs, most likely by another CPU's fp32 rounding (this one: {cpu_model()})"
             )
