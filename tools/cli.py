@@ -369,6 +369,16 @@ def _cmd_experiment_report(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment_pool(a: argparse.Namespace) -> int:
+    from tools.ladder_pool import ladder_pool, pool_lines
+
+    result = ladder_pool(a.folders, a.method, a.against)
+    print("\n".join(pool_lines(result)))
+    if a.json:
+        Path(a.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
 def _cmd_experiment_diagnose(a: argparse.Namespace) -> int:
     from tools.ladder_diagnose import diagnose
 
@@ -651,6 +661,16 @@ def build_parser() -> argparse.ArgumentParser:
     sq.add_argument("--jobs", type=int, default=2, help="worker processes")
     sq.add_argument("--hidden", action="store_true", help="show the prior the hand as it would be without the squeeze")
     sq.set_defaults(func=_cmd_experiment_squeeze)
+    po = exsub.add_parser(
+        "pool",
+        help="several ladder folders pooled into one paired test of two methods: success (McNemar) and final "
+        "rho_k (Wilcoxon, sign test) over every seed",
+    )
+    po.add_argument("folders", nargs="+", help="ladder output folders; a task's seed may come from one only")
+    po.add_argument("--method", choices=list(LEARN_METHODS), default="whirl", help="A (default whirl)")
+    po.add_argument("--against", choices=list(LEARN_METHODS), default="residual_rl", help="B (default residual_rl)")
+    po.add_argument("--json", help="write the result JSON here")
+    po.set_defaults(func=_cmd_experiment_pool)
     rr = exsub.add_parser("report", help="rewrite a ladder's report from its cells (keeps its command and versions)")
     rr.add_argument("--output", required=True, help="the ladder's output folder")
     rr.set_defaults(func=_cmd_experiment_report)
