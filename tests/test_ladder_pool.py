@@ -1,5 +1,5 @@
 """`whirl experiment pool`: ladder folders pooled into one paired test, against hand-computed counts and p-values,
-against the committed reports, and each refusal."""
+against the committed reports, and each refusal; and the report's ablation check, held on the common seeds."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 from retarget.errors import ConfigError
 from tools.cli import main
 from tools.ladder_pool import ladder_pool, pool_units, pooled_test
+from tools.ladder_report import ablation_on_common_seeds, load_cells
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 
@@ -116,3 +117,21 @@ def test_one_committed_folder_pools_to_its_own_report(folder: str, tmp_path: Pat
     assert (r["successes_a"], r["successes_b"]) == (success["whirl"]["successes"], success["residual_rl"]["successes"])
     assert r["takeovers"]["final_rho_mean_a"] == pytest.approx(success["whirl"]["final_rho_k_mean"])
     assert r["takeovers"]["final_rho_mean_b"] == pytest.approx(success["residual_rl"]["final_rho_k_mean"])
+
+
+def test_the_ablation_check_holds_whirl_ai0_against_the_same_seeds(tmp_path: Path) -> None:
+    def rho(x: int) -> list[tuple[int, int]]:  # five episodes of 100 steps, x of them the operator's: rho_k x / 100
+        return [(x, 100)] * 5
+
+    # Over seeds 0-2 whirl (0.10) is above residual_rl (0.07), but on seed 2, the one whirl_ai0 ran,
+    # whirl 0.02 <= whirl_ai0 0.05 <= residual_rl 0.09: between there.
+    out = _ladder(tmp_path / "l", "pick_lego", [
+        _cell("whirl", 0, "s", rho(14)), _cell("whirl", 1, "s", rho(14)), _cell("whirl", 2, "s", rho(2)),
+        _cell("residual_rl", 0, "s", rho(6)), _cell("residual_rl", 1, "s", rho(6)),
+        _cell("residual_rl", 2, "s", rho(9)),
+        _cell("whirl_ai0", 2, "s", rho(5)),
+    ])  # fmt: skip
+    ab = ablation_on_common_seeds(load_cells(out))
+    assert ab is not None and ab["seeds"] == [2]
+    assert ab["final_rho_k_mean"] == pytest.approx({"whirl": 0.02, "whirl_ai0": 0.05, "residual_rl": 0.09})
+    assert ablation_on_common_seeds({k: v for k, v in load_cells(out).items() if k != "whirl_ai0"}) is None

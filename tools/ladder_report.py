@@ -250,9 +250,11 @@ def write_report(
                 else bool(w["final_rho_k_mean"] <= 0.5 * b["final_rho_k_mean"])
             ),
         }
-        a0 = by.get("whirl_ai0", {}).get("final_rho_k_mean")
-        if a0 is not None and w["final_rho_k_mean"] is not None and b["final_rho_k_mean"]:
-            targets["whirl_ai0_between"] = bool(w["final_rho_k_mean"] <= a0 <= b["final_rho_k_mean"])
+        ablation = ablation_on_common_seeds(cells)
+        if ablation is not None:
+            rho = ablation["final_rho_k_mean"]
+            if rho["residual_rl"]:
+                targets["whirl_ai0_between"] = bool(rho["whirl"] <= rho["whirl_ai0"] <= rho["residual_rl"])
     report = {
         "paired": [paired_comparison(cells, a, b) for a, b in PAIRS if a in cells and b in cells],
         "residual_parts": parts_table(out, cells),  # (`whirl experiment residual-parts`, if it was run)
@@ -276,6 +278,7 @@ def write_report(
         "success": table,
         "fisher_one_sided_whirl_vs_residual_rl": fisher,
         "targets": targets,
+        "ablation_common_seeds": ablation_on_common_seeds(cells),
         "figures": figures,
         "residual_usage": {  # per method, per seed: how much of its range the residual used (the evaluation)
             m: {
@@ -290,6 +293,19 @@ def write_report(
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+def ablation_on_common_seeds(cells: dict[str, dict[int, Any]]) -> dict[str, Any] | None:
+    """The ablation's check (`whirl_ai0` between `whirl` and `residual_rl` in final rho_k) on the seeds all three
+    trained, so that a whirl_ai0 run on fewer seeds is held against the same seeds. None where one is missing."""
+    names = ("whirl", "whirl_ai0", "residual_rl")
+    if any(m not in cells for m in names):
+        return None
+    final = {m: {s: float(rho[-1]) for s, (rho, _) in rho_traces(cells[m]).items()} for m in names}
+    seeds = sorted(set.intersection(*(set(f) for f in final.values())))
+    if not seeds:
+        return None
+    return {"seeds": seeds, "final_rho_k_mean": {m: float(np.mean([final[m][s] for s in seeds])) for m in names}}
 
 
 #: The paired comparisons the report makes, (A, B): does A succeed where B fails more often than the reverse?
@@ -618,6 +634,13 @@ def _markdown(r: dict[str, Any]) -> str:
     if r["targets"]:
         lines += ["", "## The issue's targets", ""]
         lines += [f"- {k}: {'met' if v else 'NOT met' if v is not None else 'n/a'}" for k, v in r["targets"].items()]
+        if ab := r.get("ablation_common_seeds"):
+            rho = ab["final_rho_k_mean"]
+            lines.append(
+                f"- (whirl_ai0_between is checked on the seeds all three trained, {', '.join(map(str, ab['seeds']))}: "
+                f"final rho_k means whirl {rho['whirl']:.3f}, whirl_ai0 {rho['whirl_ai0']:.3f}, "
+                f"residual_rl {rho['residual_rl']:.3f})"
+            )
     if r["seeds"]:
         spread = r.get("prior_spread") or {}
         lines += ["", "## Demonstrations and prior", ""]
