@@ -65,6 +65,7 @@ def test_units_and_pooled_counts_against_hand_computed_values(tmp_path: Path) ->
     assert (r["successes_a"], r["successes_b"], r["episodes"]) == (3 + 3 + 3 + 2, 2 + 3 + 0 + 2, 13)
     assert (r["only_a"], r["only_b"]) == (5, 1)
     assert r["mcnemar_one_sided"] == pytest.approx(7 / 64)  # P(X >= 5), X ~ Bin(6, 1/2) = (6 + 1) / 64
+    assert r["mcnemar_one_sided_b"] == pytest.approx(63 / 64)  # P(X >= 1) = 1 - 1/64
     t = r["takeovers"]
     assert (t["a_lower"], t["a_higher"], t["level"]) == (3, 0, 1)
     assert t["sign_test_one_sided"] == pytest.approx(1 / 8)

@@ -3,7 +3,7 @@
 Each (folder, seed) where both methods were trained is one unit: one seed's demonstrations, prior and evaluation
 placements, met by both methods. Over all units:
 - success: the discordant evaluation rollouts summed over the units (A succeeded where B failed, and the reverse,
-  on the same placement), with the one-sided exact McNemar p that A succeeds more often;
+  on the same placement), with the one-sided exact McNemar p that A succeeds more often, and that B does;
 - takeovers: each unit's final rho_k (the last step-weighted rolling-5 intervention fraction of training,
   `sec:exp-metrics`) for A and B; the units where A ends lower, higher and level; the one-sided Wilcoxon
   signed-rank p that A ends lower (level units dropped) and the sign test's; the mean over units of each; the
@@ -112,7 +112,8 @@ def pooled_test(units: Sequence[Unit]) -> dict[str, Any]:
         "successes_b": sum(u.successes_b for u in units),
         "only_a": only_a,
         "only_b": only_b,
-        "mcnemar_one_sided": mcnemar_one_sided(only_a, only_b),
+        "mcnemar_one_sided": mcnemar_one_sided(only_a, only_b),  # A succeeds more often
+        "mcnemar_one_sided_b": mcnemar_one_sided(only_b, only_a),  # B does
         "placements": sorted({u.placements for u in units}),
         "takeovers": None,
     }
@@ -168,8 +169,8 @@ def pool_lines(result: dict[str, Any]) -> list[str]:
     for name, r in [("all", result["pooled"]), *result["per_task"].items()]:
         line = (
             f"{name}: {r['units']} seeds, {r['episodes']} paired rollouts; successes {a} {r['successes_a']}, "
-            f"{b} {r['successes_b']}; {a} only {r['only_a']}, {b} only {r['only_b']} (one-sided McNemar p "
-            f"{_p(r['mcnemar_one_sided'])})"
+            f"{b} {r['successes_b']}; {a} only {r['only_a']}, {b} only {r['only_b']} (one-sided McNemar p, {a} "
+            f"better {_p(r['mcnemar_one_sided'])}, {b} better {_p(r['mcnemar_one_sided_b'])})"
         )
         if (t := r["takeovers"]) is not None:
             line += (
