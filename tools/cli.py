@@ -373,9 +373,9 @@ def _cmd_experiment_pool(a: argparse.Namespace) -> int:
     from tools.ladder_pool import ladder_pool, pool_lines
 
     result = ladder_pool(a.folders, a.method, a.against)
-    print("\n".join(pool_lines(result)))
     if a.json:
         Path(a.json).write_text(json.dumps(result, indent=1))
+    print("\n".join(pool_lines(result)))
     return 0
 
 
