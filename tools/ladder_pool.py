@@ -7,7 +7,8 @@ placements, met by both methods. Over all units:
 - takeovers: each unit's final rho_k (the last step-weighted rolling-5 intervention fraction of training,
   `sec:exp-metrics`) for A and B; the units where A ends lower, higher and level; the one-sided Wilcoxon
   signed-rank p that A ends lower (level units dropped) and the sign test's; the mean over units of each; the
-  operator's share of all training steps of each.
+  operator's share of all training steps of each. (The sign test is free of each task's scale of takeovers; the
+  Wilcoxon test ranks the differences of all tasks together, so a task with many takeovers weighs more.)
 A (task, seed) may come from one folder only: two folders with the same task and seed share that seed's
 demonstrations and prior (the ladder draws both from the seed), so they are not independent draws.
 """
