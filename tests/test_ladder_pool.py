@@ -4,6 +4,9 @@ against the committed reports, and each refusal; and the report's ablation check
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -136,3 +139,17 @@ def test_the_ablation_check_holds_whirl_ai0_against_the_same_seeds(tmp_path: Pat
     assert ab is not None and ab["seeds"] == [2]
     assert ab["final_rho_k_mean"] == pytest.approx({"whirl": 0.02, "whirl_ai0": 0.05, "residual_rl": 0.09})
     assert ablation_on_common_seeds({k: v for k, v in load_cells(out).items() if k != "whirl_ai0"}) is None
+
+
+def test_a_reader_that_leaves_the_pipe_ends_the_command_quietly(tmp_path: Path) -> None:
+    """`whirl experiment pool ... | head`: no traceback, the JSON written first, exit status 128 + SIGPIPE."""
+    out = RESULTS / "pull_drawer_relative_hil"
+    if not (out / "report.json").is_file():
+        pytest.skip(f"{out} is not in this checkout")
+    cmd = [sys.executable, "-m", "tools.cli", "experiment", "pool", str(out), "--json", str(tmp_path / "p.json")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=RESULTS.parent)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # (before the command has imported anything: its first print meets a closed pipe)
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 128 + signal.SIGPIPE, err
+    assert "Traceback" not in err and json.loads((tmp_path / "p.json").read_text())["pooled"]["units"] == 11

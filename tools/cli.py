@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import time
@@ -706,6 +707,9 @@ def main(argv: list[str] | None = None) -> int:
     except Terminated:  # (an experiment's SIGTERM: already cleaned up and logged)
         print("whirl: terminated (SIGTERM)", file=sys.stderr)
         return 128 + int(signal.SIGTERM)
+    except BrokenPipeError:  # (`whirl ... | head`: the reader left; what is written to files was written first)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (else the exit's flush raises again)
+        return 128 + int(signal.SIGPIPE)
 
 
 if __name__ == "__main__":
