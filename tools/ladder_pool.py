@@ -27,7 +27,7 @@ from scipy import stats
 from learning.config import METHODS
 from learning.metrics import mcnemar_one_sided
 from retarget.errors import ConfigError
-from tools.ladder_report import load_cells, paired_comparison, rho_traces
+from tools.ladder_report import final_rho_k, load_cells, paired_comparison
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,11 +49,6 @@ class Unit:
     steps_a: int  # all training steps
     human_steps_b: int
     steps_b: int
-
-
-def _final_rho(cell: dict[str, Any], seed: int) -> float | None:
-    traces = rho_traces({seed: cell})
-    return float(traces[seed][0][-1]) if seed in traces else None
 
 
 def _steps(cell: dict[str, Any]) -> tuple[int, int]:
@@ -96,7 +91,7 @@ def pool_units(folders: Sequence[str | Path], a: str = "whirl", b: str = "residu
                 successes_a=int(ca["eval"]["successes"]), successes_b=int(cb["eval"]["successes"]),
                 episodes=pair["only_a"] + pair["only_b"] + pair["both"] + pair["neither"],
                 only_a=pair["only_a"], only_b=pair["only_b"], placements=pair["placements"],
-                final_rho_a=_final_rho(ca, seed), final_rho_b=_final_rho(cb, seed),
+                final_rho_a=final_rho_k({seed: ca}).get(seed), final_rho_b=final_rho_k({seed: cb}).get(seed),
                 human_steps_a=ha, steps_a=ta, human_steps_b=hb, steps_b=tb,
             ))  # fmt: skip
     return units

@@ -95,6 +95,11 @@ def rho_traces(cells: dict[int, dict[str, Any]]) -> dict[int, tuple[np.ndarray, 
     return out
 
 
+def final_rho_k(cells: dict[int, dict[str, Any]]) -> dict[int, float]:
+    """Per seed with training episodes: the last rolling-5 rho_k of its training (the paper's final rho_k)."""
+    return {seed: float(rho[-1]) for seed, (rho, _) in rho_traces(cells).items()}
+
+
 def success_table(cells: dict[str, dict[int, dict[str, Any]]], methods: Sequence[str]) -> list[dict[str, Any]]:
     rows = []
     for m in methods:
@@ -104,9 +109,7 @@ def success_table(cells: dict[str, dict[int, dict[str, Any]]], methods: Sequence
         k = sum(v[0] for v in per_seed.values())
         n = sum(v[1] for v in per_seed.values())
         lo, hi = wilson_interval(k, n) if n else (float("nan"), float("nan"))
-        final_rho = []
-        for rho, _ in rho_traces(cells[m]).values():
-            final_rho.append(float(rho[-1]))
+        final_rho = list(final_rho_k(cells[m]).values())
         train_success = [
             float(np.mean([e["outcome"] == "success" for e in eps])) if (eps := r.get("train_episodes")) else None
             for r in cells[m].values()
@@ -238,6 +241,7 @@ def write_report(
     spread: dict[str, Any] = json.loads(spread_file.read_text()) if spread_file.is_file() else {}
     figures = _figures(out, cells, cfg.task) if cells else []
     targets = {}
+    ablation = ablation_on_common_seeds(cells)
     if "whirl" in by and "residual_rl" in by:
         w, b = by["whirl"], by["residual_rl"]
         targets = {
@@ -250,7 +254,6 @@ def write_report(
                 else bool(w["final_rho_k_mean"] <= 0.5 * b["final_rho_k_mean"])
             ),
         }
-        ablation = ablation_on_common_seeds(cells)
         if ablation is not None:
             rho = ablation["final_rho_k_mean"]
             if rho["residual_rl"]:
@@ -278,7 +281,7 @@ def write_report(
         "success": table,
         "fisher_one_sided_whirl_vs_residual_rl": fisher,
         "targets": targets,
-        "ablation_common_seeds": ablation_on_common_seeds(cells),
+        "ablation_common_seeds": ablation,
         "figures": figures,
         "residual_usage": {  # per method, per seed: how much of its range the residual used (the evaluation)
             m: {
@@ -301,7 +304,7 @@ def ablation_on_common_seeds(cells: dict[str, dict[int, Any]]) -> dict[str, Any]
     names = ("whirl", "whirl_ai0", "residual_rl")
     if any(m not in cells for m in names):
         return None
-    final = {m: {s: float(rho[-1]) for s, (rho, _) in rho_traces(cells[m]).items()} for m in names}
+    final = {m: final_rho_k(cells[m]) for m in names}
     seeds = sorted(set.intersection(*(set(f) for f in final.values())))
     if not seeds:
         return None
