@@ -33,6 +33,7 @@ from learning import losses as L
 from learning.arm_carry import arm_carry
 from learning.checkpoint import load_torch, save_torch
 from learning.config import LearnerConfig
+from learning.images import random_shift
 from learning.networks import (
     ACTION_DIM,
     ARM_DIM,
@@ -49,7 +50,7 @@ from learning.networks import (
 from learning.prior import BehaviourPrior
 from learning.replay import Batch
 from learning.synergy import SynergyBasis
-from retarget.errors import CheckpointError
+from retarget.errors import CheckpointError, InvalidInputError
 
 
 def retain_freed_memory() -> bool:
@@ -133,7 +134,7 @@ class WhirlAgent:
             [torch.full((ARM_DIM,), res.arm_scale), torch.full((ACTION_DIM - ARM_DIM,), res.hand_scale)]
         )  # (22,) [m | rad] per unit of residual feature
         feat = 2 * ACTION_DIM
-        self.encoder = Encoder(obs_dim, wm.latent_dim, ac.encoder_hidden)
+        self.encoder = Encoder(obs_dim, wm.latent_dim, ac.encoder_hidden, config.images)
         self.critic = QEnsemble(wm.latent_dim, feat, ac.critic_hidden)
         self.actor = ResidualActor(wm.latent_dim, W_t, ac, res, self.bc_norm)
         self.world_model = WorldModel(wm.latent_dim, feat, wm)
@@ -172,8 +173,9 @@ class WhirlAgent:
     def features(self, a: Tensor, a_bc: Tensor) -> Tensor:
         return action_features(a, a_bc, self.residual_unit, self.bc_norm)
 
-    def encode(self, obs: Tensor, target: bool = False) -> Tensor:
-        return (self.target_encoder if target else self.encoder)(self.obs_norm(obs))
+    def encode(self, obs: Tensor, target: bool = False, images: Tensor | None = None) -> Tensor:
+        """z = E(o) (B, d_z); with an image encoder E also sees `images` (B, C, 3, H, W) uint8."""
+        return (self.target_encoder if target else self.encoder)(self.obs_norm(obs), images)
 
     def wm_terms(self, out: WorldModelOutput) -> WorldModelTerms:
         c, wm = self.config.ac, self.config.world_model
@@ -201,11 +203,17 @@ class WhirlAgent:
     def _inputs(self, b: Batch) -> _UpdateInputs:
         """The latents, next-step targets and the actor's proposal that every loss of the update shares."""
         c, wmc = self.config.ac, self.config.world_model
-        z = self.encode(b.obs)  # (B, d_z), gradient to the encoder (critic losses only)
+        img, img_next = b.images, b.next_images
+        if self.encoder.images is not None:
+            if img is None or img_next is None:
+                raise InvalidInputError("this agent's encoder sees camera images: the batch has none (image replay)")
+            pad = self.config.images.shift_px  # DrQ: each image of o_t and o_{t+1} shifted on its own
+            img, img_next = random_shift(img, pad, self.generator), random_shift(img_next, pad, self.generator)
+        z = self.encode(b.obs, images=img)  # (B, d_z), gradient to the encoder (critic losses only)
         zd = z.detach()
         with torch.no_grad():
-            z_next = self.encode(b.next_obs)
-            z_next_tgt = self.encode(b.next_obs, target=True)
+            z_next = self.encode(b.next_obs, images=img_next)
+            z_next_tgt = self.encode(b.next_obs, target=True, images=img_next)
             nxt = self.actor(z_next, b.next_prior_action, generator=self.generator)
             feat_next = self.features(nxt.action, b.next_prior_action)
             r = L.calibrate_real_reward(b.reward, wmc.r_succ, wmc.r_step) if c.calibrate_td_reward else b.reward
@@ -476,30 +484,51 @@ class WhirlAgent:
             self.carry.observe(action, base)
 
     def residual_action(
-        self, obs: NDArray[np.float64], a_bc: NDArray[np.float64], deterministic: bool = False
+        self,
+        obs: NDArray[np.float64],
+        a_bc: NDArray[np.float64],
+        deterministic: bool = False,
+        images: NDArray[np.uint8] | None = None,
     ) -> NDArray[np.float64]:
-        """a = a_bc + Delta_theta(o) for one observation (22,) given the prior's action."""
+        """a = a_bc + Delta_theta(o) for one observation (22,) given the prior's action; `images` (C, 3, H, W)
+        uint8 where the encoder sees cameras."""
         if not self.config.method.learn_residual:
             return np.asarray(a_bc, dtype=np.float64)
         with torch.no_grad():
             o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, -1)
             p = torch.as_tensor(np.asarray(a_bc, dtype=np.float32)).view(1, -1)
-            s = self.actor(self.encode(o), p, deterministic=deterministic, generator=self.generator)
+            img = None if images is None else torch.from_numpy(np.asarray(images, dtype=np.uint8)).unsqueeze(0)
+            z = self.encode(o, images=img)
+            s = self.actor(z, p, deterministic=deterministic, generator=self.generator)
             delta = (s.action - p)[0].double().numpy()
         return np.asarray(a_bc, dtype=np.float64) + delta
 
-    def act(self, obs: NDArray[np.float64], deterministic: bool = False) -> tuple[NDArray[np.float64], NDArray]:
+    def act(
+        self, obs: NDArray[np.float64], deterministic: bool = False, images: NDArray[np.uint8] | None = None
+    ) -> tuple[NDArray[np.float64], NDArray]:
         """(a (22,), b (22,)) for one step: the prior's (ensembled) action plus the residual, and the base it was
-        added to (the prior's action; with the increment arm residual, plus the carried arm offset)."""
+        added to (the prior's action; with the increment arm residual, plus the carried arm offset). `images`
+        (C, 3, H, W) uint8: the cameras' frames where the encoder sees them."""
         if self.prior is None:
             raise RuntimeError("WhirlAgent.act needs a behaviour prior (use residual_action with a_bc)")
         a_bc = self.prior.act(obs)
         if self.carry is None:
-            return self.residual_action(obs, a_bc, deterministic), a_bc
+            return self.residual_action(obs, a_bc, deterministic, images), a_bc
         base = self.carry.base(a_bc)
-        a = self.residual_action(obs, base, deterministic)
+        a = self.residual_action(obs, base, deterministic, images)
         self.carry.observe(a, base)  # (until `observe_executed` says what was executed)
         return a, base
+
+    def act_prior(self, obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray]:
+        """`act` with a zero residual: (b, b), the base alone (where a step has no camera image, `RunPolicy`)."""
+        if self.prior is None:
+            raise RuntimeError("WhirlAgent.act_prior needs a behaviour prior")
+        a_bc = self.prior.act(obs)
+        if self.carry is None:
+            return a_bc, a_bc
+        base = self.carry.base(a_bc)
+        self.carry.observe(base, base)
+        return base, base
 
     # --- persistence ----------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:

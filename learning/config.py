@@ -36,6 +36,7 @@ Readings of the equations (Section 3.3, `eq:td_critic_appendix`) where the text 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 from retarget.errors import ConfigError
@@ -176,6 +177,48 @@ class PriorConfig:
 
 
 @dataclass(frozen=True)
+class ImageConfig:
+    """Which camera streams the critic encoder sees, and how (all [ours]: the paper does not describe its encoder)."""
+
+    cameras: tuple[str, ...] = ()  # stream names (`/camera/<name>`); (): the state vector alone (the default)
+    height: int = 60  # [px] the image the encoder sees (the simulator's 160 x 120 JPEG decoded at half size)
+    width: int = 80  # [px]
+    channels: tuple[int, ...] = (16, 32, 32)  # the conv trunk: 3 x 3 kernels, stride 2, ReLU, per camera
+    features: int = 64  # per camera: linear -> LayerNorm -> tanh
+    shift_px: int = 4  # DrQ random shift (replicate-padded) in training, per image; 0: none
+    max_age_s: float = 0.2  # [s] the newest frame older than this at a step: no image for that step
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))  # (a JSON list back to a tuple)
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        if not all(isinstance(c, str) and c and "/" not in c for c in self.cameras):
+            raise ConfigError(f"cameras must be stream names such as 'wrist' or 'front', got {self.cameras!r}")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ConfigError(f"cameras must be distinct, got {self.cameras!r}")
+        for name in ("height", "width"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not 16 <= v <= 512:
+                raise ConfigError(f"{name} must be an int in [16, 512] px, got {v!r}")
+        if not self.channels or any(not 1 <= c <= 256 for c in self.channels):
+            raise ConfigError(f"channels must be 1 to 256 per layer, at least one layer, got {self.channels}")
+        if not 1 <= self.features <= 1024:
+            raise ConfigError(f"features must be in [1, 1024] per camera, got {self.features}")
+        if not 0 <= self.shift_px <= 16:
+            raise ConfigError(f"shift_px must be in [0, 16] px, got {self.shift_px}")
+        if not (math.isfinite(self.max_age_s) and 0.0 < self.max_age_s <= 5.0):
+            raise ConfigError(f"max_age_s must be in (0, 5] s, got {self.max_age_s}")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.cameras)
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        """A step's images: (C cameras, 3, H, W) uint8."""
+        return len(self.cameras), 3, self.height, self.width
+
+
+@dataclass(frozen=True)
 class MethodFlags:
     """One implementation, these switches (Section `sec:exp-baselines`, the ablations of `sec:exp-ablation`)."""
 
@@ -193,6 +236,7 @@ class LearnerConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     method: MethodFlags = field(default_factory=MethodFlags)
+    images: ImageConfig = field(default_factory=ImageConfig)  # camera streams for the critic encoder (none: state)
     seed: int = 0
     bf16: bool = False  # bf16 compute copies for the world-model / critic matmuls (CPU AMX); fp32 masters [ours]
     # glibc malloc: keep freed memory for reuse (no mmap / page-fault churn of the ~MB tensors of each update;

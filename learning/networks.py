@@ -2,7 +2,8 @@
 
 Shapes: B batch, D observation, A = 22 action, d_z latent, M dynamics members, K synergies.
 
-- `Encoder`: o (B, D) -> z (B, d_z), tanh-bounded (so the disagreement u and the gate's tau are on a fixed scale).
+- `Encoder`: o (B, D) -> z (B, d_z), tanh-bounded (so the disagreement u and the gate's tau are on a fixed scale);
+  optionally also the camera images (`learning.images.ImageEncoder`'s features concatenated to o).
 - `ResidualActor` (Section 3.2): tanh-Gaussian over (u (6,), v (K,)); delta_arm = s_arm tanh(u),
   z_hand = s_syn tanh(v), hand residual = s_hand tanh(W^T z_hand / s_hand); a = a_bc + [delta_arm, hand residual].
 - `QEnsemble`: clipped double-Q on (z, [a, a_bc]) (the base-aware critic of Section 3.3).
@@ -33,7 +34,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from learning.config import ActorCriticConfig, ResidualConfig, WorldModelConfig
+from learning.config import ActorCriticConfig, ImageConfig, ResidualConfig, WorldModelConfig
+from learning.images import ImageEncoder
+from retarget.errors import InvalidInputError
 
 ACTION_DIM = 22
 ARM_DIM = 6
@@ -181,14 +184,21 @@ def low_precision(modules: Iterable[nn.Module], dtype: torch.dtype | None) -> It
 
 
 class Encoder(nn.Module):
-    """Critic encoder E: normalised o (B, D) -> z (B, d_z) in (-1, 1)."""
+    """Critic encoder E: normalised o (B, D), and with `images` the camera images (B, C, 3, H, W) uint8
+    (`learning.images`), -> z (B, d_z) in (-1, 1)."""
 
-    def __init__(self, obs_dim: int, latent_dim: int, hidden: int) -> None:
+    def __init__(self, obs_dim: int, latent_dim: int, hidden: int, images: ImageConfig | None = None) -> None:
         super().__init__()
-        self.l1 = nn.Linear(obs_dim, hidden)
+        self.images = ImageEncoder(images) if images is not None and images.enabled else None
+        self.l1 = nn.Linear(obs_dim + (0 if self.images is None else self.images.out_dim), hidden)
         self.l2 = nn.Linear(hidden, latent_dim)
 
-    def forward(self, o: Tensor) -> Tensor:
+    def forward(self, o: Tensor, images: Tensor | None = None) -> Tensor:
+        if self.images is not None:
+            if images is None:
+                cams = list(self.images.config.cameras)
+                raise InvalidInputError(f"this encoder sees the cameras {cams}: pass their images")
+            o = torch.cat([o, self.images(images)], dim=-1)
         h = F.relu(F.layer_norm(self.l1(o), (self.l1.out_features,)), inplace=True)
         return torch.tanh(F.layer_norm(self.l2(h), (self.l2.out_features,)))
 

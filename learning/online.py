@@ -27,19 +27,23 @@ from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
-from learning.config import METHODS, method_config
+from learning.config import METHODS, ImageConfig, method_config
+from learning.images import FrameBuffer, transition_images
 from learning.precision import native_bf16
 from learning.prior import BehaviourPrior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, InvalidInputError
 from teleop.action import ACTION_DIM, ARM, HAND
+from teleop.camera import CameraFrame
 from teleop.episode import Outcome
+from teleop.interfaces import HandState
 from teleop.mux import PolicyOutput, Transition
 from teleop.record.reader import load_transitions, session_files
 from teleop.sink import LoopSink
 
 _ACTING = ("encoder", "actor", "obs_norm", "bc_norm")
+Picked = tuple[tuple[float, bytes], ...] | None  # `FrameBuffer.pick`: a step's frames, undecoded
 
 
 class StepPairer:
@@ -87,11 +91,22 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     synergy, prior = SynergyBasis.load(run / "synergy.npz"), BehaviourPrior.load(run / "prior.pt")
     obs_dim = int(prior.policy.obs_norm.mean.numel())
     # (the online learner's matmuls: bf16 compute copies where the CPU has hardware bf16, `learning.precision`)
-    config = dataclasses.replace(method_config(method), bf16=native_bf16())
+    config = dataclasses.replace(method_config(method), bf16=native_bf16(), images=_run_images(meta, run))
     agent = WhirlAgent(config, obs_dim, synergy, prior)
     if (run / "agent.pt").is_file():
         agent.load(run / "agent.pt")
     return agent, meta
+
+
+def _run_images(meta: dict[str, Any], run: Path) -> ImageConfig:
+    """The cameras a run's encoder sees (config.json's learner.images; a run from before images: none)."""
+    held = (meta.get("learner") or {}).get("images") if isinstance(meta.get("learner"), dict) else None
+    if held is None:
+        return ImageConfig()
+    try:
+        return ImageConfig(**held)
+    except (TypeError, ConfigError) as exc:
+        raise ConfigError(f"{run / 'config.json'}: unreadable image config {held!r}: {exc}") from None
 
 
 class RunPolicy(LoopSink):
@@ -107,17 +122,39 @@ class RunPolicy(LoopSink):
         self.deterministic = deterministic
         self.lock = threading.Lock()
         self.swaps = 0
+        img = self.agent.config.images
+        # a run whose encoder sees cameras: their frames as the loop delivers them, and the loop's time (the hand
+        # state's, each tick before the control tick) to pick the frames the step sees (`learning.images`)
+        self.frames = FrameBuffer(img) if img.enabled else None
+        self._now = float("-inf")
+        self.steps_without_image = 0  # steps acted with the prior alone: a camera had no frame in time
 
     @property
     def obs_dim(self) -> int:
         return self.agent.obs_dim
 
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.agent.config.images.cameras
+
     def reset(self) -> None:
         self.agent.reset()
 
+    def hand_state(self, state: HandState) -> None:
+        self._now = state.t
+
+    def camera(self, frame: CameraFrame) -> None:
+        if self.frames is not None:
+            self.frames.add(frame.name, frame.t, frame.data)
+
     def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
+        images = None if self.frames is None else self.frames.at(self._now)
         with self.lock, torch.no_grad():
-            a, a_bc = self.agent.act(obs, deterministic=self.deterministic)
+            if self.frames is not None and images is None:
+                self.steps_without_image += 1
+                a, a_bc = self.agent.act_prior(obs)
+            else:
+                a, a_bc = self.agent.act(obs, deterministic=self.deterministic, images=images)
         return PolicyOutput(a, a_bc)
 
     def transition(self, tr: Transition) -> None:
@@ -146,20 +183,28 @@ class OnlineLearner(LoopSink):
         self.cpus = cpus  # CPUs for the learner thread (keep it off the loop's), None: any
         self.agent, meta = load_run(policy.run_dir)  # the learner's own copy
         cfg = self.agent.config
-        self.replay = Replay(cfg.replay, self.agent.obs_dim, use_interventions=cfg.method.use_interventions)
+        img = cfg.images
+        self.replay = Replay(
+            cfg.replay, self.agent.obs_dim, cfg.method.use_interventions, img.shape if img.enabled else None
+        )
+        # with cameras: the frames each step saw, picked on the loop thread (no decoding there), decoded here
+        self.frames = FrameBuffer(img) if img.enabled else None
         if seed_replay:  # the run's demonstrations seed the demo buffer, as offline (paper app:protocol)
             demos = meta.get("demos") or meta.get("sessions") or []
             files = session_files(demos) if demos else []
             if files:
+                batch = load_transitions(files)
                 self.replay.add_transitions(
-                    load_transitions(files), demo=True, prior=self.agent.prior,
+                    batch, demo=True, prior=self.agent.prior,
                     carry=arm_carry(cfg.residual, cfg.method.learn_residual),
+                    images=transition_images(batch, img) if img.enabled else None,
                 )  # fmt: skip
         self.sync_every, self.min_rows = sync_every, min_rows
         self.updates = 0
         self.rows = 0
         self._pairer = StepPairer()
         self._pending: list[tuple[Transition, Transition]] = []
+        self._pending_frames: list[tuple[Picked, Picked]] = []  # (with cameras) per pending pair
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._gen = torch.Generator().manual_seed(seed)
@@ -178,8 +223,15 @@ class OnlineLearner(LoopSink):
     def transition(self, tr: Transition) -> None:
         pair = self._pairer.pair(tr)
         if pair is not None:
+            picked = None if self.frames is None else (self.frames.pick(pair[0].t), self.frames.pick(pair[1].t))
             with self._lock:
                 self._pending.append(pair)
+                if picked is not None:
+                    self._pending_frames.append(picked)
+
+    def camera(self, frame: CameraFrame) -> None:
+        if self.frames is not None:
+            self.frames.add(frame.name, frame.t, frame.data)
 
     # -- learner thread ---------------------------------------------------------------------------
     def start(self) -> OnlineLearner:
@@ -204,7 +256,11 @@ class OnlineLearner(LoopSink):
     def _drain(self) -> None:
         with self._lock:
             pairs, self._pending = self._pending, []
-        self.rows += add_pairs(self.replay, pairs)
+            picked, self._pending_frames = self._pending_frames, []
+        images = None
+        if self.frames is not None:
+            images = [(self.frames.images(p), self.frames.images(q)) for p, q in picked]
+        self.rows += add_pairs(self.replay, pairs, images)
 
     def _run(self) -> None:
         torch.set_num_threads(1)  # leave the other core to the loop
@@ -249,18 +305,33 @@ def transition_rows(pairs: list[tuple[Transition, Transition]]) -> dict[str, NDA
     }
 
 
-def add_pairs(replay: Replay, pairs: list[tuple[Transition, Transition]]) -> int:
+def add_pairs(
+    replay: Replay,
+    pairs: list[tuple[Transition, Transition]],
+    images: list[tuple[NDArray[np.uint8] | None, NDArray[np.uint8] | None]] | None = None,
+) -> int:
     """Route new online transitions: label 0 -> autonomous buffer, label 1 -> intervention buffer (dropped
-    when the method uses no interventions: ResFiT never sees them). -> rows taken."""
+    when the method uses no interventions: ResFiT never sees them). `images`: per pair the images at o_k and
+    o_{k+1} (an image replay's; a pair with None is left out and counted in `replay.dropped_no_image`).
+    -> rows taken."""
     if not pairs:
         return 0
-    rows = transition_rows(pairs)
+    rows: dict[str, NDArray[Any]] = transition_rows(pairs)
+    keep = np.ones(len(pairs), dtype=bool)
+    if replay.image_shape is not None:
+        if images is None or len(images) != len(pairs):
+            raise InvalidInputError(f"an image replay needs the images of each of the {len(pairs)} pairs")
+        keep = np.array([p is not None and q is not None for p, q in images], dtype=bool)
+        blank = np.zeros(replay.image_shape, dtype=np.uint8)
+        rows["images"] = np.stack([blank if p is None else p for p, _ in images])
+        rows["next_images"] = np.stack([blank if q is None else q for _, q in images])
+        replay.dropped_no_image += int((~keep).sum())
     intv = rows["label"] > 0.5
     _demo, auto, intervention = replay.buffers
-    auto.add({k: v[~intv] for k, v in rows.items()})
+    auto.add({k: v[~intv & keep] for k, v in rows.items()})
     if replay.use_interventions:
-        intervention.add({k: v[intv] for k, v in rows.items()})
-    return len(pairs)
+        intervention.add({k: v[intv & keep] for k, v in rows.items()})
+    return int(keep.sum())
 
 
 #: The parts of the residual an `AgentPolicy` can keep: the arm's 6 and the hand's 16 action dimensions.

@@ -10,6 +10,9 @@ logged takeover state"). The demonstrator's pedal is down throughout, so its i_{
 an autonomous policy would be taken over; with m_t = 1 the intervention head learned p_intv ~ 1 on the
 demonstrated states (25% of each batch), and the actor's -alpha_i p_intv term pushed it away from them.
 
+With camera images (`learning.images`), each row also holds the uint8 images at o_t and o_{t+1}; `add_transitions`
+then takes the batch's `TransitionImages` and leaves out (and counts, `Replay.dropped_no_image`) rows without them.
+
 Missing prior actions (NaN, e.g. demonstrations recorded without a policy) are filled by running the frozen prior
 over each episode in step order (with its temporal ensembling, reset per episode) when a prior is given, and
 otherwise by the executed action (a zero residual).
@@ -19,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -28,6 +31,7 @@ from torch import Tensor
 
 from learning.arm_carry import ArmCarry
 from learning.config import ReplayConfig
+from learning.images import TransitionImages
 from retarget.errors import InvalidInputError
 from teleop.record.reader import TransitionBatch
 
@@ -54,13 +58,19 @@ class Batch:
     label: Tensor  # (B,) i_t
     next_label: Tensor  # (B,) i_{t+1}
     mask: Tensor  # (B,) m_t
+    images: Tensor | None = None  # (B, C, 3, H, W) uint8 at o_t, with an image encoder (`learning.images`)
+    next_images: Tensor | None = None  # (B, C, 3, H, W) uint8 at o_{t+1}
 
     def __len__(self) -> int:
         return int(self.reward.shape[0])
 
     @staticmethod
     def cat(parts: Sequence[Batch]) -> Batch:
-        return Batch(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(Batch)})
+        def joined(name: str) -> Tensor | None:
+            got = [getattr(p, name) for p in parts]
+            return None if any(g is None for g in got) else torch.cat(got)
+
+        return Batch(**{f.name: joined(f.name) for f in fields(Batch)})  # type: ignore[arg-type]
 
 
 def prior_actions(
@@ -108,9 +118,9 @@ def prior_actions(
 
 
 class ReplayBuffer:
-    """A ring buffer of `capacity` transitions, preallocated float32 tensors."""
+    """A ring buffer of `capacity` transitions, preallocated float32 tensors (images: uint8 (C, 3, H, W) per row)."""
 
-    def __init__(self, capacity: int, obs_dim: int) -> None:
+    def __init__(self, capacity: int, obs_dim: int, image_shape: tuple[int, ...] | None = None) -> None:
         self.capacity, self.size, self._next = capacity, 0, 0
         c = capacity
         self.data = {
@@ -125,11 +135,14 @@ class ReplayBuffer:
             "next_label": torch.zeros(c),
             "mask": torch.zeros(c),
         }
+        if image_shape is not None:
+            self.data["images"] = torch.zeros(c, *image_shape, dtype=torch.uint8)
+            self.data["next_images"] = torch.zeros(c, *image_shape, dtype=torch.uint8)
 
     def __len__(self) -> int:
         return self.size
 
-    def add(self, rows: dict[str, NDArray[np.float64]]) -> None:
+    def add(self, rows: dict[str, NDArray[Any]]) -> None:
         n = len(rows["reward"])
         if n == 0:
             return
@@ -138,7 +151,7 @@ class ReplayBuffer:
             n = self.capacity
         idx = (self._next + torch.arange(n)) % self.capacity
         for k, buf in self.data.items():
-            buf[idx] = torch.as_tensor(np.asarray(rows[k]), dtype=torch.float32)
+            buf[idx] = torch.as_tensor(np.asarray(rows[k]), dtype=buf.dtype)
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
@@ -162,13 +175,21 @@ def mix_counts(batch_size: int, mix: Sequence[float], sizes: Sequence[int]) -> l
 class Replay:
     """The three buffers (demo, autonomous, intervention) and the sampling mix of `ReplayConfig`."""
 
-    def __init__(self, config: ReplayConfig, obs_dim: int, use_interventions: bool = True) -> None:
+    def __init__(
+        self,
+        config: ReplayConfig,
+        obs_dim: int,
+        use_interventions: bool = True,
+        image_shape: tuple[int, ...] | None = None,
+    ) -> None:
         self.config, self.obs_dim, self.use_interventions = config, obs_dim, use_interventions
+        self.image_shape = image_shape  # (C, 3, H, W) with an image encoder, else None
         self.buffers = (
-            ReplayBuffer(config.demo_capacity, obs_dim),
-            ReplayBuffer(config.auto_capacity, obs_dim),
-            ReplayBuffer(config.intervention_capacity, obs_dim),
+            ReplayBuffer(config.demo_capacity, obs_dim, image_shape),
+            ReplayBuffer(config.auto_capacity, obs_dim, image_shape),
+            ReplayBuffer(config.intervention_capacity, obs_dim, image_shape),
         )
+        self.dropped_no_image = 0  # rows left out for want of a camera frame (`learning.images`)
         self.mix = (config.mix[0], config.mix[1], config.mix[2] if use_interventions else 0.0)
 
     @property
@@ -181,9 +202,11 @@ class Replay:
         demo: bool | NDArray[np.bool_] = False,
         prior: PriorPolicy | None = None,
         carry: ArmCarry | None = None,
+        images: TransitionImages | None = None,
     ) -> tuple[int, int, int]:
         """Route a batch into the buffers; `demo`: all rows, or a per-row mask, are demonstrations; `carry`: the
-        filled prior actions are the bases of an increment arm residual (`prior_actions`).
+        filled prior actions are the bases of an increment arm residual (`prior_actions`); `images`: the rows'
+        camera images, required with (and only with) an image replay; rows without them are left out.
 
         Without interventions (`use_interventions` False: ResFiT), label == 1 rows of non-demo data are dropped.
         Returns the rows added per buffer."""
@@ -192,8 +215,17 @@ class Replay:
             return 0, 0, 0
         if batch.obs.shape[1] != self.obs_dim:
             raise InvalidInputError(f"replay holds obs of dim {self.obs_dim}, the batch has {batch.obs.shape[1]}")
-        a_bc, a_bc_next = prior_actions(batch, prior, carry)
-        rows = {
+        if (images is None) != (self.image_shape is None):
+            raise InvalidInputError(
+                "replay: images are required by an image replay and refused by a state one "
+                f"(this replay's image shape {self.image_shape}, images given: {images is not None})"
+            )
+        if images is not None and (images.images.shape[1:] != self.image_shape or len(images.ok) != n):
+            raise InvalidInputError(
+                f"replay: images of shape {images.images.shape} for {n} rows of (C, 3, H, W) {self.image_shape}"
+            )
+        a_bc, a_bc_next = prior_actions(batch, prior, carry)  # (on every row: the prior's ensembling runs in order)
+        rows: dict[str, NDArray[Any]] = {
             "obs": batch.obs,
             "action": batch.action,
             "prior_action": a_bc,
@@ -207,10 +239,16 @@ class Replay:
         }
         is_demo = np.broadcast_to(np.asarray(demo, dtype=bool), (n,))
         rows["mask"] = np.where(is_demo, 0.0, batch.mask)  # (no takeover supervision from demonstrations)
+        keep = np.ones(n, dtype=bool)
+        if images is not None:
+            rows["images"], rows["next_images"] = images.images, images.next_images
+            keep = images.ok
+            self.dropped_no_image += int((~keep).sum())
         intv = ~is_demo & (batch.label > 0.5)
         where = [is_demo, ~is_demo & ~intv, intv if self.use_interventions else np.zeros(n, bool)]
         added = []
         for buf, sel in zip(self.buffers, where, strict=True):
+            sel = sel & keep
             buf.add({k: v[sel] for k, v in rows.items()})
             added.append(int(sel.sum()))
         return added[0], added[1], added[2]

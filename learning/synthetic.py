@@ -56,5 +56,6 @@ def synthetic_batch(episodes: int = 8, steps: int = 40, seed: int = 0, label_ava
     return TransitionBatch(
         obs=f("obs"), action=f("action"), prior_action=f("prior"), reward=f("r"), done=f("d"), label=f("i"),
         next_label=f("i1"), mask=f("m"), next_obs=f("obs1"), episode=np.asarray(rows["ep"], dtype=np.int64),
-        step=np.asarray(rows["k"], dtype=np.int64), episodes=tuple((f"synthetic-{seed}", e) for e in range(episodes)),
+        step=np.asarray(rows["k"], dtype=np.int64), t=0.05 * f("k"), next_t=0.05 * (f("k") + 1),
+        episodes=tuple((f"synthetic-{seed}", e) for e in range(episodes)),
     )  # fmt: skip

@@ -255,7 +255,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         raise WhirlError("whirl train needs --sessions DIR and --output RUN (or the `prior` subcommand)")
     out = train(
         a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
-        precision=a.precision,
+        precision=a.precision, cameras=tuple(c for c in (a.cameras or "").split(",") if c),
     )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
@@ -533,6 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--precision", choices=["auto", "bf16", "fp32"], default="auto",
         help="the learner's matmuls (auto: bf16 compute copies only with hardware bf16, AMX / AVX-512 BF16)",
+    )  # fmt: skip
+    tr.add_argument(
+        "--cameras", metavar="NAMES",
+        help="the critic encoder also sees these recorded camera streams, e.g. wrist,front (default: the state alone)",
     )  # fmt: skip
     tr.add_argument("--output", help="run folder")
     tr.set_defaults(func=_cmd_train, train_command=None)

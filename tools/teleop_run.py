@@ -100,9 +100,19 @@ def _check_policy_observations(policy: Policy, config: TeleopRunConfig, task_sta
         )
 
 
+def _policy_cameras(policy: Policy, devices: DevicesConfig) -> DevicesConfig:
+    """`devices` with the cameras a trained run's encoder sees (`learning.images`) added: they must render (no
+    longer optional), and the recorder then records them too."""
+    need: tuple[str, ...] = getattr(policy, "cameras", ())
+    if not need:
+        return devices
+    return replace(devices, cameras=tuple(dict.fromkeys(devices.cameras + need)), cameras_optional=False)
+
+
 def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopReport:
     task = task_spec(config.task)
     policy, learner = _policy(config, task)
+    config = replace(config, devices=_policy_cameras(policy, config.devices))
     if learner is not None:
         sink = learner if sink is None else TeeSink(sink, learner)
     if isinstance(policy, LoopSink):  # it follows what was executed (learning.online.RunPolicy)
@@ -159,6 +169,8 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         report = replace(
             report, counters=report.counters | {"learner_updates": learner.updates, "learner_rows": learner.rows}
         )
+    if getattr(policy, "frames", None) is not None:  # a policy that sees cameras: the steps it had no frame
+        report = replace(report, counters=report.counters | {"steps_without_image": policy.steps_without_image})  # type: ignore[attr-defined]
     if config.record is not None:
         report = replace(report, recording=str(recorder_path))
     return report

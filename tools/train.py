@@ -21,7 +21,8 @@ import torch
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
-from learning.config import LearnerConfig, PriorConfig, method_config
+from learning.config import ImageConfig, LearnerConfig, PriorConfig, method_config
+from learning.images import transition_images
 from learning.precision import resolve_bf16
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
@@ -98,18 +99,25 @@ def train(
     log_every: int = 50,
     prior_steps: int | None = None,
     precision: str = "auto",
+    cameras: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
     kind "demonstration"; their successful episodes); else the sessions themselves. `precision`: the
-    learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`)."""
+    learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`). `cameras`: the
+    critic encoder also sees these recorded camera streams (`learning.images`; every session, demonstrations
+    included, must hold them); a resumed run keeps the cameras it was started with."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
     run = Path(output)
     _check_run_folder(run, method, resume)
     torch.manual_seed(seed)
     run.mkdir(parents=True, exist_ok=True)
-    config = dataclasses.replace(method_config(method), seed=seed, bf16=resolve_bf16(precision))
+    config = dataclasses.replace(
+        method_config(method), seed=seed, bf16=resolve_bf16(precision), images=ImageConfig(cameras=tuple(cameras))
+    )
+    if resume:
+        config = dataclasses.replace(config, images=_run_images(run, config.images))
     only_successes: tuple[str, ...] | None = None
     meta: dict[Path, dict[str, Any]] = {}  # (each file's metadata read once)
     if not demos:
@@ -145,13 +153,22 @@ def train(
         agent.load(ckpt)  # (a truncated or foreign checkpoint raises CheckpointError; saves are atomic)
         start = agent.updates  # the checkpoint is the one record of progress (progress.json is for people)
     _trim_metrics(run / "metrics.jsonl", start)
-    replay = Replay(config.replay, data.obs.shape[1], use_interventions=config.method.use_interventions)
+    img = config.images
+    replay = Replay(
+        config.replay, data.obs.shape[1], config.method.use_interventions, img.shape if img.enabled else None
+    )
     carry = arm_carry(config.residual, config.method.learn_residual)  # (bases of an increment arm residual)
+    images = (lambda b: transition_images(b, img)) if img.enabled else (lambda b: None)
     if demos:
-        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry)
-        replay.add_transitions(data, demo=False, prior=prior, carry=carry)
+        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=images(demo_batch))
+        replay.add_transitions(data, demo=False, prior=prior, carry=carry, images=images(data))
     else:
-        replay.add_transitions(data, demo=True, prior=prior, carry=carry)
+        replay.add_transitions(data, demo=True, prior=prior, carry=carry, images=images(data))
+    if sum(replay.sizes) == 0:
+        raise InvalidInputError(
+            f"no transition of {len(data)} has a frame of every camera {list(img.cameras)} within "
+            f"{img.max_age_s} s before it: nothing to train on"
+        )
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
@@ -172,7 +189,28 @@ def train(
     print(file=sys.stderr)
     agent.save(ckpt)
     write_text_atomic(run / "progress.json", json.dumps({"step": steps}))
-    return {"run": str(run), "steps": steps, "transitions": len(data), "last": last}
+    out: dict[str, Any] = {"run": str(run), "steps": steps, "transitions": len(data), "last": last}
+    if img.enabled:
+        out |= {"cameras": list(img.cameras), "dropped_no_image": replay.dropped_no_image}
+    return out
+
+
+def _run_images(run: Path, given: ImageConfig) -> ImageConfig:
+    """The image config a run folder was started with (a resumed run keeps it); `given` where it has none."""
+    try:
+        held = json.loads((run / "config.json").read_text())["learner"].get("images")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return given
+    if not isinstance(held, dict):
+        return given
+    if given.enabled and tuple(held.get("cameras", ())) != given.cameras:
+        raise ConfigError(
+            f"{run} was trained with cameras {held.get('cameras')}: resume it with those, not {list(given.cameras)}"
+        )
+    try:
+        return ImageConfig(**held)
+    except TypeError as exc:
+        raise ConfigError(f"{run / 'config.json'}: unreadable image config {held}: {exc}") from None
 
 
 def _trim_metrics(path: Path, step: int) -> None:

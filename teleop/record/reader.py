@@ -135,6 +135,8 @@ class TransitionBatch:
     next_obs: NDArray[np.float64]  # (N, D)
     episode: NDArray[np.int64]  # (N,) index into `episodes`
     step: NDArray[np.int64]  # (N,)
+    t: NDArray[np.float64]  # (N,) [s] loop time of o_k (aligns camera frames, `learning.images`)
+    next_t: NDArray[np.float64]  # (N,) [s] loop time of o_{k+1}
     episodes: tuple[tuple[str, int], ...]  # (session path, episode index) per episode id
 
     def __len__(self) -> int:
@@ -185,13 +187,13 @@ def load_transitions(
                 rows.append((
                     a["obs"], a["action"], nan22 if prior is None else prior, b["reward"], float(b["done"]),
                     a["label"], b["label"], float(a["label_available"] and b["label_available"]), b["obs"],
-                    eid, a["step"],
+                    eid, a["step"], a["t"], b["t"],
                 ))  # fmt: skip
     if not rows:
         z = np.zeros((0,))
         return TransitionBatch(
             np.zeros((0, 0)), np.zeros((0, 22)), np.zeros((0, 22)), z, z, z, z, z, np.zeros((0, 0)),
-            np.zeros(0, np.int64), np.zeros(0, np.int64), tuple(episodes),
+            np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, tuple(episodes),
         )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     return TransitionBatch(
@@ -206,5 +208,7 @@ def load_transitions(
         next_obs=np.asarray(cols[8], dtype=np.float64),
         episode=np.asarray(cols[9], dtype=np.int64),
         step=np.asarray(cols[10], dtype=np.int64),
+        t=np.asarray(cols[11], dtype=np.float64),
+        next_t=np.asarray(cols[12], dtype=np.float64),
         episodes=tuple(episodes),
     )
