@@ -135,6 +135,8 @@ class WhirlAgent:
         )  # (22,) [m | rad] per unit of residual feature
         feat = 2 * ACTION_DIM
         self.encoder = Encoder(obs_dim, wm.latent_dim, ac.encoder_hidden, config.images)
+        if self.encoder.images is not None:
+            self.encoder.images.bf16 = config.bf16  # (its target copy below inherits it)
         self.critic = QEnsemble(wm.latent_dim, feat, ac.critic_hidden)
         self.actor = ResidualActor(wm.latent_dim, W_t, ac, res, self.bc_norm)
         self.world_model = WorldModel(wm.latent_dim, feat, wm)

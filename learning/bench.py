@@ -7,8 +7,8 @@ process-CPU-time rate of the update as training runs it (whirl: the world model'
 concurrent with the actor-critic step). A second pass runs the same gradients serially on one Python thread
 (`serial_p50_ms`) and times the shares of one update -- forward (all losses), backward, optimiser step + target
 update -- and a third, instrumented serial pass each part's share: the low-precision weight casts, encoder
-(3 calls), actor (2), world model, critic, target critic, the loss arithmetic ("losses"), backward and optimiser.
-The world model's share of a serial whirl update is also given as `1 - t(residual_rl) / t(whirl)` (the two
+(3 calls; with `cameras`, its image trunks included), actor (2), world model, critic, target critic, the loss
+arithmetic ("losses"), backward and optimiser. The world model's share of a serial whirl update is also given as `1 - t(residual_rl) / t(whirl)` (the two
 differ only by the world model pathway).
 """
 
@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from learning.agent import WhirlAgent
-from learning.config import LearnerConfig, method_config
+from learning.config import ImageConfig, LearnerConfig, method_config
+from learning.images import TransitionImages
 from learning.precision import cpu_capability, cpu_model, native_bf16
 from learning.replay import Batch, Replay
 from learning.synergy import fit_synergies
@@ -103,12 +104,18 @@ def _timed_parts(agent: WhirlAgent, acc: dict[str, float]) -> Iterator[None]:
         del agent._low_precision
 
 
-def _time_method(name: str, steps: int, warmup: int, bf16: bool, seed: int) -> dict[str, Any]:
+def _time_method(name: str, steps: int, warmup: int, bf16: bool, seed: int, cameras: int = 0) -> dict[str, Any]:
     data = synthetic_batch(episodes=12, steps=50, seed=seed)
-    cfg = method_config(name, LearnerConfig(bf16=bf16, seed=seed))
+    img = ImageConfig(cameras=tuple(f"camera{i}" for i in range(cameras)))
+    cfg = method_config(name, LearnerConfig(bf16=bf16, seed=seed, images=img))
     agent = WhirlAgent(cfg, OBS_DIM, fit_synergies(data, cfg.residual.synergies))
-    replay = Replay(cfg.replay, OBS_DIM, use_interventions=cfg.method.use_interventions)
-    replay.add_transitions(data, demo=data.episode < 3)
+    replay = Replay(cfg.replay, OBS_DIM, cfg.method.use_interventions, img.shape if cameras else None)
+    images = None
+    if cameras:  # noise images: the encoder's cost does not depend on what they show
+        rng = np.random.default_rng(seed)
+        pix = lambda: rng.integers(0, 256, (len(data), *img.shape), dtype=np.uint8)  # noqa: E731
+        images = TransitionImages(pix(), pix(), np.ones(len(data), dtype=bool))
+    replay.add_transitions(data, demo=data.episode < 3, images=images)
     gen = torch.Generator().manual_seed(seed)
     batches = [replay.sample(generator=gen) for _ in range(8)]
     for i in range(warmup):
@@ -174,11 +181,15 @@ def run_bench(
     precisions: Sequence[bool] | None = None,
     methods: Sequence[str] = ("whirl", "residual_rl"),
     seed: int = 0,
+    cameras: int = 0,
 ) -> dict[str, Any]:
     """{"runs": [{threads, bf16, precision, method: {...}, wm_share}], "best": the fastest whirl run, ...}.
 
     `precisions` (bf16 flags) None: bf16 and fp32 where the CPU has hardware bf16, else fp32 alone (emulated bf16
-    is ~60x slower: `learning.precision`)."""
+    is ~60x slower: `learning.precision`). `cameras` > 0: the critic encoder also sees that many camera images
+    (`learning.images` at its default size), noise images in replay."""
+    if not 0 <= cameras <= 4:
+        raise ConfigError(f"cameras must be 0 (the state alone) to 4, got {cameras}")
     if steps < 1 or warmup < 0 or not threads or min(threads) < 1:
         raise ConfigError(f"steps must be >= 1, warmup >= 0 and threads >= 1, got {steps}, {warmup}, {tuple(threads)}")
     if precisions is None:
@@ -191,7 +202,7 @@ def run_bench(
             for bf16 in precisions:
                 run: dict[str, Any] = {"threads": n, "bf16": bf16, "precision": "bf16" if bf16 else "fp32"}
                 for m in methods:
-                    run[m] = _time_method(m, steps, warmup, bf16, seed)
+                    run[m] = _time_method(m, steps, warmup, bf16, seed, cameras)
                 if "whirl" in run and "residual_rl" in run:
                     run["wm_share"] = 1.0 - run["residual_rl"]["serial_p50_ms"] / run["whirl"]["serial_p50_ms"]
                 runs.append(run)
@@ -203,6 +214,8 @@ def run_bench(
         "runs": runs,
         "best": best,
         "batch_size": LearnerConfig().replay.batch_size,
+        "cameras": cameras,
+        "image_size": [ImageConfig().height, ImageConfig().width] if cameras else None,
         "steps": steps,
         "cpus": os.cpu_count(),
         "torch": torch.__version__,

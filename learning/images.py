@@ -19,6 +19,7 @@ replay row (o_t and o_{t+1}), so the paper's 15.5k replay rows take about 0.9 GB
 from __future__ import annotations
 
 import base64
+import itertools
 import math
 import threading
 from collections import deque
@@ -206,8 +207,9 @@ class FrameBuffer:
 class ImageEncoder(nn.Module):
     """phi: uint8 images (B, C, 3, H, W) -> features (B, C * features) in (-1, 1).
 
-    Each camera has its own trunk; the C trunks run as one grouped convolution per layer (groups = C) and one
-    batched matmul for the C linear maps, not a loop over cameras."""
+    Each camera has its own conv trunk, its input in channels-last layout (and under bf16 autocast with `bf16`); the C
+    linear maps are one batched matmul. (One grouped convolution for all cameras was measured 2-3x slower on
+    CPU, fp32 and bf16, than a trunk per camera: at B 128, 2 cameras of 60 x 80, forward + backward 104 vs 47 ms.)"""
 
     def __init__(self, config: ImageConfig) -> None:
         super().__init__()
@@ -215,41 +217,47 @@ class ImageEncoder(nn.Module):
             raise ConfigError("ImageEncoder needs at least one camera (ImageConfig.cameras)")
         self.config = config
         n, h, w = len(config.cameras), config.height, config.width
-        c_in = 3
-        convs = []
-        for c in config.channels:
-            convs.append(nn.Conv2d(n * c_in, n * c, 3, stride=2, padding=1, groups=n))
-            c_in, h, w = c, (h + 1) // 2, (w + 1) // 2
-        self.convs = nn.ModuleList(convs)
-        self.flat = c_in * h * w
+        chans = (3, *config.channels)
+        self.trunks = nn.ModuleList(
+            nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in itertools.pairwise(chans))
+            for _ in range(n)
+        )
+        for _ in config.channels:
+            h, w = (h + 1) // 2, (w + 1) // 2
+        self.flat = chans[-1] * h * w
         bound = 1.0 / math.sqrt(self.flat)
         self.proj_w = nn.Parameter(torch.empty(n, self.flat, config.features).uniform_(-bound, bound))
         self.proj_b = nn.Parameter(torch.empty(n, 1, config.features).uniform_(-bound, bound))
         self.out_dim = n * config.features
+        self.bf16 = False  # the conv trunks under bf16 autocast (set by the agent with `LearnerConfig.bf16`)
 
     def forward(self, images: Tensor) -> Tensor:
-        B, n = images.shape[0], len(self.config.cameras)
-        x = images.reshape(B, n * 3, self.config.height, self.config.width).float().div_(255.0).sub_(0.5)
-        for conv in self.convs:
-            x = F.relu(conv(x), inplace=True)
-        f = torch.baddbmm(self.proj_b, x.reshape(B, n, self.flat).transpose(0, 1), self.proj_w)  # (n, B, feat)
+        B = images.shape[0]
+        flat = []
+        for c, trunk in enumerate(self.trunks):
+            x = images[:, c].float().div_(255.0).sub_(0.5).contiguous(memory_format=torch.channels_last)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                for conv in trunk:
+                    x = F.relu(conv(x), inplace=True)
+            flat.append(x.float().reshape(B, self.flat))
+        f = torch.baddbmm(self.proj_b, torch.stack(flat), self.proj_w)  # (C, B, features)
         f = torch.tanh(F.layer_norm(f, (self.config.features,)))
         return f.transpose(0, 1).reshape(B, self.out_dim)
 
 
 def random_shift(images: Tensor, pad: int, generator: torch.Generator | None = None) -> Tensor:
     """DrQ's augmentation: each image (B, C, 3, H, W) translated by an integer (dy, dx) in [-pad, pad]^2, the
-    border replicated (the same as padding by `pad` with edge pixels and cropping H x W at a random corner)."""
+    border replicated (the same as padding by `pad` with edge pixels and cropping H x W at a random corner).
+    One gather over the flattened pixels (per image a (H W,) source index), not a loop over images."""
     if pad <= 0:
         return images
     B, C, _, H, W = images.shape
-    off = torch.randint(-pad, pad + 1, (2, B * C, 1), generator=generator)
-    rows = (torch.arange(H).view(1, H) + off[0]).clamp_(0, H - 1)  # (B C, H)
-    cols = (torch.arange(W).view(1, W) + off[1]).clamp_(0, W - 1)  # (B C, W)
-    flat = images.reshape(B * C, 3, H, W)
-    idx = torch.arange(B * C).view(-1, 1, 1)
-    out = flat[idx, :, rows.unsqueeze(2), cols.unsqueeze(1)]  # (B C, H, W, 3): the advanced dims come first
-    return out.permute(0, 3, 1, 2).reshape(B, C, 3, H, W)
+    n = B * C
+    off = torch.randint(-pad, pad + 1, (2, n, 1), generator=generator)
+    rows = (torch.arange(H).view(1, H) + off[0]).clamp_(0, H - 1)  # (n, H) source row of each output row
+    cols = (torch.arange(W).view(1, W) + off[1]).clamp_(0, W - 1)  # (n, W)
+    src = (rows.unsqueeze(2) * W + cols.unsqueeze(1)).view(n, 1, H * W).expand(n, 3, H * W)
+    return torch.gather(images.reshape(n, 3, H * W), 2, src).view(B, C, 3, H, W)
 
 
 __all__ = [

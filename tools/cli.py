@@ -274,7 +274,7 @@ def _cmd_bench_learner(a: argparse.Namespace) -> int:
     from tools.train import bench_learner, compare_bench, format_bench
 
     base = read_baseline(a.compare, "learner", ("runs",))
-    result = bench_learner(a.steps, a.precision)
+    result = bench_learner(a.steps, a.precision, a.cameras)
     print(format_bench(result))
     return _bench_outputs(a, "learner", result, base, compare_bench)
 
@@ -438,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision", choices=["auto", "both", "bf16", "fp32"], default="auto",
         help="auto: fp32, and bf16 where the CPU has it in hardware (emulated bf16 is ~60x slower)",
     )  # fmt: skip
+    bln.add_argument(
+        "--cameras", type=int, default=0, help="the critic encoder also sees N camera images (learning.images)"
+    )
     bln.add_argument("--json", help="write the result JSON here")
     _baseline_args(bln, "learner")
     bln.set_defaults(func=_cmd_bench_learner)

@@ -229,16 +229,16 @@ def _trim_metrics(path: Path, step: int) -> None:
     write_text_atomic(path, "".join(kept))
 
 
-def bench_learner(steps: int = 100, precision: str = "auto") -> dict[str, Any]:
+def bench_learner(steps: int = 100, precision: str = "auto", cameras: int = 0) -> dict[str, Any]:
     """`precision` "auto": the precisions this CPU computes natively (fp32; bf16 too with AMX / AVX-512 BF16);
-    "both", "bf16" or "fp32" to choose."""
+    "both", "bf16" or "fp32" to choose. `cameras`: the critic encoder also sees that many camera images."""
     from learning.bench import run_bench
 
     choices = {"auto": None, "both": (True, False), "bf16": (True,), "fp32": (False,)}
     if precision not in choices:
         raise ConfigError(f"precision must be one of {tuple(choices)}, got {precision!r}")
     precisions = choices[precision]
-    return run_bench(steps=steps, precisions=precisions)
+    return run_bench(steps=steps, precisions=precisions, cameras=cameras)
 
 
 def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
@@ -248,6 +248,9 @@ def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     def key(run: dict[str, Any]) -> tuple[int, str]:
         return int(run["threads"]), str(run.get("precision", "bf16" if run.get("bf16") else "fp32"))
 
+    cams, base_cams = current.get("cameras", 0), baseline.get("cameras", 0)
+    if cams != base_cams:
+        return f"comparison with baseline: not comparable (cameras {cams} here, {base_cams} in the baseline)"
     base = {key(r): r for r in baseline["runs"]}
     lines = ["comparison with baseline (current / baseline):"]
     for run in current["runs"]:
@@ -266,6 +269,9 @@ def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
 
 def format_bench(r: dict[str, Any]) -> str:
     lines = [f"cpu {r.get('cpu', '?')} ({r.get('cpu_capability', '?')}), hardware bf16: {r.get('native_bf16', '?')}"]
+    if r.get("cameras"):
+        h, w = r["image_size"]
+        lines.append(f"the critic encoder sees {r['cameras']} camera image(s) of {w} x {h} px")
     for run in r["runs"]:
         parts = []
         for m in ("whirl", "residual_rl"):
@@ -280,5 +286,6 @@ def format_bench(r: dict[str, Any]) -> str:
             f"best whirl: {b['whirl']['updates_per_s']:.1f} upd/s (threads {b['threads']}, bf16 {b['bf16']}); "
             f"forward {100 * sh['forward']:.0f}%, backward {100 * sh['backward']:.0f}%, optimizer "
             f"{100 * sh['optimizer']:.0f}%; world model {100 * b.get('wm_share', float('nan')):.0f}% of an update"
+            + (f"; encoder forwards {100 * b['whirl']['parts']['encoder']:.0f}%" if r.get("cameras") else "")
         )
     return "\n".join(lines)
