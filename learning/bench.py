@@ -8,8 +8,8 @@ concurrent with the actor-critic step). A second pass runs the same gradients se
 (`serial_p50_ms`) and times the shares of one update -- forward (all losses), backward, optimiser step + target
 update -- and a third, instrumented serial pass each part's share: the low-precision weight casts, encoder
 (3 calls; with `cameras`, its image trunks included), actor (2), world model, critic, target critic, the loss
-arithmetic ("losses"), backward and optimiser. The world model's share of a serial whirl update is also given as `1 - t(residual_rl) / t(whirl)` (the two
-differ only by the world model pathway).
+arithmetic ("losses"), backward and optimiser. The world model's share of a serial whirl update is also given
+as `1 - t(residual_rl) / t(whirl)` (the two differ only by the world model pathway).
 """
 
 from __future__ import annotations
