@@ -237,7 +237,7 @@ class ImageEncoder(nn.Module):
         for c, trunk in enumerate(self.trunks):
             x = images[:, c].float().div_(255.0).sub_(0.5).contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-                for conv in trunk:  # type: ignore[attr-defined]  (a ModuleList of Conv2d)
+                for conv in trunk:  # type: ignore[attr-defined]
                     x = F.relu(conv(x), inplace=True)
             flat.append(x.float().reshape(B, self.flat))
         f = torch.baddbmm(self.proj_b, torch.stack(flat), self.proj_w)  # (C, B, features)
