@@ -38,7 +38,7 @@ def test_bench_measures_only_hardware_precisions_by_default(monkeypatch) -> None
     from tools.train import bench_learner
 
     seen: list[object] = []
-    monkeypatch.setattr("learning.bench.run_bench", lambda steps, precisions: seen.append(precisions) or {})
+    monkeypatch.setattr("learning.bench.run_bench", lambda steps, precisions, cameras: seen.append(precisions) or {})
     bench_learner(1)
     bench_learner(1, "both")
     assert seen == [None, (True, False)]

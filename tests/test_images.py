@@ -1,0 +1,308 @@
+"""The image encoder option of the learner (`learning.images`): config, decoding, alignment, encoder, replay,
+gradients, the live frame buffer, and (where headless GL exists) the whole path: record with the simulator's
+cameras, `whirl train --cameras`, the trained run driving the loop and learning online."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from learning.agent import WhirlAgent
+from learning.config import ImageConfig, LearnerConfig, method_config
+from learning.images import (
+    FrameBuffer,
+    FrameDecoder,
+    ImageEncoder,
+    TransitionImages,
+    frame_before,
+    random_shift,
+)
+from learning.replay import Replay
+from learning.synergy import fit_synergies
+from learning.synthetic import OBS_DIM, synthetic_batch
+from retarget.errors import ConfigError, InvalidInputError
+
+simplejpeg = pytest.importorskip("simplejpeg")
+
+CAMS = ImageConfig(cameras=("wrist", "front"))
+
+
+def _jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
+    return simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=quality, colorspace="RGB")
+
+
+def _smooth_image(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A smooth colour image (JPEG keeps it within a few levels)."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w] / max(h, w)
+    a = rng.uniform(0.5, 2.0, (3, 2))
+    chans = [127 + 100 * np.sin(2 * np.pi * (a[c, 0] * x + a[c, 1] * y)) for c in range(3)]
+    return np.stack(chans, axis=-1).astype(np.uint8)
+
+
+# --- config --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"cameras": ("wrist", "wrist")}, "cameras must be distinct"),
+        ({"cameras": ("",)}, "cameras must be stream names"),
+        ({"cameras": ("/camera/wrist",)}, "cameras must be stream names"),
+        ({"height": 8}, r"height must be an int in \[16, 512\] px, got 8"),
+        ({"width": 60.5}, r"width must be an int in \[16, 512\] px"),
+        ({"channels": ()}, "channels must be 1 to 256 per layer, at least one layer"),
+        ({"features": 0}, r"features must be in \[1, 1024\]"),
+        ({"shift_px": 20}, r"shift_px must be in \[0, 16\] px, got 20"),
+        ({"max_age_s": float("nan")}, r"max_age_s must be in \(0, 5\] s"),
+    ],
+)
+def test_image_config_refuses_bad_values(kwargs, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        ImageConfig(**kwargs)
+
+
+def test_image_config_defaults_and_json_round_trip() -> None:
+    assert not ImageConfig().enabled and LearnerConfig().images == ImageConfig()  # the state vector by default
+    assert CAMS.shape == (2, 3, 60, 80)
+    import dataclasses
+
+    back = ImageConfig(**json.loads(json.dumps(dataclasses.asdict(CAMS))))  # (lists back to tuples)
+    assert back == CAMS
+    with pytest.raises(ConfigError, match="needs at least one camera"):
+        ImageEncoder(ImageConfig())
+
+
+# --- decoding and alignment ----------------------------------------------------------------------------------
+def test_decoder_halves_the_simulator_frames_and_scales_others() -> None:
+    src = _smooth_image(120, 160)
+    dec = FrameDecoder(60, 80)
+    out = dec(_jpeg(src))
+    assert out.shape == (3, 60, 80) and out.dtype == np.uint8
+    ref = src.reshape(60, 2, 80, 2, 3).mean(axis=(1, 3)).transpose(2, 0, 1)  # the 2 x 2 box average
+    assert np.abs(out.astype(float) - ref).mean() < 4.0
+    big = dec(_jpeg(_smooth_image(480, 640, seed=1)))  # RealSense size: DCT-scaled 1/8 to exactly 80 x 60
+    assert big.shape == (3, 60, 80)
+    odd = FrameDecoder(60, 80)(_jpeg(_smooth_image(100, 100, seed=2)))  # no exact scale: nearest sampling
+    assert odd.shape == (3, 60, 80)
+    with pytest.raises(InvalidInputError, match="not a decodable JPEG"):
+        dec(b"\xff\xd8 not a jpeg")
+
+
+def test_frame_before_is_the_newest_frame_strictly_before() -> None:
+    frame_t = np.array([0.0, 1 / 30, 2 / 30, 1.0])
+    t = np.array([0.0, 1 / 30, 0.05, 0.5, 1.0 + 1e-6, 1.3])
+    # t = 0: no frame before; 1/30: the frame at 0 (the one on the tick is not delivered yet); 0.5: 0.43 s old
+    np.testing.assert_array_equal(frame_before(frame_t, t, 0.2), [-1, 0, 1, -1, 3, -1])
+    rng = np.random.default_rng(0)
+    ft = np.sort(rng.uniform(0, 10, 300))
+    q = rng.uniform(0, 10, 500)
+    j = frame_before(ft, q, 5.0)
+    for qi, ji in zip(q, j, strict=True):  # brute force: the last frame time < q within 5 s
+        before = np.flatnonzero((ft < qi) & (qi - ft <= 5.0))
+        assert ji == (before[-1] if len(before) else -1)
+
+
+def test_random_shift_is_a_replicate_padded_crop() -> None:
+    g = torch.Generator().manual_seed(3)
+    x = torch.randint(0, 256, (4, 2, 3, 12, 16), dtype=torch.uint8)
+    out = random_shift(x, 3, torch.Generator().manual_seed(3))
+    assert out.shape == x.shape and out.dtype == torch.uint8
+    off = torch.randint(-3, 4, (2, 8, 1), generator=g)  # the same draw
+    padded = F.pad(x.reshape(8, 3, 12, 16).float(), (3, 3, 3, 3), mode="replicate")
+    for i in range(8):
+        dy, dx = int(off[0, i]) + 3, int(off[1, i]) + 3
+        np.testing.assert_array_equal(out.reshape(8, 3, 12, 16)[i].numpy(), padded[i, :, dy : dy + 12, dx : dx + 16])
+    assert torch.equal(random_shift(x, 0), x)
+
+
+def test_frame_buffer_picks_like_training_and_drops_a_bad_frame() -> None:
+    cfg = ImageConfig(cameras=("wrist",), max_age_s=0.1)
+    buf = FrameBuffer(cfg)
+    assert buf.at(1.0) is None  # nothing yet
+    a, b = _smooth_image(120, 160, 4), _smooth_image(120, 160, 5)
+    buf.add("wrist", 1.00, _jpeg(a))
+    buf.add("front", 1.01, _jpeg(b))  # a camera the encoder does not see: ignored
+    assert buf.at(1.00) is None  # strictly before t
+    img = buf.at(1.05)
+    assert img is not None and img.shape == (1, 3, 60, 80)
+    np.testing.assert_array_equal(img[0], FrameDecoder(60, 80)(_jpeg(a)))
+    assert buf.at(1.2) is None  # 0.2 s old > max_age_s
+    buf.add("wrist", 1.06, b"garbage")
+    assert buf.at(1.07) is None and buf.bad_frames == 1  # dropped and counted once ...
+    img2 = buf.at(1.07)  # ... then the frame before it serves
+    assert img2 is not None and np.array_equal(img2, img)
+
+
+# --- the encoder and the agent -------------------------------------------------------------------------------
+def test_each_camera_has_its_own_features() -> None:
+    torch.manual_seed(0)
+    enc = ImageEncoder(CAMS)
+    x = torch.randint(0, 256, (5, *CAMS.shape), dtype=torch.uint8)
+    f = enc(x)
+    assert f.shape == (5, 2 * CAMS.features) and f.abs().max() < 1
+    y = x.clone()
+    y[:, 1] = 255 - y[:, 1]  # change only the second camera's images
+    g = enc(y)
+    k = CAMS.features
+    assert torch.equal(f[:, :k], g[:, :k]) and not torch.allclose(f[:, k:], g[:, k:])
+    enc.bf16 = True  # bf16 autocast over the conv trunks: close to fp32
+    assert (enc(x) - f).abs().max() < 0.1
+
+
+def _image_replay(cfg: LearnerConfig, seed: int = 0) -> tuple[Replay, WhirlAgent]:
+    data = synthetic_batch(episodes=6, steps=30, seed=seed)
+    agent = WhirlAgent(cfg, OBS_DIM, fit_synergies(data, cfg.residual.synergies))
+    replay = Replay(cfg.replay, OBS_DIM, cfg.method.use_interventions, cfg.images.shape)
+    n = len(data)
+    rows = np.arange(n)
+    images = np.broadcast_to((rows % 251).astype(np.uint8)[:, None, None, None, None], (n, *cfg.images.shape))
+    ok = rows % 10 != 0  # every tenth row has no frame
+    replay.add_transitions(data, demo=data.episode < 2, images=TransitionImages(images.copy(), images.copy(), ok))
+    assert replay.dropped_no_image == int((~ok).sum()) and sum(replay.sizes) == int(ok.sum())
+    return replay, agent
+
+
+def test_image_replay_keeps_images_with_their_rows_and_refuses_mismatches() -> None:
+    cfg = method_config("whirl", LearnerConfig(images=CAMS))
+    replay, _ = _image_replay(cfg)
+    b = replay.sample(generator=torch.Generator().manual_seed(0))
+    assert b.images is not None and b.next_images is not None and b.images.dtype == torch.uint8
+    data = synthetic_batch(episodes=6, steps=30, seed=0)
+    row = {tuple(np.round(o, 5)): i for i, o in enumerate(data.obs.astype(np.float32))}
+    for o, img in zip(b.obs.numpy(), b.images, strict=True):
+        i = row[tuple(np.round(o, 5))]
+        assert i % 10 != 0 and int(img[0, 0, 0, 0]) == i % 251  # the row's own image; no dropped row
+    state = Replay(cfg.replay, OBS_DIM)
+    zeros = np.zeros((len(data), *CAMS.shape), np.uint8)
+    imgs = TransitionImages(zeros, zeros, np.ones(len(data), bool))
+    with pytest.raises(InvalidInputError, match="images are required by an image replay and refused by a state one"):
+        state.add_transitions(data, images=imgs)
+    with pytest.raises(InvalidInputError, match="images are required"):
+        replay.add_transitions(data)
+    small = ImageConfig(cameras=("wrist",))
+    blank = np.zeros((len(data), *small.shape), np.uint8)
+    wrong = TransitionImages(blank, blank, np.ones(len(data), bool))
+    with pytest.raises(InvalidInputError, match=r"images of shape \(180, 1, 3, 60, 80\)"):
+        replay.add_transitions(data, images=wrong)
+
+
+def test_gradients_reach_the_image_trunks_from_the_critic_only() -> None:
+    cfg = method_config("whirl", LearnerConfig(images=CAMS, seed=1))
+    replay, agent = _image_replay(cfg)
+    b = replay.sample(generator=torch.Generator().manual_seed(1))
+    terms, _ = agent.loss_terms(b)
+    trunk = list(agent.encoder.images.parameters())  # type: ignore[union-attr]
+
+    def grads(loss: torch.Tensor) -> list[torch.Tensor | None]:
+        return list(torch.autograd.grad(loss, trunk, retain_graph=True, allow_unused=True))
+
+    assert all(g is not None and torch.isfinite(g).all() for g in grads(terms["critic"]))
+    assert any(float(g.abs().sum()) > 0 for g in grads(terms["critic"]) if g is not None)
+    for name in ("actor", "world_model", "temperature"):  # the actor and the world model read the detached latent
+        assert all(g is None or float(g.abs().sum()) == 0.0 for g in grads(terms[name])), name
+    target = [p.detach().clone() for p in agent.target_encoder.images.parameters()]  # type: ignore[union-attr]
+    online = [p.detach().clone() for p in trunk]
+    m = agent.update(b)
+    assert np.isfinite(m["critic"]) and agent.skipped_updates == 0
+    after = list(agent.target_encoder.images.parameters())  # type: ignore[union-attr]
+    assert any(not torch.equal(a, t) for a, t in zip(after, target, strict=True))  # Polyak moved the target ...
+    assert all(torch.equal(t, o) for t, o in zip(target, online, strict=True))  # ... from the same start
+    with pytest.raises(InvalidInputError, match=r"the batch has none"):
+        import dataclasses
+
+        agent.loss_terms(dataclasses.replace(b, images=None))
+
+
+def test_acting_with_images_and_the_checkpoint_round_trip(tmp_path) -> None:
+    cfg = method_config("whirl", LearnerConfig(images=CAMS, seed=2))
+    replay, agent = _image_replay(cfg, seed=2)
+    for _ in range(3):
+        agent.update(replay.sample(generator=torch.Generator().manual_seed(2)))
+    obs, a_bc = np.zeros(OBS_DIM), np.zeros(22)
+    img = np.full(CAMS.shape, 90, np.uint8)
+    a1 = agent.residual_action(obs, a_bc, deterministic=True, images=img)
+    a2 = agent.residual_action(obs, a_bc, deterministic=True, images=255 - img)
+    assert a1.shape == (22,) and not np.allclose(a1, a2)  # the residual depends on the images
+    with pytest.raises(InvalidInputError, match=r"this encoder sees the cameras \['wrist', 'front'\]"):
+        agent.residual_action(obs, a_bc, deterministic=True)
+    agent.save(tmp_path / "agent.pt")
+    other = WhirlAgent(cfg, OBS_DIM, agent.actor.synergy.numpy())
+    other.load(tmp_path / "agent.pt")
+    np.testing.assert_array_equal(other.residual_action(obs, a_bc, deterministic=True, images=img), a1)
+    state = WhirlAgent(method_config("whirl"), OBS_DIM, agent.actor.synergy.numpy())
+    from retarget.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="not a checkpoint of this agent"):
+        state.load(tmp_path / "agent.pt")  # a state-only agent cannot take an image agent's weights
+
+
+def test_bench_with_cameras_reports_them() -> None:
+    from learning.bench import run_bench
+    from tools.train import compare_bench
+
+    r = run_bench(steps=2, warmup=0, threads=(1,), precisions=(False,), methods=("whirl",), cameras=1)
+    assert r["cameras"] == 1 and r["image_size"] == [60, 80] and r["best"]["whirl"]["updates_per_s"] > 0
+    assert "not comparable (cameras 1 here, 0 in the baseline)" in compare_bench(r, {"runs": [], "cameras": 0})
+    with pytest.raises(ConfigError, match="cameras must be 0 .* to 4, got 5"):
+        run_bench(steps=1, cameras=5)
+
+
+# --- the whole path with the simulator's cameras ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def camera_sessions(tmp_path_factory):
+    from teleop.errors import DeviceConnectionError
+    from teleop.sim.camera import SimCamera
+    from teleop.sim.rig import SimRig
+
+    try:
+        SimCamera(SimRig()).connect().disconnect()
+    except DeviceConnectionError as exc:
+        pytest.skip(f"offscreen rendering unavailable: {exc}")
+    from teleop.devices import DevicesConfig
+    from tools.teleop_run import TeleopRunConfig, run_teleop
+
+    d = tmp_path_factory.mktemp("camera_sessions")
+    run_teleop(
+        TeleopRunConfig(scripted=True, duration_s=6.0, record=str(d), devices=DevicesConfig(cameras=CAMS.cameras))
+    )
+    return d
+
+
+def test_train_with_cameras_then_drive_and_learn(camera_sessions, tmp_path) -> None:
+    from learning.online import RunPolicy, load_run
+    from teleop.record import schema as S
+    from teleop.record.reader import read_session
+    from tools.teleop_run import TeleopRunConfig, run_teleop
+    from tools.train import train
+
+    run = tmp_path / "run"
+    out = train([str(camera_sessions)], None, "whirl", 4, str(run), prior_steps=30, cameras=CAMS.cameras)
+    assert out["cameras"] == ["wrist", "front"] and 0 < out["dropped_no_image"] <= 3  # the recording's first steps
+    agent, meta = load_run(run)
+    assert agent.config.images == CAMS and meta["learner"]["images"]["cameras"] == ["wrist", "front"]
+    assert RunPolicy(run).cameras == CAMS.cameras
+    # the run opens the cameras it needs (none asked for here), acts on their frames and learns online from them
+    rec = tmp_path / "rec"
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=4.0, policy=str(run), learn=True, record=str(rec)))
+    # (the first steps, before the renderer's first frames; a frame late on a loaded machine): a few of 80
+    assert report.counters["steps_without_image"] <= 8
+    assert report.counters["learner_rows"] > 30
+    s = read_session(report.recording)
+    assert {S.CAMERA_PREFIX + c for c in CAMS.cameras} <= set(s.messages)
+    # a resumed run keeps its cameras; other cameras are refused
+    with pytest.raises(ConfigError, match=r"was trained with cameras \['wrist', 'front'\]: resume it with those"):
+        train([str(camera_sessions)], None, "whirl", 6, str(run), resume=True, cameras=("wrist",))
+    train([str(camera_sessions)], None, "whirl", 6, str(run), resume=True)
+    assert json.loads((run / "config.json").read_text())["learner"]["images"]["cameras"] == ["wrist", "front"]
+
+
+def test_train_with_a_camera_the_sessions_lack(camera_sessions, tmp_path) -> None:
+    from tools.train import train
+
+    with pytest.raises(
+        InvalidInputError, match=r"no frames of camera\(s\) \['top'\]; the session has \['front', 'wrist'\]"
+    ):
+        train([str(camera_sessions)], None, "whirl", 2, str(tmp_path / "r"), prior_steps=10, cameras=("wrist", "top"))
