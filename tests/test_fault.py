@@ -125,6 +125,7 @@ def test_the_online_learners_pair_nothing_into_a_fault(monkeypatch: pytest.Monke
     # The threaded learner's loop side only queues pairs for its thread (not started here).
     threaded = object.__new__(online.OnlineLearner)
     threaded._pairer, threaded._pending, threaded._lock = online.StepPairer(), [], threading.Lock()
+    threaded.frames, threaded._pending_frames = None, []  # (a run without cameras)
     for learner in (sync, threaded):
         for tr in _steps(0, 4, truncated=True, fault=True):
             learner.transition(tr)
