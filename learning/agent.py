@@ -32,7 +32,7 @@ from torch import Tensor
 from learning import losses as L
 from learning.arm_carry import arm_carry
 from learning.checkpoint import load_torch, save_torch
-from learning.config import LearnerConfig
+from learning.config import ImageConfig, LearnerConfig
 from learning.images import random_shift
 from learning.networks import (
     ACTION_DIM,
@@ -50,7 +50,7 @@ from learning.networks import (
 from learning.prior import BehaviourPrior
 from learning.replay import Batch
 from learning.synergy import SynergyBasis
-from retarget.errors import CheckpointError, InvalidInputError
+from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 
 
 def retain_freed_memory() -> bool:
@@ -119,6 +119,16 @@ class WhirlAgent:
         prior: BehaviourPrior | None = None,
     ) -> None:
         self.config, self.obs_dim, self.prior = config, obs_dim, prior
+        prior_images = ImageConfig() if prior is None else prior.config.images
+        both = config.images.enabled and prior_images.enabled
+        if both and (config.images.cameras, config.images.shape) != (prior_images.cameras, prior_images.shape):
+            raise ConfigError(
+                f"the prior and the critic encoder must see the same cameras at one size, got "
+                f"{list(prior_images.cameras)} {prior_images.shape} and {list(config.images.cameras)} "
+                f"{config.images.shape}"
+            )
+        #: the images `act` takes: the encoder's and / or the prior's cameras (none: not enabled)
+        self.image_config = config.images if config.images.enabled else prior_images
         if config.retain_memory:
             retain_freed_memory()
         ac, res, wm = config.ac, config.residual, config.world_model
@@ -166,6 +176,10 @@ class WhirlAgent:
         self.carry = arm_carry(res, config.method.learn_residual)
         self.skipped_updates = 0  # actor-critic steps dropped for a non-finite loss or gradient
         self.skipped_wm_updates = 0  # world-model steps dropped likewise
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.image_config.cameras
 
     # --- pieces -------------------------------------------------------------------------------------------
     @property
@@ -513,7 +527,7 @@ class WhirlAgent:
         (C, 3, H, W) uint8: the cameras' frames where the encoder sees them."""
         if self.prior is None:
             raise RuntimeError("WhirlAgent.act needs a behaviour prior (use residual_action with a_bc)")
-        a_bc = self.prior.act(obs)
+        a_bc = self.prior.act(obs, images if self.prior.cameras else None)
         if self.carry is None:
             return self.residual_action(obs, a_bc, deterministic, images), a_bc
         base = self.carry.base(a_bc)
@@ -522,9 +536,10 @@ class WhirlAgent:
         return a, base
 
     def act_prior(self, obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray]:
-        """`act` with a zero residual: (b, b), the base alone (where a step has no camera image, `RunPolicy`)."""
-        if self.prior is None:
-            raise RuntimeError("WhirlAgent.act_prior needs a behaviour prior")
+        """`act` with a zero residual: (b, b), the base alone (where a step has no camera image, `RunPolicy`; a
+        state prior only)."""
+        if self.prior is None or self.prior.cameras:
+            raise RuntimeError("WhirlAgent.act_prior needs a behaviour prior that sees no camera")
         a_bc = self.prior.act(obs)
         if self.carry is None:
             return a_bc, a_bc

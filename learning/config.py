@@ -147,36 +147,6 @@ class ReplayConfig:
 
 
 @dataclass(frozen=True)
-class PriorConfig:
-    """The ACT-style chunk behaviour prior (an MLP over the chunk, no CVAE) [ours unless marked]."""
-
-    chunk: int = 10  # H future actions per prediction (0.5 s at 20 Hz)
-    hidden: int = 512
-    depth: int = 3
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    batch_size: int = 256
-    steps: int = 2000
-    ensemble_m: float = 0.01  # temporal-ensembling weights exp(-m * i), i = 0 the oldest prediction (ACT)
-    # True: the chunk's flange positions are predicted relative to the flange at issue time, and the net also
-    # sees the offsets from the flange of the task state's 3-D positions starting at `objects`; see `learning.prior`
-    relative: bool = True
-    # where those positions start in the task state (`teleop.observation.TASK_STATE_POSITIONS`: the
-    # long-horizon task's handle and cube are (0, 4)); ignored without a task state or when not relative
-    objects: tuple[int, ...] = (0,)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "objects", tuple(int(i) for i in self.objects))  # (a JSON list back to a tuple)
-        if self.steps < 1 or self.chunk < 1 or self.batch_size < 1:
-            raise ConfigError(
-                f"the prior's steps, chunk and batch_size must be >= 1, "
-                f"got {self.steps}, {self.chunk}, {self.batch_size}"
-            )
-        if any(i < 0 for i in self.objects) or len(set(self.objects)) != len(self.objects):
-            raise ConfigError(f"objects must be distinct task-state indices >= 0, got {self.objects}")
-
-
-@dataclass(frozen=True)
 class ImageConfig:
     """Which camera streams the critic encoder sees, and how (all [ours]: the paper does not describe its encoder)."""
 
@@ -216,6 +186,40 @@ class ImageConfig:
     def shape(self) -> tuple[int, int, int, int]:
         """A step's images: (C cameras, 3, H, W) uint8."""
         return len(self.cameras), 3, self.height, self.width
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    """The ACT-style chunk behaviour prior (an MLP over the chunk, no CVAE) [ours unless marked]."""
+
+    chunk: int = 10  # H future actions per prediction (0.5 s at 20 Hz)
+    hidden: int = 512
+    depth: int = 3
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 256
+    steps: int = 2000
+    ensemble_m: float = 0.01  # temporal-ensembling weights exp(-m * i), i = 0 the oldest prediction (ACT)
+    # True: the chunk's flange positions are predicted relative to the flange at issue time, and the net also
+    # sees the offsets from the flange of the task state's 3-D positions starting at `objects`; see `learning.prior`
+    relative: bool = True
+    # where those positions start in the task state (`teleop.observation.TASK_STATE_POSITIONS`: the
+    # long-horizon task's handle and cube are (0, 4)); ignored without a task state or when not relative
+    objects: tuple[int, ...] = (0,)
+    # camera streams the prior also sees (`learning.images`: its own conv trunks, fit with the BC loss); none: state
+    images: ImageConfig = field(default_factory=ImageConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "objects", tuple(int(i) for i in self.objects))  # (a JSON list back to a tuple)
+        if isinstance(self.images, dict):  # (from a saved prior's or a run's JSON)
+            object.__setattr__(self, "images", ImageConfig(**self.images))
+        if self.steps < 1 or self.chunk < 1 or self.batch_size < 1:
+            raise ConfigError(
+                f"the prior's steps, chunk and batch_size must be >= 1, "
+                f"got {self.steps}, {self.chunk}, {self.batch_size}"
+            )
+        if any(i < 0 for i in self.objects) or len(set(self.objects)) != len(self.objects):
+            raise ConfigError(f"objects must be distinct task-state indices >= 0, got {self.objects}")
 
 
 @dataclass(frozen=True)

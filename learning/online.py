@@ -122,12 +122,13 @@ class RunPolicy(LoopSink):
         self.deterministic = deterministic
         self.lock = threading.Lock()
         self.swaps = 0
-        img = self.agent.config.images
-        # a run whose encoder sees cameras: their frames as the loop delivers them, and the loop's time (the hand
-        # state's, each tick before the control tick) to pick the frames the step sees (`learning.images`)
-        self.frames = FrameBuffer(img) if img.enabled else None
+        # a run that sees cameras: their frames as the loop delivers them, and the loop's time (the hand state's,
+        # each tick before the control tick) to pick the frames the step sees (`learning.images`)
+        self.frames = FrameBuffer(self.agent.image_config) if self.agent.cameras else None
         self._now = float("-inf")
-        self.steps_without_image = 0  # steps acted with the prior alone: a camera had no frame in time
+        # steps a camera had no frame in time: acted with a state prior alone, or no action (the mux holds the
+        # last safe target) where the prior sees the cameras
+        self.steps_without_image = 0
 
     @property
     def obs_dim(self) -> int:
@@ -135,7 +136,7 @@ class RunPolicy(LoopSink):
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        return self.agent.config.images.cameras
+        return self.agent.cameras
 
     def reset(self) -> None:
         self.agent.reset()
@@ -147,11 +148,13 @@ class RunPolicy(LoopSink):
         if self.frames is not None:
             self.frames.add(frame.name, frame.t, frame.data)
 
-    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
+    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput | None:
         images = None if self.frames is None else self.frames.at(self._now)
         with self.lock, torch.no_grad():
             if self.frames is not None and images is None:
                 self.steps_without_image += 1
+                if self.agent.prior is not None and self.agent.prior.cameras:
+                    return None
                 a, a_bc = self.agent.act_prior(obs)
             else:
                 a, a_bc = self.agent.act(obs, deterministic=self.deterministic, images=images)

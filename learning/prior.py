@@ -14,6 +14,10 @@ reads "go to the object plus a fixed offset" wherever the object was placed, whi
 demonstrations learns more easily than the absolute map object pose -> flange target. Orientation and hand
 targets stay absolute; `actions` returns absolute targets either way (the offsets plus the issuing
 flange position), so the temporal ensemble and everything downstream see the same action space.
+
+`PriorConfig.images` (`learning.images`; `whirl train --cameras`): the net also sees the camera images through its
+own conv trunks (`ImageEncoder`, fit with the L1 loss, DrQ's random shift in fitting), as a real rig without an
+object pose needs; `act(obs, images)` then takes the step's images (C, 3, H, W) uint8.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from torch import Tensor, nn
 
 from learning.checkpoint import load_torch, save_torch
 from learning.config import PriorConfig
+from learning.images import ImageEncoder, TransitionImages, random_shift
 from learning.networks import ACTION_DIM, Normalizer
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
@@ -56,8 +61,9 @@ class ChunkPolicy(nn.Module):
         self.target_norm = Normalizer(ACTION_DIM)  # what the net predicts (= act_norm unless relative)
         # positions minus flange (with `objects`); 3 entries when unused, the size absolute priors were saved with
         self.object_norm = Normalizer(3 * max(1, len(self.objects)))
+        self.images = ImageEncoder(config.images) if config.images.enabled else None
         layers: list[nn.Module] = []
-        d = obs_dim + 3 * len(self.objects)
+        d = obs_dim + 3 * len(self.objects) + (0 if self.images is None else self.images.out_dim)
         for _ in range(config.depth):
             layers += [nn.Linear(d, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU()]
             d = config.hidden
@@ -73,18 +79,23 @@ class ChunkPolicy(nn.Module):
         flange = obs[:, FLANGE_POS].repeat(1, len(self.objects))
         return obs[:, self._object_idx] - flange
 
-    def features(self, obs: Tensor) -> Tensor:
+    def features(self, obs: Tensor, images: Tensor | None = None) -> Tensor:
         x = self.obs_norm(obs)
         if self.objects:
             x = torch.cat([x, self.object_norm(self.object_offsets(obs))], dim=1)
+        if self.images is not None:
+            if images is None:
+                cams = list(self.images.config.cameras)
+                raise InvalidInputError(f"this prior sees the cameras {cams}: pass their images")
+            x = torch.cat([x, self.images(images)], dim=1)
         return x
 
-    def forward(self, obs: Tensor) -> Tensor:
-        return self.net(self.features(obs)).view(-1, self.chunk, ACTION_DIM)
+    def forward(self, obs: Tensor, images: Tensor | None = None) -> Tensor:
+        return self.net(self.features(obs, images)).view(-1, self.chunk, ACTION_DIM)
 
-    def actions(self, obs: Tensor) -> Tensor:
+    def actions(self, obs: Tensor, images: Tensor | None = None) -> Tensor:
         """Denormalised absolute chunk (B, H, 22)."""
-        out = self(obs) * self.target_norm.std + self.target_norm.mean
+        out = self(obs, images) * self.target_norm.std + self.target_norm.mean
         if self.relative:
             out = torch.cat([out[..., :3] + obs[:, None, FLANGE_POS], out[..., 3:]], dim=-1)
         return out
@@ -128,14 +139,20 @@ class BehaviourPrior:
     def reset(self) -> None:
         self._chunks.clear()
 
-    def predict_chunk(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.config.images.cameras
+
+    def predict_chunk(self, obs: NDArray[np.float64], images: NDArray[np.uint8] | None = None) -> NDArray[np.float64]:
         with torch.no_grad():
             x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, -1)
-            return self.policy.actions(x)[0].double().numpy()
+            img = None if images is None else torch.from_numpy(np.asarray(images, dtype=np.uint8)).unsqueeze(0)
+            return self.policy.actions(x, img)[0].double().numpy()
 
-    def act(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
-        """a_bc for this step: the temporal ensemble of every buffered chunk's prediction for it."""
-        self._chunks.append(self.predict_chunk(obs))
+    def act(self, obs: NDArray[np.float64], images: NDArray[np.uint8] | None = None) -> NDArray[np.float64]:
+        """a_bc for this step: the temporal ensemble of every buffered chunk's prediction for it; `images`
+        (C, 3, H, W) uint8 where the prior sees cameras."""
+        self._chunks.append(self.predict_chunk(obs, images))
         n = len(self._chunks)
         # chunk issued j steps ago predicts this step at its index j; oldest (j = n-1) first, weight exp(-m i)
         preds = np.stack([c[n - 1 - i] for i, c in enumerate(self._chunks)])  # (n, 22), oldest first
@@ -144,9 +161,10 @@ class BehaviourPrior:
 
     def save(self, path: str | Path) -> None:
         """Config, observation size and weights, written atomically."""
-        save_torch(
-            {"config": asdict(self.config), "obs_dim": self.obs_dim, "state_dict": self.policy.state_dict()}, path
-        )
+        config = asdict(self.config)
+        if not self.config.images.enabled:  # (the file a state prior has always had)
+            del config["images"]
+        save_torch({"config": config, "obs_dim": self.obs_dim, "state_dict": self.policy.state_dict()}, path)
 
     @classmethod
     def load(cls, path: str | Path) -> BehaviourPrior:
@@ -166,12 +184,22 @@ class BehaviourPrior:
 
 
 def fit_prior(
-    batch: TransitionBatch, config: PriorConfig | None = None, seed: int = 0
+    batch: TransitionBatch,
+    config: PriorConfig | None = None,
+    seed: int = 0,
+    images: TransitionImages | None = None,
 ) -> tuple[BehaviourPrior, list[float]]:
-    """Fit the chunk policy to demonstration transitions (masked L1 on normalised actions); -> (prior, losses)."""
+    """Fit the chunk policy to demonstration transitions (masked L1 on normalised actions); -> (prior, losses).
+    `images`: the rows' camera images, required by (and only by) a prior that sees cameras; rows without them
+    are left out of the minibatches (their actions still complete the chunks of the rows before them)."""
     config = config or PriorConfig()
     if len(batch) == 0:
         raise InvalidInputError("fit_prior: no demonstration transitions")
+    if (images is None) == config.images.enabled:
+        raise InvalidInputError(
+            f"fit_prior: images are required by a prior that sees cameras and refused by a state one "
+            f"(cameras {list(config.images.cameras)}, images given: {images is not None})"
+        )
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     policy = ChunkPolicy(batch.obs.shape[1], config)
@@ -192,12 +220,20 @@ def fit_prior(
     else:
         policy.target_norm.load_state_dict(policy.act_norm.state_dict())
     tgt = policy.target_norm(tgt)
+    rows = torch.arange(len(batch))
+    pix: Tensor | None = None
+    if images is not None:
+        rows = torch.as_tensor(np.flatnonzero(images.ok))
+        if not len(rows):
+            raise InvalidInputError(f"fit_prior: none of the {len(batch)} transitions has a frame of every camera")
+        pix = torch.from_numpy(images.images)
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     losses: list[float] = []
     policy.train()
     for _ in range(config.steps):
-        idx = torch.randint(0, len(batch), (min(config.batch_size, len(batch)),), generator=gen)
-        err = F.l1_loss(policy(obs[idx]), tgt[idx], reduction="none") * valid[idx]
+        idx = rows[torch.randint(0, len(rows), (min(config.batch_size, len(rows)),), generator=gen)]
+        img = None if pix is None else random_shift(pix[idx], config.images.shift_px, gen)
+        err = F.l1_loss(policy(obs[idx], img), tgt[idx], reduction="none") * valid[idx]
         loss = err.sum() / (valid[idx].sum() * ACTION_DIM).clamp_min(1.0)
         opt.zero_grad(set_to_none=True)
         loss.backward()

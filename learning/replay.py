@@ -41,7 +41,7 @@ DEMO, AUTO, INTERVENTION = 0, 1, 2
 class PriorPolicy(Protocol):
     def reset(self) -> None: ...
 
-    def act(self, obs: NDArray[np.float64]) -> NDArray[np.float64]: ...
+    def act(self, obs: NDArray[np.float64], images: NDArray[np.uint8] | None = None) -> NDArray[np.float64]: ...
 
 
 @dataclass(frozen=True)
@@ -74,9 +74,15 @@ class Batch:
 
 
 def prior_actions(
-    batch: TransitionBatch, prior: PriorPolicy | None = None, carry: ArmCarry | None = None
+    batch: TransitionBatch,
+    prior: PriorPolicy | None = None,
+    carry: ArmCarry | None = None,
+    images: TransitionImages | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(a_bc (N, 22), a_bc_next (N, 22)) of a batch, the missing ones filled (see the module docstring).
+
+    A prior that sees cameras acts on the rows' `images`; a row without them breaks the episode there, as a gap
+    does (its a_bc, if missing, becomes the executed action; replay leaves such rows out anyway).
 
     With `carry` (the arm residual as an increment, `learning/arm_carry.py`) the filled rows hold the bases
     b_t = a_bc_t + [o_{t-1}, 0], the offset carried along each stretch of consecutive steps from the executed
@@ -86,6 +92,9 @@ def prior_actions(
     nxt = np.full((n, 22), np.nan)
     key = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(batch.episode, batch.step, strict=True))}
     missing = np.asarray(~np.isfinite(a_bc).all(axis=1), dtype=bool)
+    seen = images if getattr(prior, "cameras", ()) else None  # the images the prior acts on
+    if getattr(prior, "cameras", ()) and images is None:
+        raise InvalidInputError("prior_actions: a prior that sees cameras needs the rows' images")
     if prior is not None and missing.any():
         for ep in np.unique(batch.episode[missing]):
             rows = np.flatnonzero(batch.episode == ep)
@@ -95,18 +104,22 @@ def prior_actions(
                 carry.reset()
             last: int | None = None
             for i in rows:
-                if last is not None and batch.step[i] != batch.step[last] + 1:
+                if seen is not None and not seen.ok[i]:
+                    last = None  # no image: the prior cannot act here; the next row starts afresh
+                    continue
+                if last is None or batch.step[i] != batch.step[last] + 1:
                     prior.reset()  # a gap in the episode: the ensembling history is broken
                     if carry is not None:
                         carry.reset()  # (and the carried offset)
-                pred = prior.act(batch.obs[i])
+                pred = prior.act(batch.obs[i]) if seen is None else prior.act(batch.obs[i], seen.images[i])
                 if missing[i]:
                     a_bc[i] = pred if carry is None else carry.base(pred)
                 if carry is not None:
                     carry.observe(batch.action[i], a_bc[i] if missing[i] else carry.base(pred))
                 last = int(i)
             if last is not None and missing[last]:  # the episode's last transition: the prior at o_{T}
-                pred = prior.act(batch.next_obs[last])
+                o = batch.next_obs[last]
+                pred = prior.act(o) if seen is None else prior.act(o, seen.next_images[last])
                 nxt[last] = pred if carry is None else carry.base(pred)
     a_bc = np.where(np.isfinite(a_bc), a_bc, batch.action)
     for r in range(n):
@@ -224,7 +237,7 @@ class Replay:
             raise InvalidInputError(
                 f"replay: images of shape {images.images.shape} for {n} rows of (C, 3, H, W) {self.image_shape}"
             )
-        a_bc, a_bc_next = prior_actions(batch, prior, carry)  # (on every row: the prior's ensembling runs in order)
+        a_bc, a_bc_next = prior_actions(batch, prior, carry, images)  # (every row: the ensembling runs in order)
         rows: dict[str, NDArray[Any]] = {
             "obs": batch.obs,
             "action": batch.action,

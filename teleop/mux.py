@@ -48,7 +48,9 @@ class PolicyOutput:
     prior_action: NDArray[np.float64] | None = None
 
 
-Policy = Callable[[NDArray[np.float64]], "NDArray[np.float64] | PolicyOutput"]
+#: A policy returns an action, or a `PolicyOutput`, or None: no action this step (e.g. a policy that sees cameras
+#: has no frame yet); the mux then holds the last safe target and counts it (`policy_no_action`).
+Policy = Callable[[NDArray[np.float64]], "NDArray[np.float64] | PolicyOutput | None"]
 
 
 @dataclass(frozen=True)
@@ -211,8 +213,10 @@ class TakeoverMux:
         if policy is not None and (self.mode is Mode.AUTONOMOUS or c.query_policy_during_takeover):
             out = policy(obs)
             raw = out.action if isinstance(out, PolicyOutput) else out
-            checked = check_action(raw)
-            if isinstance(checked, str):
+            checked = "no action" if raw is None else check_action(raw)
+            if raw is None:
+                self._count("policy_no_action")
+            elif isinstance(checked, str):
                 self._count("bad_policy_action")
                 self.events.append(MuxEvent(now, "bad_policy_action", detail=checked))
             else:

@@ -4,6 +4,7 @@ cameras, `whirl train --cameras`, the trained run driving the loop and learning 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -237,6 +238,68 @@ def test_acting_with_images_and_the_checkpoint_round_trip(tmp_path) -> None:
 
     with pytest.raises(CheckpointError, match="not a checkpoint of this agent"):
         state.load(tmp_path / "agent.pt")  # a state-only agent cannot take an image agent's weights
+
+
+def _goal_in_the_image(n_ep: int = 80, steps: int = 5, seed: int = 0):
+    """A reach whose arm target is the goal itself, the goal shown only in a 16 x 16 image (a bright square
+    where it lies) and the observations noise (as on a rig without an object pose, and with nothing else that
+    tells the goal): only a prior that sees the image can know where to go."""
+    b = synthetic_batch(episodes=n_ep, steps=steps, seed=seed)
+    goal = b.obs[:, 36:39]
+    action = b.action.copy()
+    action[:, :3] = goal
+    noise = 0.01 * np.random.default_rng(seed).normal(size=(len(b), 36))
+    b = dataclasses.replace(b, obs=noise, next_obs=noise.copy(), action=action)
+    cfg = ImageConfig(cameras=("front",), height=16, width=16, channels=(8, 8), features=16, shift_px=0)
+    img = np.zeros((len(b), *cfg.shape), np.uint8)
+    lo, hi = np.array([0.35, -0.05]), np.array([0.55, 0.15])  # (the synthetic goals' x, y range)
+    ij = np.clip(((goal[:, :2] - lo) / (hi - lo) * 12).astype(int), 0, 12)
+    for r, (i, j) in enumerate(ij):
+        img[r, 0, :, i : i + 4, j : j + 4] = 255
+    return b, cfg, TransitionImages(img, img.copy(), np.ones(len(b), bool))
+
+
+def test_a_prior_that_sees_the_images_learns_what_only_they_show(tmp_path) -> None:
+    from learning.config import PriorConfig
+    from learning.prior import BehaviourPrior, fit_prior
+
+    b, cfg, images = _goal_in_the_image()
+    new, _, new_images = _goal_in_the_image(n_ep=10, seed=1)  # new goals
+    base = PriorConfig(steps=400, relative=False, batch_size=128)
+    state = fit_prior(b, base, seed=0)[0]
+    seeing = fit_prior(b, dataclasses.replace(base, images=cfg), seed=0, images=images)[0]
+
+    def error(prior, imgs) -> float:  # [m] mean |x, y target error| of the first chunk step on the new goals
+        pairs = zip(new.obs, new_images.images, strict=True)
+        pred = [prior.predict_chunk(o, None if imgs is None else im)[0, :2] for o, im in pairs]
+        return float(np.abs(np.array(pred) - new.action[:, :2]).mean())
+
+    e_state, e_seeing = error(state, None), error(seeing, new_images)
+    assert e_seeing < 0.5 * e_state, (e_seeing, e_state)  # (measured: 2.8 vs 7.4 cm)
+    obs = b.obs[0]
+    a1 = seeing.predict_chunk(obs, images.images[0])
+    seeing.save(tmp_path / "prior.pt")
+    back = BehaviourPrior.load(tmp_path / "prior.pt")
+    assert back.cameras == ("front",) and back.config.images == cfg
+    np.testing.assert_array_equal(back.predict_chunk(obs, images.images[0]), a1)
+    with pytest.raises(InvalidInputError, match=r"this prior sees the cameras \['front'\]: pass their images"):
+        back.act(obs)
+    with pytest.raises(InvalidInputError, match="images are required by a prior that sees cameras"):
+        fit_prior(b, dataclasses.replace(base, images=cfg), seed=0)
+    with pytest.raises(InvalidInputError, match="refused by a state one"):
+        fit_prior(b, base, seed=0, images=images)
+    # the agent acts with it: the prior's action depends on the image; with no frame the run holds (None)
+    agent = WhirlAgent(method_config("bc"), 36, fit_synergies(b, 3), seeing)
+    assert agent.cameras == ("front",)
+    agent.reset()
+    x1, _ = agent.act(obs, images=images.images[0])
+    agent.reset()
+    x2, _ = agent.act(obs, images=images.images[-1])
+    assert not np.allclose(x1, x2)
+    with pytest.raises(RuntimeError, match="needs a behaviour prior that sees no camera"):
+        agent.act_prior(obs)
+    with pytest.raises(ConfigError, match="the prior and the critic encoder must see the same cameras at one size"):
+        WhirlAgent(method_config("whirl", LearnerConfig(images=CAMS)), 36, fit_synergies(b, 3), seeing)
 
 
 def test_bench_with_cameras_reports_them() -> None:

@@ -199,6 +199,13 @@ def test_bad_policy_action_holds_the_last_target(mux: TakeoverMux) -> None:
         np.testing.assert_allclose(tr.action, first.action)
         assert tr.policy_action is None
     assert mux.counters["bad_policy_action"] == 3
+    # None: the policy has no action this step (a policy that sees cameras, no frame yet): held, counted, no event
+    events = len(mux.events)
+    tr = mux.control_tick(0.1, np.zeros(36), arm, None, lambda obs: None)
+    np.testing.assert_allclose(tr.action, first.action)
+    assert tr.policy_action is None and tr.prior_action is None
+    assert mux.counters["policy_no_action"] == 1 and mux.counters["bad_policy_action"] == 3
+    assert len(mux.events) == events
 
 
 def test_hand_rate_limit(mux: TakeoverMux) -> None:

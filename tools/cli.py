@@ -241,9 +241,14 @@ def _cmd_synergies_fit(a: argparse.Namespace) -> int:
 def _cmd_train_prior(a: argparse.Namespace) -> int:
     from tools.train import train_prior
 
-    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed)
+    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, _cameras_arg(a.cameras))
     print(f"prior: {len(losses)} steps, L1 {losses[0]:.4f} -> {losses[-1]:.4f} -> {a.output}")
     return 0
+
+
+def _cameras_arg(text: str | None) -> tuple[str, ...]:
+    """`--cameras wrist,front` -> ("wrist", "front"); None -> ()."""
+    return tuple(c for c in (text or "").split(",") if c)
 
 
 def _cmd_train(a: argparse.Namespace) -> int:
@@ -255,7 +260,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         raise WhirlError("whirl train needs --sessions DIR and --output RUN (or the `prior` subcommand)")
     out = train(
         a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
-        precision=a.precision, cameras=tuple(c for c in (a.cameras or "").split(",") if c),
+        precision=a.precision, cameras=_cameras_arg(a.cameras),
     )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
@@ -539,7 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     tr.add_argument(
         "--cameras", metavar="NAMES",
-        help="the critic encoder also sees these recorded camera streams, e.g. wrist,front (default: the state alone)",
+        help="the prior and the critic encoder also see these recorded camera streams, e.g. wrist,front "
+        "(default: the state alone)",
     )  # fmt: skip
     tr.add_argument("--output", help="run folder")
     tr.set_defaults(func=_cmd_train, train_command=None)
@@ -549,6 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
     trp.add_argument("--output", required=True)
     trp.add_argument("--steps", type=int)
     trp.add_argument("--seed", type=int, default=0)
+    trp.add_argument("--cameras", metavar="NAMES", help="the prior also sees these recorded camera streams")
     trp.set_defaults(func=_cmd_train_prior)
 
     from teleop.workspace import SIMULATED_TASKS

@@ -61,11 +61,16 @@ def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
     return basis
 
 
-def train_prior(sessions: list[str], output: str, steps: int | None, seed: int) -> tuple[BehaviourPrior, list[float]]:
+def train_prior(
+    sessions: list[str], output: str, steps: int | None, seed: int, cameras: tuple[str, ...] = ()
+) -> tuple[BehaviourPrior, list[float]]:
+    """`cameras`: the prior also sees these recorded camera streams (`learning.images`)."""
     cfg = _task_objects(_sessions_task(map(session_metadata, session_files(sessions))), LearnerConfig().prior)
+    cfg = dataclasses.replace(cfg, images=ImageConfig(cameras=tuple(cameras)))
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
-    prior, losses = fit_prior(_load(sessions), cfg, seed)
+    batch = _load(sessions)
+    prior, losses = fit_prior(batch, cfg, seed, transition_images(batch, cfg.images) if cameras else None)
     prior.save(output)
     return prior, losses
 
@@ -105,8 +110,8 @@ def train(
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
     kind "demonstration"; their successful episodes); else the sessions themselves. `precision`: the
     learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`). `cameras`: the
-    critic encoder also sees these recorded camera streams (`learning.images`; every session, demonstrations
-    included, must hold them); a resumed run keeps the cameras it was started with."""
+    prior and the critic encoder also see these recorded camera streams (`learning.images`; every session,
+    demonstrations included, must hold them); a resumed run keeps the cameras it was started with."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
     run = Path(output)
@@ -133,7 +138,12 @@ def train(
     demo_batch = _load(demos, only_successes) if demos else data
     task_meta = (meta[Path(f)] if Path(f) in meta else session_metadata(f) for f in session_files(demos or sessions))
     task = _sessions_task(task_meta)
-    config = dataclasses.replace(config, prior=_task_objects(task, config.prior))
+    config = dataclasses.replace(
+        config, prior=dataclasses.replace(_task_objects(task, config.prior), images=config.images)
+    )
+    img = config.images
+    data_images = transition_images(data, img) if img.enabled else None  # (the prior's and the encoder's)
+    demo_images = data_images if demo_batch is data or not img.enabled else transition_images(demo_batch, img)
     resolved = {
         "method": method, "task": task, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)
     }  # fmt: skip
@@ -145,7 +155,7 @@ def train(
         synergy = fit_synergies(demo_batch, config.residual.synergies)
         synergy.save(syn_path)
         pcfg = config.prior if prior_steps is None else dataclasses.replace(config.prior, steps=prior_steps)
-        prior = fit_prior(demo_batch, pcfg, seed)[0]
+        prior = fit_prior(demo_batch, pcfg, seed, demo_images)[0]
         prior.save(prior_path)
     agent = WhirlAgent(config, data.obs.shape[1], synergy, prior)
     start = 0
@@ -153,17 +163,15 @@ def train(
         agent.load(ckpt)  # (a truncated or foreign checkpoint raises CheckpointError; saves are atomic)
         start = agent.updates  # the checkpoint is the one record of progress (progress.json is for people)
     _trim_metrics(run / "metrics.jsonl", start)
-    img = config.images
     replay = Replay(
         config.replay, data.obs.shape[1], config.method.use_interventions, img.shape if img.enabled else None
     )
     carry = arm_carry(config.residual, config.method.learn_residual)  # (bases of an increment arm residual)
-    images = (lambda b: transition_images(b, img)) if img.enabled else (lambda b: None)
     if demos:
-        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=images(demo_batch))
-        replay.add_transitions(data, demo=False, prior=prior, carry=carry, images=images(data))
+        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=demo_images)
+        replay.add_transitions(data, demo=False, prior=prior, carry=carry, images=data_images)
     else:
-        replay.add_transitions(data, demo=True, prior=prior, carry=carry, images=images(data))
+        replay.add_transitions(data, demo=True, prior=prior, carry=carry, images=data_images)
     if sum(replay.sizes) == 0:
         raise InvalidInputError(
             f"no transition of {len(data)} has a frame of every camera {list(img.cameras)} within "
