@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, get_args
 
 from retarget.errors import ConfigError
@@ -103,7 +103,7 @@ def _robot(config: DevicesConfig, task: str | None) -> Robot:
     return RealRobot(FrankyArm(FrankaConfig(host=config.franka_host)), hand)
 
 
-def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack) -> list[Camera]:
+def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack, lockstep: bool = False) -> list[Camera]:
     if not config.cameras:
         return []
     if config.robot != "sim":
@@ -115,7 +115,8 @@ def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack) -> list[Came
     cams: list[Camera] = []
     for name in config.cameras:
         try:
-            cams.append(stack.enter_context(SimCamera(robot, SimCameraConfig(camera=name, fps=config.camera_fps))))
+            cfg = SimCameraConfig(camera=name, fps=config.camera_fps, lockstep=lockstep)
+            cams.append(stack.enter_context(SimCamera(robot, cfg)))
         except DeviceConnectionError as exc:
             if not config.cameras_optional:
                 raise
@@ -159,10 +160,11 @@ def open_devices(
 def _open_lockstep(config: DevicesConfig, stack: ExitStack, clock: Clock, task: str | None) -> Devices:
     if config.robot != "sim" or "real" in (config.glove, config.spacemouse, config.pedal):
         raise ConfigError("a simulated clock runs the simulator and stand-in devices only (robot sim, all stand-ins)")
-    if config.replay is not None or config.cameras:
-        raise ConfigError("a simulated clock supports neither --replay nor cameras")
+    if config.replay is not None:
+        raise ConfigError("a simulated clock does not support --replay")
     t = clock.now
     robot = stack.enter_context(_robot(config, task))
+    cameras = _cameras(replace(config, cameras_optional=False), robot, stack, lockstep=True)
     posture = GlovePostureState("open")
     live = stack.enter_context(_Opened(LiveGlovePublisher(posture, seed=config.glove_seed)))
     glove_config = ManusZmqConfig(address=live.endpoint, bind=False, hand="right", format="msgpack")
@@ -171,7 +173,7 @@ def _open_lockstep(config: DevicesConfig, stack: ExitStack, clock: Clock, task: 
     spacemouse = stack.enter_context(SpaceMouseDriver(config.spacemouse_config, opener=sm_standin, clock=t))
     pedal_standin = InjectedInputDevice(key=config.pedal_config.key, clock=t)
     pedal = stack.enter_context(EvdevPedal(config.pedal_config, device=pedal_standin, clock=t))
-    return Devices(robot, glove, spacemouse, pedal, None, sm_standin, pedal_standin, [], live, posture)
+    return Devices(robot, glove, spacemouse, pedal, None, sm_standin, pedal_standin, cameras, live, posture)
 
 
 class _Opened:

@@ -369,3 +369,23 @@ def test_train_with_a_camera_the_sessions_lack(camera_sessions, tmp_path) -> Non
         InvalidInputError, match=r"no frames of camera\(s\) \['top'\]; the session has \['front', 'wrist'\]"
     ):
         train([str(camera_sessions)], None, "whirl", 2, str(tmp_path / "r"), prior_steps=10, cameras=("wrist", "top"))
+
+
+def test_demonstrations_on_a_simulated_clock_record_every_frame(camera_sessions, tmp_path) -> None:
+    """`whirl demos --cameras`: the cameras render in lockstep with the simulated clock (`SimCameraConfig.lockstep`),
+    so the recording holds a frame every 1/30 s of simulated time and every step but the first has its image."""
+    from teleop.record import schema as S
+    from teleop.record.reader import load_transitions, read_session
+    from tools.sim_session import record_demos
+
+    rep = record_demos("pick_cube", 1, tmp_path, seed=0, cameras=("wrist",))
+    assert rep.successes == 1 and rep.recording is not None
+    frames = read_session(rep.recording).messages[S.CAMERA_PREFIX + "wrist"]
+    t = np.array([m["t"] for m in frames])
+    np.testing.assert_allclose(np.diff(t), 1 / 30, atol=1e-6)
+    assert len(t) == int(rep.sim_s * 30) + 1 and [m["seq"] for m in frames] == list(range(len(t)))
+    from learning.images import transition_images
+
+    batch = load_transitions(rep.recording)
+    got = transition_images(batch, ImageConfig(cameras=("wrist",)))
+    assert got.dropped == 1 and not got.ok[0]  # the first step: its frame is captured on the tick itself

@@ -296,7 +296,7 @@ def _cmd_glove_synth(a: argparse.Namespace) -> int:
 def _cmd_demos(a: argparse.Namespace) -> int:
     from tools.sim_session import record_demos
 
-    rep = record_demos(a.task, a.n, a.output, seed=a.seed, max_episodes=a.max_episodes)
+    rep = record_demos(a.task, a.n, a.output, seed=a.seed, max_episodes=a.max_episodes, cameras=_cameras_arg(a.cameras))
     print(json.dumps(rep.summary(), indent=2))
     return 0 if rep.successes >= a.n else 1
 
@@ -566,6 +566,9 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--max-episodes", type=int, help="give up after this many episodes (default 2n)")
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--output", required=True, help="folder for the session file (MCAP)")
+    dm.add_argument(
+        "--cameras", metavar="NAMES", help="also render and record these simulator cameras, e.g. wrist,front"
+    )
     dm.set_defaults(func=_cmd_demos)
 
     ex = sub.add_parser("experiment", help="simulated HIL experiments")

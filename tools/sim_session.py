@@ -142,6 +142,7 @@ class SimSessionConfig:
     operator_config: OperatorConfig = field(default_factory=OperatorConfig)
     expert_noise: bool = True  # demonstrations vary (approach offset, speed, grasp posture)
     shift: ObjectShift = field(default_factory=ObjectShift)  # the object as deployed (`teleop/sim/shift.py`)
+    cameras: tuple[str, ...] = ()  # simulator cameras to render and record (lockstep with the simulated clock)
 
     def __post_init__(self) -> None:
         if self.task not in SIMULATED_TASKS:
@@ -197,7 +198,8 @@ def run_sim_session(
     cal = Calibration.nominal()
     log = EpisodeLog(config.episodes, config.successes, config.steps, on_episode)
     with ExitStack() as stack:
-        d = open_devices(DevicesConfig(glove_seed=config.seed), stack, clock=clock, task=config.task)
+        devices = DevicesConfig(glove_seed=config.seed, cameras=config.cameras)
+        d = open_devices(devices, stack, clock=clock, task=config.task)
         rig = d.robot
         assert isinstance(rig, SimRig)
         mass_kg = config.shift.apply(rig.model, config.task)  # [kg] the object as deployed
@@ -239,7 +241,7 @@ def run_sim_session(
             policy=policy or HoldPolicy(),
             config=LoopConfig(pedal_enabled=config.operator, freeze_gc=False, gil_switch_interval_s=None),
             sink=sink, on_tick=operator.on_tick, task_state=task.state, task_monitor=guard,
-            on_episode_end=operator.on_episode_end, reset_robot=reset, clock=clock,
+            on_episode_end=operator.on_episode_end, reset_robot=reset, clock=clock, cameras=d.cameras,
         )  # fmt: skip
         log.loop = loop
         t0 = time.perf_counter()
@@ -261,12 +263,18 @@ def run_sim_session(
 
 
 def record_demos(
-    task: str, n: int, output: str | Path, seed: int = 0, max_episodes: int | None = None
+    task: str,
+    n: int,
+    output: str | Path,
+    seed: int = 0,
+    max_episodes: int | None = None,
+    cameras: tuple[str, ...] = (),
 ) -> SimSessionReport:
     """`whirl demos`: a scripted expert teleoperates through the stand-ins until `n` episodes succeeded
-    (at most `max_episodes`, default 2n); every episode is recorded, failures included (their outcome says so)."""
+    (at most `max_episodes`, default 2n); every episode is recorded, failures included (their outcome says so).
+    `cameras`: the simulator's cameras rendered and recorded too (at 30 Hz of simulated time)."""
     cfg = SimSessionConfig(
         task=task, episodes=max_episodes or 2 * n, successes=n, role="demonstrate", seed=seed, record=str(output),
-        method="scripted expert", kind="demonstration",
+        method="scripted expert", kind="demonstration", cameras=tuple(cameras),
     )  # fmt: skip
     return run_sim_session(cfg)

@@ -14,6 +14,9 @@ with Mesa's llvmpipe (CPU rendering, e.g. CI) the default one-rasterizer-thread-
 a small machine, so `SimCameraConfig.llvmpipe_threads` (default 1) sets ``LP_NUM_THREADS`` and the
 render thread runs at a lower priority (`SimCameraConfig.nice`). Measured numbers: tests/test_camera.py.
 
+On a simulated clock (`SimCameraConfig.lockstep`, set by `teleop.devices`) `capture` waits for its frame
+instead, so the loop reads it on the same tick: the recording holds every frame, at exact simulated times.
+
 Capture times follow absolute deadlines ``t_first + k / fps`` (a tick within 10 % of a period of the
 deadline takes it), so the average rate is exactly `fps` on the loop's 120 Hz grid. If a capture
 arrives while the render thread has not yet picked up the previous one, the older is replaced and
@@ -79,6 +82,9 @@ class SimCameraConfig:
     llvmpipe_threads: int | None = 1
     nice: int = 10  # added to the render thread's niceness (Linux; inherited by llvmpipe's threads); 0: leave
     backend: GLBackend = "auto"  # "auto": MUJOCO_GL if it names a backend, else "egl"
+    #: A simulated clock's camera (`teleop.devices` sets it there): `capture` waits until its frame is encoded,
+    #: so `read` hands it out on the same tick and none is dropped (the loop blocks; no simulated time passes).
+    lockstep: bool = False
     connect_timeout_s: float = 10.0  # [s] for the render thread to create its GL context
     stop_timeout_s: float = 2.0  # [s] for the render thread to finish its frame on disconnect
 
@@ -96,8 +102,8 @@ class SimCameraConfig:
         q = self.jpeg_quality
         if not isinstance(q, int) or isinstance(q, bool) or not 1 <= q <= 100:
             raise ConfigError(f"jpeg_quality must be an int in [1, 100], got {q!r}")
-        if not isinstance(self.shadows, bool) or not isinstance(self.reflections, bool):
-            raise ConfigError("shadows and reflections must be bools")
+        if not all(isinstance(v, bool) for v in (self.shadows, self.reflections, self.lockstep)):
+            raise ConfigError("shadows, reflections and lockstep must be bools")
         lp = self.llvmpipe_threads
         if lp is not None and (not isinstance(lp, int) or isinstance(lp, bool) or not 0 <= lp <= 64):
             raise ConfigError(f"llvmpipe_threads must be None or an int in [0, 64], got {lp!r}")
@@ -288,7 +294,14 @@ class SimCamera(Camera):
             self._snap_seq = self._stats.captured
             self._stats.captured += 1
             self._pending = True
-            self._cond.notify()
+            self._cond.notify_all()
+            if self.config.lockstep:  # wait for this capture's frame (or the render thread's failure)
+                target = self._stats.captured
+                while self._stats.encoded < target and self._error is None and self._thread is not None:
+                    if not self._cond.wait(self.config.connect_timeout_s):
+                        raise DeviceTimeoutError(
+                            f"camera {self.name!r}: no frame within {self.config.connect_timeout_s} s (lockstep)"
+                        )
 
     def read(self) -> CameraFrame | None:
         self._require_connected()
@@ -385,9 +398,11 @@ class SimCamera(Camera):
                     self._stats.encoded += 1
                     self._times[self._n_times % _TIMING_RING] = (t1 - t0, t2 - t1)
                     self._n_times += 1
+                    self._cond.notify_all()  # (a lockstep `capture` waits for it)
         except BaseException as exc:
             with self._cond:
                 self._error = exc
+                self._cond.notify_all()
         finally:
             self._free(gl, con)
 
