@@ -296,7 +296,10 @@ def _cmd_glove_synth(a: argparse.Namespace) -> int:
 def _cmd_demos(a: argparse.Namespace) -> int:
     from tools.sim_session import record_demos
 
-    rep = record_demos(a.task, a.n, a.output, seed=a.seed, max_episodes=a.max_episodes, cameras=_cameras_arg(a.cameras))
+    rep = record_demos(
+        a.task, a.n, a.output, seed=a.seed, max_episodes=a.max_episodes, cameras=_cameras_arg(a.cameras),
+        task_state=not a.no_task_state,
+    )  # fmt: skip
     print(json.dumps(rep.summary(), indent=2))
     return 0 if rep.successes >= a.n else 1
 
@@ -355,6 +358,21 @@ def _cmd_experiment_placebo(a: argparse.Namespace) -> int:
 
     for r in placebo(a.output, a.draws, a.jobs, a.arm, a.synergy)["draws"]:
         print(f"placebo seed {r['seed']} draw {r['draw']}: {r['successes']}/{r['episodes']}")
+    return 0
+
+
+def _cmd_experiment_evaluate(a: argparse.Namespace) -> int:
+    from tools.evaluate import evaluate_run
+
+    r = evaluate_run(a.policy, a.episodes, a.seed, a.task)
+    if a.json:
+        Path(a.json).write_text(json.dumps(r, indent=2))
+    lo, hi = r["wilson95"]
+    print(
+        f"{r['run']} ({r['method']}, {r['task']}, cameras {r['cameras'] or 'none'}, task state {r['task_state']}): "
+        f"{r['successes']}/{r['episodes']} (Wilson 95% {lo:.2f}-{hi:.2f}); steps without a camera frame "
+        f"{r['steps_without_image']}, held {r['policy_no_action']}"
+    )
     return 0
 
 
@@ -569,6 +587,10 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument(
         "--cameras", metavar="NAMES", help="also render and record these simulator cameras, e.g. wrist,front"
     )
+    dm.add_argument(
+        "--no-task-state", action="store_true",
+        help="observations without the task state (the robot's 36 entries, as on a rig without an object pose)",
+    )  # fmt: skip
     dm.set_defaults(func=_cmd_demos)
 
     ex = sub.add_parser("experiment", help="simulated HIL experiments")
@@ -679,6 +701,13 @@ def build_parser() -> argparse.ArgumentParser:
     sq.add_argument("--jobs", type=int, default=2, help="worker processes")
     sq.add_argument("--hidden", action="store_true", help="show the prior the hand as it would be without the squeeze")
     sq.set_defaults(func=_cmd_experiment_squeeze)
+    ev = exsub.add_parser("evaluate", help="a trained run alone in the simulator: N autonomous rollouts, pedal off")
+    ev.add_argument("--policy", required=True, metavar="RUN", help="a `whirl train` run folder")
+    ev.add_argument("--episodes", type=int, help="rollouts (default 30; 20 for pull_drawer and long_horizon)")
+    ev.add_argument("--seed", type=int, default=0, help="the rollouts' placements")
+    ev.add_argument("--task", choices=list(SIMULATED_TASKS), help="default: the task the run was trained on")
+    ev.add_argument("--json", help="write the result JSON here")
+    ev.set_defaults(func=_cmd_experiment_evaluate)
     po = exsub.add_parser(
         "pool",
         help="several ladder folders pooled into one paired test of two methods: success (McNemar) and final "

@@ -143,6 +143,9 @@ class SimSessionConfig:
     expert_noise: bool = True  # demonstrations vary (approach offset, speed, grasp posture)
     shift: ObjectShift = field(default_factory=ObjectShift)  # the object as deployed (`teleop/sim/shift.py`)
     cameras: tuple[str, ...] = ()  # simulator cameras to render and record (lockstep with the simulated clock)
+    # False: the observations hold the robot's 36 entries alone, no task state (as on a rig without an object
+    # pose: a policy must then find the object in the camera images); the operator still sees the simulator
+    task_state: bool = True
 
     def __post_init__(self) -> None:
         if self.task not in SIMULATED_TASKS:
@@ -230,7 +233,8 @@ def run_sim_session(
                 robot="sim",
                 devices={"glove": "standin", "spacemouse": "standin", "pedal": "standin", "operator": config.role},
                 calibration=cal.to_json(),
-                notes=f"simulated session, policy {config.method}{shifted}",
+                notes=f"simulated session, policy {config.method}{shifted}"
+                + ("" if config.task_state else ", observations without the task state"),
                 kind=config.kind,
             )
             rec = stack.enter_context(SessionRecorder(session_path(config.record, config.task), meta))
@@ -240,7 +244,8 @@ def run_sim_session(
             rig, d.glove, d.spacemouse, d.pedal, make_retargeter("hybrid", cal), spec,
             policy=policy or HoldPolicy(),
             config=LoopConfig(pedal_enabled=config.operator, freeze_gc=False, gil_switch_interval_s=None),
-            sink=sink, on_tick=operator.on_tick, task_state=task.state, task_monitor=guard,
+            sink=sink, on_tick=operator.on_tick, task_state=task.state if config.task_state else None,
+            task_monitor=guard,
             on_episode_end=operator.on_episode_end, reset_robot=reset, clock=clock, cameras=d.cameras,
         )  # fmt: skip
         log.loop = loop
@@ -269,12 +274,14 @@ def record_demos(
     seed: int = 0,
     max_episodes: int | None = None,
     cameras: tuple[str, ...] = (),
+    task_state: bool = True,
 ) -> SimSessionReport:
     """`whirl demos`: a scripted expert teleoperates through the stand-ins until `n` episodes succeeded
     (at most `max_episodes`, default 2n); every episode is recorded, failures included (their outcome says so).
-    `cameras`: the simulator's cameras rendered and recorded too (at 30 Hz of simulated time)."""
+    `cameras`: the simulator's cameras rendered and recorded too (at 30 Hz of simulated time); `task_state` False:
+    observations without the task state (`SimSessionConfig.task_state`)."""
     cfg = SimSessionConfig(
         task=task, episodes=max_episodes or 2 * n, successes=n, role="demonstrate", seed=seed, record=str(output),
-        method="scripted expert", kind="demonstration", cameras=tuple(cameras),
+        method="scripted expert", kind="demonstration", cameras=tuple(cameras), task_state=task_state,
     )  # fmt: skip
     return run_sim_session(cfg)

@@ -13,6 +13,7 @@ from retarget.errors import ConfigError
 from teleop.devices import DevicesConfig, open_devices
 from teleop.loop import LoopConfig, TeleopLoop
 from teleop.mux import MuxConfig, Policy
+from teleop.observation import ROBOT_OBS_DIM
 from teleop.record.recorder import RecorderConfig, SessionMetadata, SessionRecorder, session_path
 from teleop.scripted_operator import OperatorSchedule, ScriptedOperator
 from teleop.scripted_policy import LissajousPolicy
@@ -130,7 +131,11 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         from teleop.sim.registry import sim_task
 
         pick = sim_task(d.robot, task)
-        _check_policy_observations(policy, config, 0 if pick is None else len(pick.state()))
+        # a run trained on the robot's entries alone (sessions without a task state, as a rig without an object
+        # pose records them) gets observations without it
+        robot_only = getattr(policy, "obs_dim", None) == ROBOT_OBS_DIM
+        task_state = None if pick is None or robot_only else pick.state
+        _check_policy_observations(policy, config, 0 if task_state is None else len(task_state()))
         on_tick = None
         if config.scripted:
             assert d.pedal_standin is not None and d.spacemouse_standin is not None
@@ -153,7 +158,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
             sink=sink,
             on_tick=on_tick,
             cameras=d.cameras,
-            task_state=None if pick is None else pick.state,
+            task_state=task_state,
             task_monitor=guarded(d.robot, pick),
             on_episode_end=None if pick is None else pick.reset,
         )
