@@ -350,11 +350,19 @@ def test_train_with_cameras_then_drive_and_learn(camera_sessions, tmp_path) -> N
     # the run opens the cameras it needs (none asked for here), acts on their frames and learns online from them
     rec = tmp_path / "rec"
     report = run_teleop(TeleopRunConfig(scripted=True, duration_s=4.0, policy=str(run), learn=True, record=str(rec)))
-    # (the first steps, before the renderer's first frames; a frame late on a loaded machine): a few of 80
-    assert report.counters["steps_without_image"] <= 8
+    # (the first steps, before the renderer's first frames, and frames late on a loaded machine: measured 3 of 80
+    # idle, 21 with a simulation running beside it); most steps act on their images
+    assert report.counters["steps_without_image"] <= 40
     assert report.counters["learner_rows"] > 30
     s = read_session(report.recording)
     assert {S.CAMERA_PREFIX + c for c in CAMS.cameras} <= set(s.messages)
+    # evaluated in the simulator: the cameras render in lockstep, so only the first step has no frame (its own is
+    # captured on the tick itself); the prior sees the cameras, so that step is held
+    from tools.evaluate import evaluate_run
+
+    ev = evaluate_run(run, episodes=1, seed=3)
+    assert ev["cameras"] == ["wrist", "front"] and ev["task_state"] is True
+    assert ev["steps_without_image"] == 1 and ev["policy_no_action"] == 1
     # a resumed run keeps its cameras; other cameras are refused
     with pytest.raises(ConfigError, match=r"was trained with cameras \['wrist', 'front'\]: resume it with those"):
         train([str(camera_sessions)], None, "whirl", 6, str(run), resume=True, cameras=("wrist",))

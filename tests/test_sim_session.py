@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from retarget.errors import ConfigError
 from teleop.action import ACTION_DIM, ARM_POS, ARM_ROT, HAND
 from teleop.clock import SimulatedClock
 from teleop.mux import PolicyOutput, Transition
@@ -253,6 +254,32 @@ def test_whirl_demos_records_sessions_that_train_finds(tmp_path) -> None:  # typ
 
     assert json.loads((out / "config.json").read_text())["demos"] == [str(files[0])]
     assert list((out / "tb").glob("events.out.tfevents.*"))
+
+
+def test_demonstrations_without_the_task_state_train_a_robot_only_run(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`whirl demos --no-task-state`: the observations hold the robot's 36 entries alone (the operator still sees the
+    simulator); a run trained on them drives the loop and is evaluated without a task state."""
+    from teleop.record.reader import load_transitions, session_files, session_metadata
+    from tools.cli import main
+    from tools.evaluate import evaluate_run
+    from tools.teleop_run import TeleopRunConfig, run_teleop
+
+    argv = ["demos", "--task", "pick_cube", "--n", "1", "--no-task-state", "--output", str(tmp_path / "demos")]
+    assert main(argv) == 0
+    files = session_files(tmp_path / "demos")
+    assert "observations without the task state" in session_metadata(files[0])["notes"]
+    batch = load_transitions(files, outcomes=("success",))
+    assert batch.obs.shape[1] == 36 and len(batch.episodes) == 1
+    out = tmp_path / "run"
+    argv = ["train", "--sessions", str(tmp_path / "demos"), "--method", "bc", "--steps", "1", "--prior-steps", "5",
+            "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, policy=str(out)))  # no task state given it
+    assert report.counters.get("bad_policy_action", 0) == 0
+    r = evaluate_run(out, episodes=1, seed=5)
+    assert r["task"] == "pick_cube" and r["task_state"] is False and r["episodes"] == 1 and r["cameras"] == []
+    with pytest.raises(ConfigError, match="episodes must be >= 1, got 0"):
+        evaluate_run(out, episodes=0)
 
 
 def test_a_demonstrator_pressing_with_an_open_hand_still_grasps() -> None:
