@@ -4,13 +4,14 @@ The default observation is the state vector (`teleop.observation`). With `ImageC
 encoder E (Section 3.3: the latent z_t = E(s_t) that the critic, the actor and the world model all read) also sees
 the recorded camera streams (`/camera/<name>`, JPEG, `teleop.camera`): z_t = E([o_t, phi(I_t)]), phi a small conv
 trunk per camera trained by the critic's loss only (like the rest of E), with DrQ's random-shift augmentation.
-The behaviour prior stays a state-vector policy.
+The behaviour prior sees the same cameras through trunks of its own (`learning.prior`, `PriorConfig.images`).
 
 Alignment: step k (its transition record's loop time t_k) sees, per camera, the newest frame captured strictly
 before t_k. At run time the loop hands the policy the frames the cameras delivered before the control tick, and a
 frame captured on the tick itself is still being rendered then; so training sees what acting saw. A step whose
-newest frame is older than `max_age_s` (a stalled camera, the start of a recording) has no image: its transitions
-are left out of training and counted, and the policy acts with the prior alone there (`learning.online.RunPolicy`).
+newest frame is older than `max_age_s` (a stalled camera, the start of a recording), or whose frame does not
+decode, has no image: its transitions are left out of training and counted, and at run time the policy gives no
+action there (the loop holds the last safe target; `learning.online.RunPolicy`).
 
 Sizes: images are stored as uint8 (C cameras, 3, H, W); 2 cameras at 60 x 80 are 28.8 kB a step, twice that per
 replay row (o_t and o_{t+1}), so the paper's 15.5k replay rows take about 0.9 GB.
@@ -80,8 +81,8 @@ def session_images(
     path: str | Path, times: NDArray[np.float64], config: ImageConfig
 ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
     """(images (N, C, 3, H, W) uint8, ok (N,)) of one session at the loop times `times` (N,) [s]; a row without a
-    frame of every camera (see the module docstring) is zeros with ok False. A session without one of the cameras'
-    streams raises `InvalidInputError` naming the streams it has."""
+    frame of every camera (see the module docstring), or whose frame does not decode, is zeros with ok False. A
+    session without one of the cameras' streams raises `InvalidInputError` naming the streams it has."""
     topics = [S.CAMERA_PREFIX + c for c in config.cameras]
     s = read_session(path, topics=topics)
     missing = [t for t in topics if not s.messages.get(t)]
@@ -90,7 +91,8 @@ def session_images(
         cams = [t.removeprefix(S.CAMERA_PREFIX) for t in have if t.startswith(S.CAMERA_PREFIX)]
         raise InvalidInputError(
             f"{path}: no frames of camera(s) {[t.removeprefix(S.CAMERA_PREFIX) for t in missing]}; "
-            f"the session has {cams or 'no camera'} (record with `whirl teleop --record --cameras ...`)"
+            f"the session has {cams or 'no camera'} (record them: `whirl teleop --record DIR --cameras ...`, "
+            "`whirl demos --cameras ...`)"
         )
     decode = FrameDecoder(config.height, config.width)
     times = np.asarray(times, dtype=np.float64)
@@ -99,13 +101,20 @@ def session_images(
     for ci, topic in enumerate(topics):
         frames = sorted(s.messages[topic], key=lambda m: m["t"])
         j = frame_before(np.array([m["t"] for m in frames], dtype=np.float64), times, config.max_age_s)
-        ok &= j >= 0
-        cache: dict[int, NDArray[np.uint8]] = {}
+        cache: dict[int, NDArray[np.uint8] | None] = {}
         for row in np.flatnonzero(j >= 0):
             k = int(j[row])
             if k not in cache:
-                cache[k] = decode(base64.b64decode(frames[k]["data"]))
-            out[row, ci] = cache[k]
+                try:
+                    cache[k] = decode(base64.b64decode(frames[k]["data"]))
+                except (InvalidInputError, ValueError, TypeError, KeyError):  # (bad base64 or JPEG): no image
+                    cache[k] = None
+            img = cache[k]
+            if img is None:
+                j[row] = -1
+            else:
+                out[row, ci] = img
+        ok &= j >= 0
     out[~ok] = 0
     return out, ok
 
