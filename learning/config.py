@@ -146,6 +146,9 @@ class ReplayConfig:
     mix: tuple[float, float, float] = (0.25, 0.5, 0.25)
 
 
+IMAGE_POOLS = ("flatten", "keypoints")
+
+
 @dataclass(frozen=True)
 class ImageConfig:
     """Which camera streams the critic encoder sees, and how (all [ours]: the paper does not describe its encoder)."""
@@ -155,6 +158,9 @@ class ImageConfig:
     width: int = 80  # [px]
     channels: tuple[int, ...] = (16, 32, 32)  # the conv trunk: 3 x 3 kernels, stride 2, ReLU, per camera
     features: int = 64  # per camera: linear -> LayerNorm -> tanh
+    # what the linear map reads of the last feature map: "flatten" (every cell), or "keypoints": per channel the
+    # softmax-weighted mean image position (x, y) (spatial softmax, as robomimic's visual encoders)
+    pool: str = "flatten"
     shift_px: int = 4  # DrQ random shift (replicate-padded) in training, per image; 0: none
     max_age_s: float = 0.2  # [s] the newest frame older than this at a step: no image for that step
 
@@ -173,6 +179,8 @@ class ImageConfig:
             raise ConfigError(f"channels must be 1 to 256 per layer, at least one layer, got {self.channels}")
         if not 1 <= self.features <= 1024:
             raise ConfigError(f"features must be in [1, 1024] per camera, got {self.features}")
+        if self.pool not in IMAGE_POOLS:
+            raise ConfigError(f"pool must be one of {IMAGE_POOLS}, got {self.pool!r}")
         if not 0 <= self.shift_px <= 16:
             raise ConfigError(f"shift_px must be in [0, 16] px, got {self.shift_px}")
         if not (math.isfinite(self.max_age_s) and 0.0 < self.max_age_s <= 5.0):

@@ -214,7 +214,8 @@ class FrameBuffer:
 
 # --- the encoder --------------------------------------------------------------------------------------------------
 class ImageEncoder(nn.Module):
-    """phi: uint8 images (B, C, 3, H, W) -> features (B, C * features) in (-1, 1).
+    """phi: uint8 images (B, C, 3, H, W) -> features (B, C * features) in (-1, 1); the last feature map read whole
+    (`pool` "flatten") or as one keypoint per channel ("keypoints": spatial softmax).
 
     Each camera has its own conv trunk, its input in channels-last layout (and under bf16 autocast with `bf16`); the C
     linear maps are one batched matmul. (One grouped convolution for all cameras was measured 2-3x slower on
@@ -233,7 +234,13 @@ class ImageEncoder(nn.Module):
         )
         for _ in config.channels:
             h, w = (h + 1) // 2, (w + 1) // 2
-        self.flat = chans[-1] * h * w
+        self.keypoints = config.pool == "keypoints"
+        self.flat = 2 * chans[-1] if self.keypoints else chans[-1] * h * w
+        if self.keypoints:  # the cells' positions in [-1, 1] (x across, y down) and a learned softmax temperature
+            ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+            self.grid: Tensor
+            self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1))  # (h w, 2)
+            self.log_temperature = nn.Parameter(torch.zeros(n))
         bound = 1.0 / math.sqrt(self.flat)
         self.proj_w = nn.Parameter(torch.empty(n, self.flat, config.features).uniform_(-bound, bound))
         self.proj_b = nn.Parameter(torch.empty(n, 1, config.features).uniform_(-bound, bound))
@@ -248,7 +255,12 @@ class ImageEncoder(nn.Module):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
                 for conv in trunk:  # type: ignore[attr-defined]
                     x = F.relu(conv(x), inplace=True)
-            flat.append(x.float().reshape(B, self.flat))
+            x = x.float()
+            if self.keypoints:  # (B, K, h, w) -> per channel the expected position under softmax(x / T): (B, 2 K)
+                attn = torch.softmax(x.flatten(2) / self.log_temperature[c].exp(), dim=-1)  # (B, K, h w)
+                flat.append((attn @ self.grid).reshape(B, self.flat))
+            else:
+                flat.append(x.reshape(B, self.flat))
         f = torch.baddbmm(self.proj_b, torch.stack(flat), self.proj_w)  # (C, B, features)
         f = torch.tanh(F.layer_norm(f, (self.config.features,)))
         return f.transpose(0, 1).reshape(B, self.out_dim)

@@ -260,7 +260,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         raise WhirlError("whirl train needs --sessions DIR and --output RUN (or the `prior` subcommand)")
     out = train(
         a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
-        precision=a.precision, cameras=_cameras_arg(a.cameras),
+        precision=a.precision, cameras=_cameras_arg(a.cameras), image_pool=a.image_pool,
     )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
@@ -564,6 +564,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--cameras", metavar="NAMES",
         help="the prior and the critic encoder also see these recorded camera streams, e.g. wrist,front "
         "(default: the state alone)",
+    )  # fmt: skip
+    tr.add_argument(
+        "--image-pool", choices=["flatten", "keypoints"], default="flatten",
+        help="with --cameras: the conv features read whole, or as one keypoint per channel (spatial softmax)",
     )  # fmt: skip
     tr.add_argument("--output", help="run folder")
     tr.set_defaults(func=_cmd_train, train_command=None)

@@ -105,6 +105,7 @@ def train(
     prior_steps: int | None = None,
     precision: str = "auto",
     cameras: tuple[str, ...] = (),
+    image_pool: str = "flatten",
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
@@ -119,8 +120,9 @@ def train(
     torch.manual_seed(seed)
     run.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(
-        method_config(method), seed=seed, bf16=resolve_bf16(precision), images=ImageConfig(cameras=tuple(cameras))
-    )
+        method_config(method), seed=seed, bf16=resolve_bf16(precision),
+        images=ImageConfig(cameras=tuple(cameras), pool=image_pool),
+    )  # fmt: skip
     if resume:
         config = dataclasses.replace(config, images=_run_images(run, config.images))
     only_successes: tuple[str, ...] | None = None
