@@ -247,7 +247,8 @@ class ImageEncoder(nn.Module):
         self.out_dim = n * config.features
         self.bf16 = False  # the conv trunks under bf16 autocast (set by the agent with `LearnerConfig.bf16`)
 
-    def forward(self, images: Tensor) -> Tensor:
+    def pooled(self, images: Tensor) -> Tensor:
+        """(C, B, flat): what each camera's linear map reads (the last feature map, flattened or as keypoints)."""
         B = images.shape[0]
         flat = []
         for c, trunk in enumerate(self.trunks):
@@ -261,7 +262,11 @@ class ImageEncoder(nn.Module):
                 flat.append((attn @ self.grid).reshape(B, self.flat))
             else:
                 flat.append(x.reshape(B, self.flat))
-        f = torch.baddbmm(self.proj_b, torch.stack(flat), self.proj_w)  # (C, B, features)
+        return torch.stack(flat)
+
+    def forward(self, images: Tensor) -> Tensor:
+        B = images.shape[0]
+        f = torch.baddbmm(self.proj_b, self.pooled(images), self.proj_w)  # (C, B, features)
         f = torch.tanh(F.layer_norm(f, (self.config.features,)))
         return f.transpose(0, 1).reshape(B, self.out_dim)
 

@@ -422,3 +422,25 @@ def test_a_frame_that_does_not_decode_drops_its_steps(camera_sessions, monkeypat
     assert clean.ok.sum() >= 10 and damaged.dropped > clean.dropped
     assert not (damaged.ok & ~clean.ok).any()  # only steps of damaged frames are lost
     np.testing.assert_array_equal(damaged.images[damaged.ok], clean.images[damaged.ok])
+
+
+def test_keypoints_are_where_the_feature_map_peaks() -> None:
+    """pool "keypoints": per channel the softmax-weighted mean position of the last feature map, in [-1, 1]."""
+    cfg = ImageConfig(cameras=("front",), height=16, width=24, channels=(1,), features=4, pool="keypoints")
+    enc = ImageEncoder(cfg)
+    assert enc.flat == 2 and enc.grid.shape == (8 * 12, 2)
+    with torch.no_grad():  # one 3 x 3 tap on the red channel: the map is 25 at the bright pixel's cell, 0 elsewhere
+        conv = enc.trunks[0][0]  # type: ignore[index]
+        conv.weight.zero_()
+        conv.bias.zero_()
+        conv.weight[0, 0, 1, 1] = 50.0
+    img = torch.zeros((1, *cfg.shape), dtype=torch.uint8)
+    img[0, 0, 0, 10, 18] = 255  # row 10, column 18 -> the stride-2 cell (5, 9) of the 8 x 12 map
+    kp = enc.pooled(img)[0, 0]
+    np.testing.assert_allclose(kp.detach().numpy(), [-1 + 2 * 9 / 11, -1 + 2 * 5 / 7], atol=1e-6)  # (x, y)
+    f = enc(img)
+    assert f.shape == (1, 4) and f.abs().max() < 1
+    f.sum().backward()
+    assert enc.log_temperature.grad is not None  # the temperature is learned
+    with pytest.raises(ConfigError, match=r"pool must be one of \('flatten', 'keypoints'\), got 'mean'"):
+        ImageConfig(pool="mean")
