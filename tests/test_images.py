@@ -363,7 +363,7 @@ def test_train_with_cameras_then_drive_and_learn(camera_sessions, tmp_path) -> N
     # captured on the tick itself); the prior sees the cameras, so that step is held
     from tools.evaluate import evaluate_run
 
-    ev = evaluate_run(run, episodes=1, seed=3)
+    ev = evaluate_run(run, episodes=1, seed=3, horizon=40)
     assert ev["cameras"] == ["wrist", "front"] and ev["task_state"] is True
     assert ev["steps_without_image"] == 1 and ev["policy_no_action"] == 1
     # a resumed run keeps its cameras; other cameras are refused

@@ -276,8 +276,9 @@ def test_demonstrations_without_the_task_state_train_a_robot_only_run(tmp_path) 
     assert main(argv) == 0
     report = run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, policy=str(out)))  # no task state given it
     assert report.counters.get("bad_policy_action", 0) == 0
-    r = evaluate_run(out, episodes=1, seed=5)
+    r = evaluate_run(out, episodes=1, seed=5, horizon=30)
     assert r["task"] == "pick_cube" and r["task_state"] is False and r["episodes"] == 1 and r["cameras"] == []
+    assert r["session"]["transitions"] <= 30  # (the horizon given)
     with pytest.raises(ConfigError, match="episodes must be >= 1, got 0"):
         evaluate_run(out, episodes=0)
 

@@ -364,7 +364,7 @@ def _cmd_experiment_placebo(a: argparse.Namespace) -> int:
 def _cmd_experiment_evaluate(a: argparse.Namespace) -> int:
     from tools.evaluate import evaluate_run
 
-    r = evaluate_run(a.policy, a.episodes, a.seed, a.task)
+    r = evaluate_run(a.policy, a.episodes, a.seed, a.task, a.horizon)
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=2))
     lo, hi = r["wilson95"]
@@ -710,6 +710,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, help="rollouts (default 30; 20 for pull_drawer and long_horizon)")
     ev.add_argument("--seed", type=int, default=0, help="the rollouts' placements")
     ev.add_argument("--task", choices=list(SIMULATED_TASKS), help="default: the task the run was trained on")
+    ev.add_argument("--horizon", type=int, help="episode length in 20 Hz steps (default: the task's)")
     ev.add_argument("--json", help="write the result JSON here")
     ev.set_defaults(func=_cmd_experiment_evaluate)
     po = exsub.add_parser(

@@ -18,8 +18,9 @@ from teleop.observation import ROBOT_OBS_DIM
 
 
 def evaluate_run(
-    run: str | Path, episodes: int | None = None, seed: int = 0, task: str | None = None
+    run: str | Path, episodes: int | None = None, seed: int = 0, task: str | None = None, horizon: int | None = None
 ) -> dict[str, Any]:
+    """`horizon`: episode length in 20 Hz steps (None: the task's)."""
     from learning.online import RunPolicy, run_task
     from tools.sim_session import SIMULATED_TASKS, SimSessionConfig, run_sim_session
 
@@ -32,7 +33,7 @@ def evaluate_run(
         raise ConfigError(f"episodes must be >= 1, got {n}")
     cfg = SimSessionConfig(
         task=task, episodes=n, operator=False, seed=seed, method=str(policy.meta.get("method")), kind="evaluation",
-        cameras=policy.cameras, task_state=policy.obs_dim > ROBOT_OBS_DIM,
+        cameras=policy.cameras, task_state=policy.obs_dim > ROBOT_OBS_DIM, horizon=horizon,
     )  # fmt: skip
     rep = run_sim_session(cfg, policy)
     lo, hi = wilson_interval(rep.successes, n)
@@ -43,6 +44,7 @@ def evaluate_run(
         "method": policy.meta.get("method"),
         "cameras": list(policy.cameras),
         "task_state": cfg.task_state,
+        "horizon": horizon,
         "successes": rep.successes,
         "episodes": n,
         "success_rate": rep.successes / n,

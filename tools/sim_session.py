@@ -146,6 +146,7 @@ class SimSessionConfig:
     # False: the observations hold the robot's 36 entries alone, no task state (as on a rig without an object
     # pose: a policy must then find the object in the camera images); the operator still sees the simulator
     task_state: bool = True
+    horizon: int | None = None  # episode length in 20 Hz steps (None: the task's, `tab:workspace`)
 
     def __post_init__(self) -> None:
         if self.task not in SIMULATED_TASKS:
@@ -243,7 +244,9 @@ def run_sim_session(
         loop = TeleopLoop(
             rig, d.glove, d.spacemouse, d.pedal, make_retargeter("hybrid", cal), spec,
             policy=policy or HoldPolicy(),
-            config=LoopConfig(pedal_enabled=config.operator, freeze_gc=False, gil_switch_interval_s=None),
+            config=LoopConfig(
+                pedal_enabled=config.operator, freeze_gc=False, gil_switch_interval_s=None, horizon=config.horizon
+            ),
             sink=sink, on_tick=operator.on_tick, task_state=task.state if config.task_state else None,
             task_monitor=guard,
             on_episode_end=operator.on_episode_end, reset_robot=reset, clock=clock, cameras=d.cameras,
