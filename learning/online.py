@@ -91,18 +91,20 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     synergy, prior = SynergyBasis.load(run / "synergy.npz"), BehaviourPrior.load(run / "prior.pt")
     obs_dim = int(prior.policy.obs_norm.mean.numel())
     # (the online learner's matmuls: bf16 compute copies where the CPU has hardware bf16, `learning.precision`)
-    config = dataclasses.replace(method_config(method), bf16=native_bf16(), images=_run_images(meta, run))
+    images = run_images(meta, run) or ImageConfig()
+    config = dataclasses.replace(method_config(method), bf16=native_bf16(), images=images)
     agent = WhirlAgent(config, obs_dim, synergy, prior)
     if (run / "agent.pt").is_file():
         agent.load(run / "agent.pt")
     return agent, meta
 
 
-def _run_images(meta: dict[str, Any], run: Path) -> ImageConfig:
-    """The cameras a run's encoder sees (config.json's learner.images; a run from before images: none)."""
+def run_images(meta: dict[str, Any], run: Path) -> ImageConfig | None:
+    """The image config a run was trained with, from its config.json `meta` (learner.images); None where it has
+    none (a run from before images). An unreadable one -> ConfigError naming the file."""
     held = (meta.get("learner") or {}).get("images") if isinstance(meta.get("learner"), dict) else None
-    if held is None:
-        return ImageConfig()
+    if not isinstance(held, dict):
+        return None
     try:
         return ImageConfig(**held)
     except (TypeError, ConfigError) as exc:

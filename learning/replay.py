@@ -92,8 +92,9 @@ def prior_actions(
     nxt = np.full((n, 22), np.nan)
     key = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(batch.episode, batch.step, strict=True))}
     missing = np.asarray(~np.isfinite(a_bc).all(axis=1), dtype=bool)
-    seen = images if getattr(prior, "cameras", ()) else None  # the images the prior acts on
-    if getattr(prior, "cameras", ()) and images is None:
+    sees = bool(getattr(prior, "cameras", ()))
+    seen = images if sees else None  # the images the prior acts on
+    if sees and images is None:
         raise InvalidInputError("prior_actions: a prior that sees cameras needs the rows' images")
     if prior is not None and missing.any():
         for ep in np.unique(batch.episode[missing]):

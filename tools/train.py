@@ -23,6 +23,7 @@ from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from learning.config import ImageConfig, LearnerConfig, PriorConfig, method_config
 from learning.images import transition_images
+from learning.online import run_images
 from learning.precision import resolve_bf16
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
@@ -208,19 +209,17 @@ def train(
 def _run_images(run: Path, given: ImageConfig) -> ImageConfig:
     """The image config a run folder was started with (a resumed run keeps it); `given` where it has none."""
     try:
-        held = json.loads((run / "config.json").read_text())["learner"].get("images")
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        meta = json.loads((run / "config.json").read_text())
+    except (OSError, ValueError):
         return given
-    if not isinstance(held, dict):
+    held = run_images(meta, run) if isinstance(meta, dict) else None
+    if held is None:
         return given
-    if given.enabled and tuple(held.get("cameras", ())) != given.cameras:
+    if given.enabled and held.cameras != given.cameras:
         raise ConfigError(
-            f"{run} was trained with cameras {held.get('cameras')}: resume it with those, not {list(given.cameras)}"
+            f"{run} was trained with cameras {list(held.cameras)}: resume it with those, not {list(given.cameras)}"
         )
-    try:
-        return ImageConfig(**held)
-    except TypeError as exc:
-        raise ConfigError(f"{run / 'config.json'}: unreadable image config {held}: {exc}") from None
+    return held
 
 
 def _trim_metrics(path: Path, step: int) -> None:
