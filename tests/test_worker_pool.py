@@ -72,14 +72,16 @@ def test_an_interrupted_pool_drops_its_queue_and_ends_its_workers() -> None:
     t0 = time.monotonic()
     with pytest.raises(KeyboardInterrupt), worker_pool(1) as pool:
         worker = pool.submit(os.getpid).result()
-        jobs = [pool.submit(time.sleep, 60) for _ in range(3)]
+        jobs = [pool.submit(time.sleep, 60) for _ in range(5)]
         time.sleep(0.5)  # (the first has started)
         raise KeyboardInterrupt  # Ctrl-C in the ladder's wait for its cells
-    assert time.monotonic() - t0 < 30  # without the stop: the three sleeps first, 180 s
+    assert time.monotonic() - t0 < 30  # without the stop: the five sleeps first, 300 s
     assert not _alive(worker)
     for job in jobs:  # none ran to its end: cancelled in the queue, or its worker ended under it
         assert job.cancelled() or isinstance(job.exception(timeout=10), BrokenProcessPool)
-    assert jobs[2].cancelled()
+    # One runs and the executor's call queue holds at most two more (max_workers + 1): those three may
+    # end BrokenProcessPool, whichever the feeder thread had moved; the rest were still ours to cancel.
+    assert all(job.cancelled() for job in jobs[3:])
 
 
 def test_a_pool_left_normally_waits_for_its_jobs() -> None:
