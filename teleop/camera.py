@@ -46,6 +46,16 @@ class CameraStats(StreamStats):
     read: int = 0
 
 
+def camera_counts(stats: CameraStats) -> dict[str, int]:
+    """A camera's counters as flat ints for a report: read, dropped by reason, and a driver's own extras
+    (e.g. a RealSense's restarts)."""
+    out = {"read": stats.read} | {f"dropped_{k}": v for k, v in sorted(stats.dropped.items())}
+    for key, value in vars(stats).items():
+        if isinstance(value, int) and key not in ("read", "received", "captured", "encoded"):
+            out[key] = value
+    return out
+
+
 class Camera(Device):
     """A camera streaming encoded frames at a fixed rate. `name` is its stream name."""
 
@@ -65,4 +75,4 @@ class Camera(Device):
         second); a real camera runs on its own and ignores it."""
 
 
-__all__ = ["Camera", "CameraFrame", "CameraStats", "ImageFormat"]
+__all__ = ["Camera", "CameraFrame", "CameraStats", "ImageFormat", "camera_counts"]

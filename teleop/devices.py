@@ -23,7 +23,7 @@ from typing import Literal, get_args
 from retarget.errors import ConfigError
 from teleop.camera import Camera
 from teleop.clock import Clock
-from teleop.errors import DeviceConnectionError
+from teleop.errors import DeviceConnectionError, DeviceTimeoutError
 from teleop.glove.live_standin import GlovePostureState, LiveGlovePublisher
 from teleop.glove.manus_zmq import ManusZmqConfig, ManusZmqGlove
 from teleop.glove.standin_process import GlovePublisherProcess
@@ -35,8 +35,13 @@ from teleop.spacemouse_standin import ScriptedSpaceMouse
 
 RobotChoice = Literal["sim", "real"]
 DeviceChoice = Literal["standin", "real"]
+#: Cameras: "sim" renders the simulator's MJCF cameras; "realsense" opens RealSense devices (pyrealsense2);
+#: "emulated" runs the same RealSense driver on the SDK stand-in (test-pattern images); "auto": sim with the
+#: simulated robot, realsense with the real one.
+CameraChoice = Literal["auto", "sim", "realsense", "emulated"]
 ROBOTS: tuple[str, ...] = get_args(RobotChoice)
 DEVICE_CHOICES: tuple[str, ...] = get_args(DeviceChoice)
+CAMERA_CHOICES: tuple[str, ...] = get_args(CameraChoice)
 
 
 @dataclass(frozen=True)
@@ -53,9 +58,12 @@ class DevicesConfig:
     sim_meshes: Literal["primitive", "menagerie"] = "primitive"
     glove_seed: int = 0  # stand-in glove: the synthetic operator's hand
     replay: str | None = None  # a session file: its glove, SpaceMouse and pedal streams replace the devices
-    cameras: tuple[str, ...] = ()  # simulator cameras to record ("wrist", "front", "side", "top")
+    cameras: tuple[str, ...] = ()  # stream names to record (simulator: its cameras "wrist", "front", "side", "top")
     camera_fps: float = 30.0
-    cameras_optional: bool = False  # a camera that cannot render (no EGL) is left out with a warning
+    cameras_optional: bool = False  # a camera that cannot open (no EGL, unplugged) is left out with a warning
+    camera_device: CameraChoice = "auto"
+    camera_serials: tuple[tuple[str, str], ...] = ()  # RealSense: (stream name, serial number) per camera
+    camera_size: tuple[int, int] = (640, 480)  # RealSense: (width, height) [px] of the color stream
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
@@ -63,6 +71,33 @@ class DevicesConfig:
         for name in ("glove", "spacemouse", "pedal"):
             if getattr(self, name) not in DEVICE_CHOICES:
                 raise ConfigError(f"{name} must be one of {DEVICE_CHOICES}, got {getattr(self, name)!r}")
+        if self.camera_device not in CAMERA_CHOICES:
+            raise ConfigError(f"camera_device must be one of {CAMERA_CHOICES}, got {self.camera_device!r}")
+        if self.robot == "real" and self.camera_device == "sim":
+            raise ConfigError("camera_device 'sim' renders the simulator: it needs robot 'sim' (real robot: realsense)")
+        named = [n for n, _ in self.camera_serials]
+        unknown = sorted(set(named) - set(self.cameras))
+        if unknown:
+            raise ConfigError(f"camera_serials names {unknown}, which are not among the cameras {list(self.cameras)}")
+        if len(set(named)) != len(named):
+            raise ConfigError(f"camera_serials names a camera twice: {named}")
+        if self.camera_kind == "realsense" and len(self.cameras) > 1 and set(named) != set(self.cameras):
+            missing = [c for c in self.cameras if c not in named]
+            raise ConfigError(
+                f"{len(self.cameras)} RealSense cameras need a serial each (--camera-serial NAME=SERIAL); "
+                f"missing: {missing} (`whirl cameras list` shows the connected ones)"
+            )
+        if self.camera_kind in ("realsense", "emulated") and float(self.camera_fps) != int(self.camera_fps):
+            raise ConfigError(
+                f"a RealSense streams at an integer rate (15, 30, 60 Hz), got camera_fps {self.camera_fps}"
+            )
+
+    @property
+    def camera_kind(self) -> str:
+        """The camera driver `camera_device` resolves to: "sim", "realsense" or "emulated"."""
+        if self.camera_device != "auto":
+            return self.camera_device
+        return "sim" if self.robot == "sim" else "realsense"
 
 
 @dataclass
@@ -106,8 +141,10 @@ def _robot(config: DevicesConfig, task: str | None) -> Robot:
 def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack, lockstep: bool = False) -> list[Camera]:
     if not config.cameras:
         return []
-    if config.robot != "sim":
-        raise ConfigError("cameras: only the simulator's cameras are supported (no RealSense driver yet)")
+    if config.camera_kind != "sim":
+        if lockstep:
+            raise ConfigError("a simulated clock renders the simulator's cameras only (camera_device sim)")
+        return _realsense_cameras(config, stack)
     from teleop.sim.camera import SimCamera, SimCameraConfig
     from teleop.sim.rig import SimRig
 
@@ -118,6 +155,37 @@ def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack, lockstep: bo
             cfg = SimCameraConfig(camera=name, fps=config.camera_fps, lockstep=lockstep)
             cams.append(stack.enter_context(SimCamera(robot, cfg)))
         except DeviceConnectionError as exc:
+            if not config.cameras_optional:
+                raise
+            warnings.warn(f"recording without the {name} camera: {exc}", stacklevel=2)
+    return cams
+
+
+def _realsense_cameras(config: DevicesConfig, stack: ExitStack) -> list[Camera]:
+    """RealSense cameras, on the real SDK or its stand-in (a virtual D405 for "wrist", D435s for the others)."""
+    from teleop.realsense import RealSenseCamera, RealSenseConfig
+    from teleop.realsense_emulator import EmulatedDevice, EmulatedRealSense
+
+    serials = dict(config.camera_serials)
+    sdk: str | EmulatedRealSense = "pyrealsense2"
+    if config.camera_kind == "emulated":
+        for i, name in enumerate(config.cameras):
+            serials.setdefault(name, f"{900000000000 + i}")
+        sdk = EmulatedRealSense(
+            tuple(
+                EmulatedDevice(serials[n], "Intel RealSense D405" if n == "wrist" else "Intel RealSense D435")
+                for n in config.cameras
+            )
+        )
+    width, height = config.camera_size
+    cams: list[Camera] = []
+    for name in config.cameras:
+        cfg = RealSenseConfig(
+            name=name, serial=serials.get(name), width=width, height=height, fps=int(config.camera_fps)
+        )
+        try:
+            cams.append(stack.enter_context(RealSenseCamera(cfg, sdk=sdk)))
+        except (DeviceConnectionError, DeviceTimeoutError) as exc:
             if not config.cameras_optional:
                 raise
             warnings.warn(f"recording without the {name} camera: {exc}", stacklevel=2)

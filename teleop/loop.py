@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from retarget.base import Retargeter
 from retarget.errors import ConfigError
-from teleop.camera import Camera
+from teleop.camera import Camera, camera_counts
 from teleop.clock import Clock, WallClock
 from teleop.episode import NO_FEEDBACK, EpisodeTracker, Outcome, TaskMonitor
 from teleop.errors import DeviceError
@@ -207,6 +207,7 @@ class TeleopLoop:
             stopped_by=stopped_by,
             realtime=self.realtime,
             outcomes={o.value: self.outcomes.count(o) for o in set(self.outcomes)},
+            cameras={cam.name: camera_counts(cam.stats) for cam in self.cameras},
         )
 
     def _deadlines_before(self, t0: float, k: int, end: float) -> int:

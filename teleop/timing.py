@@ -102,6 +102,7 @@ class LoopReport:
     realtime: str = "off"  # scheduler of the loop thread
     outcomes: dict[str, int] = field(default_factory=dict)  # episodes by outcome
     recording: str | None = None  # the session file, when recorded
+    cameras: dict[str, dict[str, int]] = field(default_factory=dict)  # per stream: frames read, dropped, recoveries
 
     def format(self) -> str:
         t = self.timing
@@ -123,6 +124,8 @@ class LoopReport:
             lines.append("counters: " + ", ".join(f"{k} {v}" for k, v in sorted(self.counters.items())))
         if self.outcomes:
             lines.append("episodes: " + ", ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items())))
+        for name, counts in sorted(self.cameras.items()):
+            lines.append(f"camera {name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         if self.recording:
             lines.append(f"recorded {self.recording}")
         if self.glove_dropped:

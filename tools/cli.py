@@ -19,6 +19,8 @@ from retarget.errors import WhirlError
 from tools.baseline import read_baseline
 from tools.worker_pool import Terminated
 
+CAMERA_CHOICES = ("auto", "sim", "realsense", "emulated")  # = teleop.devices.CAMERA_CHOICES (kept light to import)
+
 
 def _cmd_retarget(a: argparse.Namespace) -> int:
     from calibration.calibration import Calibration
@@ -103,14 +105,57 @@ def _devices_config(a: argparse.Namespace):  # -> DevicesConfig
         replay=a.replay,
         cameras=_camera_names(a),
         camera_fps=a.camera_fps,
-        cameras_optional=a.cameras is None,
+        cameras_optional=a.cameras is None and not a.camera_serial,
+        camera_device=a.camera_device,
+        camera_serials=_camera_serials(a.camera_serial),
+        camera_size=_camera_size(a.camera_size),
     )
 
 
 def _camera_names(a: argparse.Namespace) -> tuple[str, ...]:
-    if a.cameras is None:  # default: record the simulator's wrist and third-person cameras
-        return ("wrist", "front") if a.record and a.robot == "sim" else ()
+    if a.cameras is None:  # default: the cameras named by serial, or with --record the simulator's wrist and front
+        if a.camera_serial:
+            return tuple(n for n, _ in _camera_serials(a.camera_serial))
+        return ("wrist", "front") if a.record and a.robot == "sim" and a.camera_device in ("auto", "sim") else ()
     return () if a.cameras == "none" else tuple(c for c in a.cameras.split(",") if c)
+
+
+def _camera_serials(items: list[str] | None) -> tuple[tuple[str, str], ...]:
+    """`--camera-serial wrist=230322270000` (repeated) -> (("wrist", "230322270000"), ...)."""
+    out = []
+    for item in items or ():
+        name, sep, serial = item.partition("=")
+        if not sep or not name or not serial:
+            raise WhirlError(f"--camera-serial wants NAME=SERIAL (e.g. wrist=230322270000), got {item!r}")
+        out.append((name, serial))
+    return tuple(out)
+
+
+def _camera_size(text: str) -> tuple[int, int]:
+    """`--camera-size 640x480` -> (640, 480)."""
+    w, sep, h = text.lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit():
+        raise WhirlError(f"--camera-size wants WIDTHxHEIGHT in pixels (e.g. 640x480), got {text!r}")
+    return int(w), int(h)
+
+
+def _cmd_cameras_list(a: argparse.Namespace) -> int:
+    from teleop.realsense import list_realsense
+    from teleop.realsense_emulator import EmulatedDevice, EmulatedRealSense
+
+    sdk = (
+        EmulatedRealSense((EmulatedDevice("900000000000", "Intel RealSense D405"), EmulatedDevice("900000000001")))
+        if a.emulated
+        else "pyrealsense2"
+    )
+    devices = list_realsense(sdk)
+    if a.json:
+        print(json.dumps(devices, indent=2))
+    elif not devices:
+        print("no RealSense connected")
+    for d in devices if not a.json else ():
+        print(f"{d['serial']}  {d['name']}  firmware {d['firmware']}  color: {' '.join(d['color_profiles'])}")
+    return 0
 
 
 def _cmd_teleop(a: argparse.Namespace) -> int:
@@ -518,11 +563,30 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--ui-port", type=int, default=8080, help="UI port (0: any free port)")
     t.add_argument("--record-on-start", action="store_true", help="with --ui --record: record from the start")
     t.add_argument("--replay", metavar="FILE", help="feed a recorded session's glove, SpaceMouse and pedal back")
-    t.add_argument("--cameras", help="simulator cameras to record, e.g. wrist,front (default with --record), or none")
+    t.add_argument(
+        "--cameras", help="camera streams to record, e.g. wrist,front (default with --record in the simulator), or none"
+    )
     t.add_argument("--camera-fps", type=float, default=30.0)
+    t.add_argument(
+        "--camera-device", choices=CAMERA_CHOICES, default="auto",
+        help="sim: the simulator's cameras; realsense: RealSense devices; emulated: the RealSense driver on its SDK "
+        "stand-in (test patterns); auto: sim with --robot sim, realsense with --robot real",
+    )  # fmt: skip
+    t.add_argument(
+        "--camera-serial", action="append", metavar="NAME=SERIAL",
+        help="a RealSense camera by serial number, e.g. wrist=230322270000 (repeat per camera)",
+    )  # fmt: skip
+    t.add_argument("--camera-size", default="640x480", help="RealSense color stream WIDTHxHEIGHT [px]")
     t.add_argument("--record", metavar="DIR", help="record the session (one MCAP file) into DIR")
     t.add_argument("--json", help="write the timing statistics here")
     t.set_defaults(func=_cmd_teleop)
+
+    ca = sub.add_parser("cameras", help="camera devices")
+    casub = ca.add_subparsers(dest="cameras_command", required=True)
+    cal = casub.add_parser("list", help="connected RealSense devices: serial, name, firmware, color profiles")
+    cal.add_argument("--emulated", action="store_true", help="list the SDK stand-in's virtual D405 and D435")
+    cal.add_argument("--json", action="store_true", help="print JSON")
+    cal.set_defaults(func=_cmd_cameras_list)
 
     se = sub.add_parser("sessions", help="recorded session files (MCAP)")
     ssub = se.add_subparsers(dest="sessions_command", required=True)

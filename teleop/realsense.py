@@ -1,0 +1,320 @@
+"""Intel RealSense (D405 wrist, D435 third-person) as a `Camera`: the SDK in a capture process, frames as JPEG.
+
+`RealSenseCamera(RealSenseConfig(name="wrist", serial="230322270000"))` streams the device's RGB8 color stream
+(640 x 480 at 30 Hz by default, the rate the paper records). `connect()` starts the capture process
+(`python -m teleop.realsense_worker`: why a process, the byte protocol and the timestamp mapping are explained
+there) and
+returns once it streams, or raises `DeviceConnectionError` saying what is wrong: the SDK missing, no device or
+not this serial (listing the connected ones), a size and rate the device does not offer (listing the ones it
+does). A reader thread takes the child's messages (a blocking pipe read: no GIL held while it waits) and keeps
+the newest frame; `read()` takes it without blocking, as the loop's other cameras do.
+
+While streaming nothing raises into the control loop: a stalled stream is restarted by the child (counted in
+`stats.restarts`), a capture process that dies is started again after `restart_backoff_s` (counted in
+`stats.worker_exits`), frames the SDK never delivered show as gaps in its frame numbers (`dropped["sdk"]`), a
+frame replaced before `read()` took it as ``dropped["unread"]``, a malformed message as
+``dropped["bad_message"]``. A policy that needs the images holds its last safe command meanwhile.
+
+`sdk`: ``"pyrealsense2"`` (the default, the real SDK: `pip install pyrealsense2`) or an `EmulatedRealSense`
+(`teleop.realsense_emulator`: virtual cameras with test-pattern images and scripted faults), which the child
+rebuilds from its JSON: the same code path either way.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import select
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from retarget.errors import ConfigError
+from teleop.camera import Camera, CameraFrame, CameraStats
+from teleop.errors import DeviceConnectionError, DeviceTimeoutError
+from teleop.realsense_emulator import EmulatedRealSense
+from teleop.realsense_worker import FRAME_HEADER, LENGTH, MSG_ERROR, MSG_FRAME, MSG_READY, MSG_STATUS, WorkerConfig
+
+_log = logging.getLogger(__name__)
+
+_HINTS = {
+    "sdk_missing": "install the SDK's binding: pip install 'whirl[realsense]' (pyrealsense2)",
+    "not_found": "check the USB 3 cable and port, `rs-enumerate-devices`, and the udev rules "
+    "(librealsense's 99-realsense-libusb.rules); name each camera by serial (--camera-serial wrist=SERIAL)",
+    "profile": "pick a listed size and rate (--camera-size, --camera-fps)",
+    "sdk": "the SDK refused: is another program (realsense-viewer, a ROS node) holding the camera?",
+}
+
+
+@dataclass(frozen=True)
+class RealSenseConfig:
+    """One RealSense color stream. `name` is the stream name frames carry ("wrist", "front"); `serial` the
+    device's serial number (None: the only connected device)."""
+
+    name: str = "wrist"
+    serial: str | None = None
+    width: int = 640  # [px]
+    height: int = 480  # [px]
+    fps: int = 30  # [Hz] an SDK rate the device offers (5, 15, 30, 60 ...)
+    jpeg_quality: int = 80  # [1, 100]
+    connect_timeout_s: float = 20.0  # [s] for the capture process to stream (the SDK can take seconds)
+    stall_timeout_s: float = 1.0  # [s] without a frame: the child restarts the pipeline
+    restart_backoff_s: float = 0.5  # [s] between tries to start again (pipeline or process)
+    stop_timeout_s: float = 3.0  # [s] for the capture process to end on disconnect
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError(f"name must be a non-empty stream name, got {self.name!r}")
+        if self.serial is not None and (not isinstance(self.serial, str) or not self.serial.strip()):
+            raise ConfigError(
+                f"serial must be the device's serial number (a non-empty string) or None, got {self.serial!r}"
+            )
+        for field_name in ("width", "height"):
+            v = getattr(self, field_name)
+            if not isinstance(v, int) or isinstance(v, bool) or not 16 <= v <= 4096:
+                raise ConfigError(f"{field_name} must be an int in [16, 4096] px, got {v!r}")
+        if not isinstance(self.fps, int) or isinstance(self.fps, bool) or not 1 <= self.fps <= 300:
+            raise ConfigError(f"fps must be an int SDK rate in [1, 300] Hz (e.g. 15, 30, 60), got {self.fps!r}")
+        q = self.jpeg_quality
+        if not isinstance(q, int) or isinstance(q, bool) or not 1 <= q <= 100:
+            raise ConfigError(f"jpeg_quality must be an int in [1, 100], got {q!r}")
+        for field_name, lo, hi in (
+            ("connect_timeout_s", 0.5, 300.0),
+            ("stall_timeout_s", 0.1, 60.0),
+            ("restart_backoff_s", 0.01, 60.0),
+            ("stop_timeout_s", 0.1, 60.0),
+        ):
+            v = getattr(self, field_name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
+                raise ConfigError(f"{field_name} must be in [{lo}, {hi}] s, got {v!r}")
+
+
+@dataclass
+class RealSenseStats(CameraStats):
+    """`CameraStats` plus the stream's recoveries: `restarts` (the child restarted a stalled pipeline),
+    `worker_exits` (the capture process ended unasked and was started again)."""
+
+    restarts: int = 0
+    worker_exits: int = 0
+
+
+class RealSenseCamera(Camera):
+    """A RealSense color stream as a `Camera` (module docstring)."""
+
+    def __init__(self, config: RealSenseConfig | None = None, sdk: str | EmulatedRealSense = "pyrealsense2") -> None:
+        super().__init__()
+        self.config = config if config is not None else RealSenseConfig()
+        self.name = self.config.name
+        if isinstance(sdk, EmulatedRealSense):
+            self._sdk = "emulated:" + sdk.to_json()
+        elif sdk == "pyrealsense2":
+            self._sdk = sdk
+        else:
+            raise ConfigError(f"sdk must be 'pyrealsense2' or an EmulatedRealSense, got {sdk!r}")
+        c = self.config
+        self._worker_config = WorkerConfig(
+            serial=c.serial, width=c.width, height=c.height, fps=c.fps, jpeg_quality=c.jpeg_quality,
+            stall_timeout_s=c.stall_timeout_s, restart_backoff_s=c.restart_backoff_s,
+        ).to_json()  # fmt: skip
+        self._lock = threading.Lock()
+        self._frame: CameraFrame | None = None
+        self._stats = RealSenseStats()
+        self._last_number: int | None = None
+        self._info: dict[str, Any] = {}
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._reader: threading.Thread | None = None
+        self._closing = threading.Event()
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """What the capture process reported when it started: serial, name, firmware, width, height, fps."""
+        return dict(self._info)
+
+    # --- Device -----------------------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        self._closing.clear()
+        with self._lock:
+            self._frame, self._stats, self._last_number = None, RealSenseStats(), None
+        self._spawn_and_wait(self.config.connect_timeout_s)  # raises; nothing left running then
+        self._reader = threading.Thread(target=self._read_loop, name=f"realsense-{self.name}", daemon=True)
+        self._reader.start()
+
+    def _disconnect(self) -> None:
+        self._closing.set()
+        self._end_worker()
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.join(self.config.stop_timeout_s)
+            if reader.is_alive():
+                raise DeviceTimeoutError(
+                    f"camera {self.name!r}: the reader did not stop within {self.config.stop_timeout_s} s"
+                )
+
+    def _spawn_and_wait(self, timeout_s: float) -> None:
+        """Start the capture process and wait for its first message: ready, or an error (raised)."""
+        cmd = [sys.executable, "-m", "teleop.realsense_worker", self._worker_config, self._sdk]
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None)
+        self._proc = proc
+        assert proc.stdout is not None
+        try:
+            if not select.select([proc.stdout], [], [], timeout_s)[0]:
+                raise DeviceTimeoutError(
+                    f"camera {self.name!r}: the RealSense capture process did not stream within {timeout_s} s; "
+                    + _HINTS["not_found"]
+                )
+            msg = _read_message(proc.stdout)
+            if msg is None:
+                raise DeviceConnectionError(
+                    f"camera {self.name!r}: the RealSense capture process ended at start (exit code {proc.wait(5)})"
+                )
+            if msg[:1] == MSG_ERROR:
+                err = json.loads(msg[1:])
+                kind = err.get("kind", "sdk")
+                raise DeviceConnectionError(
+                    f"camera {self.name!r}: {err.get('message')}; {_HINTS.get(kind, _HINTS['sdk'])}"
+                )
+            if msg[:1] != MSG_READY:
+                raise DeviceConnectionError(f"camera {self.name!r}: the capture process sent {msg[:1]!r} before ready")
+            self._info = json.loads(msg[1:])
+        except BaseException:
+            self._end_worker()
+            raise
+
+    def _end_worker(self) -> None:
+        """Close the capture process's stdin (its signal to end) and kill it if it does not."""
+        proc = self._proc
+        if proc is None:
+            return
+        if proc.stdin is not None and not proc.stdin.closed:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+        try:
+            proc.wait(self.config.stop_timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(self.config.stop_timeout_s)
+
+    # --- reader thread ----------------------------------------------------------------------------
+
+    def _read_loop(self) -> None:
+        while not self._closing.is_set():
+            proc = self._proc
+            assert proc is not None and proc.stdout is not None
+            try:
+                while (msg := _read_message(proc.stdout)) is not None:
+                    self._handle(msg)
+            except (OSError, ValueError):  # (ValueError: the pipe was closed under the read)
+                pass
+            if self._closing.is_set():
+                break
+            with self._lock:
+                self._stats.worker_exits += 1
+            self._end_worker()
+            _log.warning(
+                "camera %r: the capture process ended (exit code %s); starting it again", self.name, proc.returncode
+            )
+            proc.stdout.close()
+            while not self._closing.wait(self.config.restart_backoff_s):
+                try:
+                    self._spawn_and_wait(self.config.connect_timeout_s)
+                    break
+                except (DeviceConnectionError, DeviceTimeoutError) as exc:
+                    _log.warning("camera %r: not streaming yet: %s", self.name, exc)
+        proc = self._proc
+        if proc is not None and proc.stdout is not None:
+            proc.stdout.close()
+
+    def _handle(self, msg: bytes) -> None:
+        kind = msg[:1]
+        if kind == MSG_FRAME and len(msg) > 1 + FRAME_HEADER.size:
+            t, number, width, height = FRAME_HEADER.unpack_from(msg, 1)
+            frame = CameraFrame(
+                t=t, name=self.name, width=width, height=height, format="jpeg", data=msg[1 + FRAME_HEADER.size :],
+                seq=number,
+            )  # fmt: skip
+            with self._lock:
+                s = self._stats
+                s.received += 1
+                s.captured += 1
+                s.encoded += 1
+                last = self._last_number
+                if last is not None and number > last + 1:
+                    s.dropped["sdk"] = s.dropped.get("sdk", 0) + (number - last - 1)
+                self._last_number = number
+                if self._frame is not None:
+                    s.drop("unread")
+                self._frame = frame
+        elif kind == MSG_STATUS:
+            event = json.loads(msg[1:]).get("event")
+            with self._lock:
+                if event == "restart":
+                    self._stats.restarts += 1
+                    self._last_number = None  # (frame numbers may start again)
+        elif kind == MSG_READY:  # a restarted capture process
+            self._info = json.loads(msg[1:])
+        else:
+            with self._lock:
+                self._stats.drop("bad_message")
+
+    # --- Camera -----------------------------------------------------------------------------------
+
+    def read(self) -> CameraFrame | None:
+        self._require_connected()
+        with self._lock:
+            frame, self._frame = self._frame, None
+            if frame is not None:
+                self._stats.read += 1
+        return frame
+
+    @property
+    def stats(self) -> RealSenseStats:
+        with self._lock:
+            s = self._stats
+            return RealSenseStats(
+                received=s.received, dropped=dict(s.dropped), captured=s.captured, encoded=s.encoded, read=s.read,
+                restarts=s.restarts, worker_exits=s.worker_exits,
+            )  # fmt: skip
+
+    def wait_frame(self, timeout_s: float) -> CameraFrame | None:
+        """Block until a frame is ready (tests, tools; not for the control loop)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            frame = self.read()
+            if frame is not None or time.monotonic() >= deadline:
+                return frame
+            time.sleep(0.002)
+
+
+def _read_message(stream: Any) -> bytes | None:
+    """One length-prefixed message from the capture process's stdout; None at its end."""
+    head = stream.read(LENGTH.size)
+    if len(head) < LENGTH.size:
+        return None
+    (n,) = LENGTH.unpack(head)
+    body = stream.read(n)
+    return body if len(body) == n else None
+
+
+def list_realsense(sdk: str | EmulatedRealSense = "pyrealsense2") -> list[dict[str, Any]]:
+    """Connected devices with their RGB8 color profiles (in this process: for a command line, not the loop)."""
+    from teleop.realsense_worker import SetupError, color_profiles, list_devices, load_sdk
+
+    try:
+        rs = sdk if isinstance(sdk, EmulatedRealSense) else load_sdk(sdk)
+    except SetupError as exc:
+        raise DeviceConnectionError(f"{exc}; {_HINTS[exc.kind]}") from exc
+    ctx = rs.context()
+    out = []
+    for dev, info in zip(list(ctx.query_devices()), list_devices(rs, ctx), strict=True):
+        out.append(info | {"color_profiles": [f"{w}x{h}@{f}" for w, h, f in color_profiles(rs, dev)]})
+    return out
+
+
+__all__ = ["RealSenseCamera", "RealSenseConfig", "RealSenseStats", "list_realsense"]
