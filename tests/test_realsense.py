@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import os
 import signal
 import time
@@ -278,6 +279,8 @@ def test_teleop_records_emulated_realsense_streams(tmp_path: Path) -> None:
     assert report.recording is not None
     assert set(report.cameras) == {"wrist", "front"} and report.cameras["wrist"]["read"] >= 60
     s = read_session(report.recording, topics=["/camera/wrist", "/camera/front"])
+    note = json.loads(s.metadata["devices"])["cameras"] if "devices" in s.metadata else ""
+    assert note.startswith("emulated: wrist=900000000000 (Intel RealSense D405, firmware"), note
     for topic in ("/camera/wrist", "/camera/front"):
         msgs = s.messages[topic]
         assert len(msgs) >= 60

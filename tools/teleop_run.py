@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import platform
+from collections.abc import Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -10,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 from calibration.calibration import Calibration
 from retarget import make_retargeter
 from retarget.errors import ConfigError
+from teleop.camera import Camera
 from teleop.devices import DevicesConfig, open_devices
 from teleop.loop import LoopConfig, TeleopLoop
 from teleop.mux import MuxConfig, Policy
@@ -53,7 +55,7 @@ class TeleopRunConfig:
             raise ConfigError("--scripted drives the stand-in devices: it cannot be combined with real ones")
 
 
-def _metadata(config: TeleopRunConfig, cal: Calibration) -> SessionMetadata:
+def _metadata(config: TeleopRunConfig, cal: Calibration, cameras: Sequence[Camera] = ()) -> SessionMetadata:
     dev = config.devices
     return SessionMetadata(
         task=config.task,
@@ -63,10 +65,28 @@ def _metadata(config: TeleopRunConfig, cal: Calibration) -> SessionMetadata:
             "spacemouse": dev.spacemouse,
             "pedal": dev.pedal,
             "scripted": str(config.scripted),
+            "cameras": _camera_note(dev.camera_kind, cameras),
         },
         calibration=cal.to_json(),
         method=config.method,
     )
+
+
+def _camera_note(kind: str, cameras: Sequence[Camera]) -> str:
+    """e.g. "sim: wrist, front" or "realsense: wrist=230322270000 (Intel RealSense D405, firmware 5.16, 640x480@30)"."""
+    if not cameras:
+        return "none"
+    parts = []
+    for cam in cameras:
+        info: dict[str, Any] = getattr(cam, "info", {})
+        if "serial" in info:
+            parts.append(
+                f"{cam.name}={info['serial']} ({info['name']}, firmware {info['firmware']}, "
+                f"{info['width']}x{info['height']}@{info['fps']})"
+            )
+        else:
+            parts.append(cam.name)
+    return f"{kind}: " + ", ".join(parts)
 
 
 def _policy(config: TeleopRunConfig, task: TaskSpec) -> tuple[Policy, OnlineLearner | None]:
@@ -123,7 +143,9 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
     with ExitStack() as stack:
         d = open_devices(config.devices, stack, task=config.task)
         if config.record is not None:
-            rec = SessionRecorder(session_path(config.record, config.task), _metadata(config, cal), config.recorder)
+            rec = SessionRecorder(
+                session_path(config.record, config.task), _metadata(config, cal, d.cameras), config.recorder
+            )
             stack.enter_context(rec)
             sink = rec if sink is None else TeeSink(sink, rec)
             recorder_path = rec.path
