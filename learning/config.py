@@ -196,6 +196,10 @@ class ImageConfig:
         return len(self.cameras), 3, self.height, self.width
 
 
+#: Observation groups a prior can be kept from seeing (`PriorConfig.hide`; slices in `teleop.observation`).
+PRIOR_HIDEABLE: tuple[str, ...] = ("arm_q", "arm_dq", "flange_pos", "flange_rot", "hand_q", "task_state")
+
+
 @dataclass(frozen=True)
 class PriorConfig:
     """The ACT-style chunk behaviour prior (an MLP over the chunk, no CVAE) [ours unless marked]."""
@@ -216,9 +220,20 @@ class PriorConfig:
     objects: tuple[int, ...] = (0,)
     # camera streams the prior also sees (`learning.images`: its own conv trunks, fit with the BC loss); none: state
     images: ImageConfig = field(default_factory=ImageConfig)
+    # observation groups the prior does not see (`PRIOR_HIDEABLE`; e.g. ("arm_dq",): an image prior that cannot
+    # read where the arm is heading from its velocity, the copycat shortcut of behaviour cloning); the agent's
+    # actor and critic still see everything
+    hide: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "objects", tuple(int(i) for i in self.objects))  # (a JSON list back to a tuple)
+        object.__setattr__(self, "hide", tuple(self.hide))
+        bad = [h for h in self.hide if h not in PRIOR_HIDEABLE]
+        if bad or len(set(self.hide)) != len(self.hide):
+            raise ConfigError(
+                f"hide: {bad or list(self.hide)} {'unknown' if bad else 'repeats a group'}; valid, each once: "
+                f"{list(PRIOR_HIDEABLE)}"
+            )
         if isinstance(self.images, dict):  # (from a saved prior's or a run's JSON)
             object.__setattr__(self, "images", ImageConfig(**self.images))
         if self.steps < 1 or self.chunk < 1 or self.batch_size < 1:

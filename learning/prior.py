@@ -15,6 +15,9 @@ demonstrations learns more easily than the absolute map object pose -> flange ta
 targets stay absolute; `actions` returns absolute targets either way (the offsets plus the issuing
 flange position), so the temporal ensemble and everything downstream see the same action space.
 
+`PriorConfig.hide` (`whirl train --prior-hide arm_dq`): observation groups the net does not see (their columns
+are left out of its input; a hidden task state also drops the object offsets).
+
 `PriorConfig.images` (`learning.images`; `whirl train --cameras`): the net also sees the camera images through its
 own conv trunks (`ImageEncoder`, fit with the L1 loss, DrQ's random shift in fitting), as a real rig without an
 object pose needs; `act(obs, images)` then takes the step's images (C, 3, H, W) uint8.
@@ -37,8 +40,19 @@ from learning.config import PriorConfig
 from learning.images import ImageEncoder, TransitionImages, random_shift
 from learning.networks import ACTION_DIM, Normalizer
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
-from teleop.observation import FLANGE_POS, ROBOT_OBS_DIM
+from teleop.observation import ARM_DQ, ARM_Q, FLANGE_POS, FLANGE_ROT, HAND_Q, ROBOT_OBS_DIM
 from teleop.record.reader import TransitionBatch
+
+_GROUPS = {"arm_q": ARM_Q, "arm_dq": ARM_DQ, "flange_pos": FLANGE_POS, "flange_rot": FLANGE_ROT, "hand_q": HAND_Q}
+
+
+def seen_columns(obs_dim: int, hide: tuple[str, ...]) -> list[int]:
+    """The observation columns a prior with `hide` sees (`PriorConfig.hide`)."""
+    hidden: set[int] = set()
+    for name in hide:
+        cols = range(ROBOT_OBS_DIM, obs_dim) if name == "task_state" else range(obs_dim)[_GROUPS[name]]
+        hidden.update(cols)
+    return [i for i in range(obs_dim) if i not in hidden]
 
 
 class ChunkPolicy(nn.Module):
@@ -48,7 +62,9 @@ class ChunkPolicy(nn.Module):
         super().__init__()
         self.obs_dim, self.chunk, self.relative = obs_dim, config.chunk, config.relative
         # the task-state positions it measures from the flange: none without a task state (a robot-only obs)
-        self.objects = config.objects if config.relative and obs_dim > ROBOT_OBS_DIM else ()
+        self.objects = (
+            config.objects if config.relative and obs_dim > ROBOT_OBS_DIM and "task_state" not in config.hide else ()
+        )
         beyond = [i for i in self.objects if ROBOT_OBS_DIM + i + 3 > obs_dim]
         if beyond:
             raise ConfigError(
@@ -56,6 +72,8 @@ class ChunkPolicy(nn.Module):
                 f"valid starts: 0..{obs_dim - ROBOT_OBS_DIM - 3}"
             )
         self._object_idx = torch.tensor([[ROBOT_OBS_DIM + i + j for j in range(3)] for i in self.objects]).view(-1)
+        seen = seen_columns(obs_dim, config.hide)
+        self._seen = torch.tensor(seen) if len(seen) < obs_dim else None  # None: every column (no gather)
         self.obs_norm = Normalizer(obs_dim)
         self.act_norm = Normalizer(ACTION_DIM)  # the demonstrations' absolute actions (the agent's a_bc scale)
         self.target_norm = Normalizer(ACTION_DIM)  # what the net predicts (= act_norm unless relative)
@@ -63,7 +81,7 @@ class ChunkPolicy(nn.Module):
         self.object_norm = Normalizer(3 * max(1, len(self.objects)))
         self.images = ImageEncoder(config.images) if config.images.enabled else None
         layers: list[nn.Module] = []
-        d = obs_dim + 3 * len(self.objects) + (0 if self.images is None else self.images.out_dim)
+        d = len(seen) + 3 * len(self.objects) + (0 if self.images is None else self.images.out_dim)
         for _ in range(config.depth):
             layers += [nn.Linear(d, config.hidden), nn.LayerNorm(config.hidden), nn.ReLU()]
             d = config.hidden
@@ -81,6 +99,8 @@ class ChunkPolicy(nn.Module):
 
     def features(self, obs: Tensor, images: Tensor | None = None) -> Tensor:
         x = self.obs_norm(obs)
+        if self._seen is not None:
+            x = x[:, self._seen]
         if self.objects:
             x = torch.cat([x, self.object_norm(self.object_offsets(obs))], dim=1)
         if self.images is not None:

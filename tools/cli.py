@@ -286,7 +286,7 @@ def _cmd_synergies_fit(a: argparse.Namespace) -> int:
 def _cmd_train_prior(a: argparse.Namespace) -> int:
     from tools.train import train_prior
 
-    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, _cameras_arg(a.cameras))
+    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, _cameras_arg(a.cameras), _cameras_arg(a.hide))
     print(f"prior: {len(losses)} steps, L1 {losses[0]:.4f} -> {losses[-1]:.4f} -> {a.output}")
     return 0
 
@@ -306,6 +306,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
     out = train(
         a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
         precision=a.precision, cameras=_cameras_arg(a.cameras), image_pool=a.image_pool,
+        prior_hide=_cameras_arg(a.prior_hide),
     )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
@@ -633,6 +634,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--image-pool", choices=["flatten", "keypoints"], default="flatten",
         help="with --cameras: the conv features read whole, or as one keypoint per channel (spatial softmax)",
     )  # fmt: skip
+    tr.add_argument(
+        "--prior-hide", metavar="GROUPS",
+        help="observation groups the prior does not see, e.g. arm_dq (of arm_q, arm_dq, flange_pos, flange_rot, "
+        "hand_q, task_state)",
+    )  # fmt: skip
     tr.add_argument("--output", help="run folder")
     tr.set_defaults(func=_cmd_train, train_command=None)
     trsub = tr.add_subparsers(dest="train_command", required=False)
@@ -642,6 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
     trp.add_argument("--steps", type=int)
     trp.add_argument("--seed", type=int, default=0)
     trp.add_argument("--cameras", metavar="NAMES", help="the prior also sees these recorded camera streams")
+    trp.add_argument("--hide", metavar="GROUPS", help="observation groups the prior does not see, e.g. arm_dq")
     trp.set_defaults(func=_cmd_train_prior)
 
     from teleop.workspace import SIMULATED_TASKS

@@ -63,11 +63,17 @@ def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
 
 
 def train_prior(
-    sessions: list[str], output: str, steps: int | None, seed: int, cameras: tuple[str, ...] = ()
+    sessions: list[str],
+    output: str,
+    steps: int | None,
+    seed: int,
+    cameras: tuple[str, ...] = (),
+    hide: tuple[str, ...] = (),
 ) -> tuple[BehaviourPrior, list[float]]:
-    """`cameras`: the prior also sees these recorded camera streams (`learning.images`)."""
+    """`cameras`: the prior also sees these recorded camera streams (`learning.images`); `hide`: observation groups
+    it does not see (`PriorConfig.hide`)."""
     cfg = _task_objects(_sessions_task(map(session_metadata, session_files(sessions))), LearnerConfig().prior)
-    cfg = dataclasses.replace(cfg, images=ImageConfig(cameras=tuple(cameras)))
+    cfg = dataclasses.replace(cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide))
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
     batch = _load(sessions)
@@ -107,13 +113,15 @@ def train(
     precision: str = "auto",
     cameras: tuple[str, ...] = (),
     image_pool: str = "flatten",
+    prior_hide: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
     kind "demonstration"; their successful episodes); else the sessions themselves. `precision`: the
     learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`). `cameras`: the
     prior and the critic encoder also see these recorded camera streams (`learning.images`; every session,
-    demonstrations included, must hold them); a resumed run keeps the cameras it was started with."""
+    demonstrations included, must hold them); a resumed run keeps the cameras it was started with. `prior_hide`:
+    observation groups the prior does not see (`PriorConfig.hide`)."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
     run = Path(output)
@@ -141,9 +149,8 @@ def train(
     demo_batch = _load(demos, only_successes) if demos else data
     task_meta = (meta[Path(f)] if Path(f) in meta else session_metadata(f) for f in session_files(demos or sessions))
     task = _sessions_task(task_meta)
-    config = dataclasses.replace(
-        config, prior=dataclasses.replace(_task_objects(task, config.prior), images=config.images)
-    )
+    prior_cfg = dataclasses.replace(_task_objects(task, config.prior), images=config.images, hide=tuple(prior_hide))
+    config = dataclasses.replace(config, prior=prior_cfg)
     img = config.images
     data_images = transition_images(data, img) if img.enabled else None  # (the prior's and the encoder's)
     demo_images = data_images if demo_batch is data or not img.enabled else transition_images(demo_batch, img)
