@@ -571,6 +571,35 @@ def test_relative_prior_sees_several_task_state_positions(data, tmp_path):
             PriorConfig(objects=bad)
 
 
+def test_a_prior_does_not_see_what_it_hides(data, tmp_path):
+    """`PriorConfig.hide`: the hidden columns are left out of the net's input (its chunk does not move when they
+    change; it does when a seen one changes); a hidden task state drops the object offsets too; save/load keeps it."""
+    cfg = replace(small_config().prior, steps=30, hide=("arm_dq",))
+    prior, _ = fit_prior(data, cfg, seed=0)
+    net = prior.policy
+    assert net.net[0].in_features == OBS_DIM - 7 + 3  # (and the object offset: the task state is seen)
+    o = data.obs[0].copy()
+    base = prior.predict_chunk(o)
+    moved = o.copy()
+    moved[7:14] += 0.5  # the arm's joint velocities
+    assert np.array_equal(prior.predict_chunk(moved), base)
+    moved = o.copy()
+    moved[0] += 0.5  # an arm joint position
+    assert not np.allclose(prior.predict_chunk(moved), base)
+    prior.save(tmp_path / "prior.pt")
+    p2 = BehaviourPrior.load(tmp_path / "prior.pt")
+    assert p2.config.hide == ("arm_dq",) and np.array_equal(p2.predict_chunk(o), base)
+
+    blind, _ = fit_prior(data, replace(cfg, hide=("arm_dq", "task_state")), seed=0)
+    assert not blind.policy.sees_object and blind.policy.net[0].in_features == 36 - 7
+    moved = o.copy()
+    moved[36:] += 0.2  # the object's pose
+    assert np.array_equal(blind.predict_chunk(moved), blind.predict_chunk(o))
+    for bad, why in ((("arm_vel",), "unknown"), (("hand_q", "hand_q"), "repeats a group")):
+        with pytest.raises(ConfigError, match=f"hide: .* {why}; valid, each once: .*'arm_dq'"):
+            PriorConfig(hide=bad)
+
+
 def test_relative_prior_generalises_a_reach_to_new_goals():
     """The synthetic reach's target is x + 0.15 (goal - x): linear in the object's offset from the flange, which
     the relative prior sees, so on goals it was not fit on it lands closer than the absolute prior."""

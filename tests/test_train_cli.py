@@ -74,6 +74,21 @@ def test_prior_measures_the_sessions_task_positions(sessions, tmp_path, monkeypa
     assert len(reads) == len(set(reads)) == len(list(lh.glob("*.mcap")))  # each session's metadata read once
 
 
+def test_prior_hide_from_the_command_line(sessions, tmp_path) -> None:
+    from learning.prior import BehaviourPrior
+
+    out = tmp_path / "p.pt"
+    args = ["train", "prior", "--sessions", str(sessions), "--output", str(out), "--steps", "3", "--hide", "arm_dq"]
+    assert main(args) == 0
+    assert BehaviourPrior.load(out).config.hide == ("arm_dq",)
+    run = tmp_path / "run"
+    assert main(["train", "--sessions", str(sessions), "--method", "bc", "--prior-steps", "3", "--steps", "1",
+                 "--prior-hide", "arm_dq,hand_q", "--output", str(run)]) == 0  # fmt: skip
+    assert json.loads((run / "config.json").read_text())["learner"]["prior"]["hide"] == ["arm_dq", "hand_q"]
+    assert BehaviourPrior.load(run / "prior.pt").policy.net[0].in_features == 36 + 7 + 3 - 7 - 16
+    assert main([*args[:-1], "velocity"]) == 2  # a typed error, listing the groups
+
+
 def test_train_precision_is_recorded_and_checked(sessions, tmp_path) -> None:
     args = ["train", "--sessions", str(sessions), "--method", "resfit", "--prior-steps", "5", "--steps", "2"]
     assert main([*args, "--precision", "bf16", "--output", str(tmp_path / "b")]) == 0
