@@ -80,6 +80,7 @@ def _decode(frame: CameraFrame) -> np.ndarray:
         {"backend": "vulkan"},
         {"shadows": 1},
         {"connect_timeout_s": 0.0},
+        {"frame_timeout_s": 0.0},
     ],
 )
 def test_config_rejects_bad_values(kwargs: dict[str, object]) -> None:
@@ -223,6 +224,27 @@ def test_two_cameras_at_once(rig: SimRig, egl: None) -> None:
         f1, f2 = _wait_frame(c1), _wait_frame(c2)
     assert (f1.name, f2.name) == ("front", "side")
     assert np.abs(_decode(f1).astype(float) - _decode(f2).astype(float)).mean() > 5.0
+
+
+def test_a_lockstep_capture_whose_frame_never_comes_times_out(
+    rig: SimRig, egl: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Lockstep (a simulated clock): `capture` waits for its frame; a render thread that stalls makes it raise
+    DeviceTimeoutError after `frame_timeout_s` instead of hanging the experiment; the camera then stops."""
+    import mujoco
+
+    from teleop.errors import DeviceTimeoutError
+
+    cfg = SimCameraConfig(camera="front", lockstep=True, frame_timeout_s=1.0, stop_timeout_s=10.0)
+    with SimCamera(rig, cfg) as cam:
+        gate = threading.Event()
+        render = mujoco.mjr_render
+        monkeypatch.setattr(mujoco, "mjr_render", lambda *a: (gate.wait(10.0), render(*a)))
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeoutError, match=r"camera 'front': no frame within 1.0 s \(lockstep\)"):
+            cam.capture(1.0)
+        assert 0.95 < time.monotonic() - t0 < 3.0
+        gate.set()
 
 
 # --- measurement (not a test) ----------------------------------------------------------------------------

@@ -86,6 +86,7 @@ class SimCameraConfig:
     #: so `read` hands it out on the same tick and none is dropped (the loop blocks; no simulated time passes).
     lockstep: bool = False
     connect_timeout_s: float = 10.0  # [s] for the render thread to create its GL context
+    frame_timeout_s: float = 10.0  # [s] lockstep: for a capture's frame (a render thread that stalls raises)
     stop_timeout_s: float = 2.0  # [s] for the render thread to finish its frame on disconnect
 
     def __post_init__(self) -> None:
@@ -113,6 +114,8 @@ class SimCameraConfig:
             raise ConfigError(f"backend must be one of {list(GL_BACKENDS)}, got {self.backend!r}")
         if not 0.1 <= self.connect_timeout_s <= 120.0:
             raise ConfigError(f"connect_timeout_s must be in [0.1, 120] s, got {self.connect_timeout_s}")
+        if not 0.1 <= self.frame_timeout_s <= 120.0:
+            raise ConfigError(f"frame_timeout_s must be in [0.1, 120] s, got {self.frame_timeout_s}")
         if not 0.1 <= self.stop_timeout_s <= 60.0:
             raise ConfigError(f"stop_timeout_s must be in [0.1, 60] s, got {self.stop_timeout_s}")
 
@@ -298,9 +301,9 @@ class SimCamera(Camera):
             if self.config.lockstep:  # wait for this capture's frame (or the render thread's failure)
                 target = self._stats.captured
                 while self._stats.encoded < target and self._error is None and self._thread is not None:
-                    if not self._cond.wait(self.config.connect_timeout_s):
+                    if not self._cond.wait(self.config.frame_timeout_s):
                         raise DeviceTimeoutError(
-                            f"camera {self.name!r}: no frame within {self.config.connect_timeout_s} s (lockstep)"
+                            f"camera {self.name!r}: no frame within {self.config.frame_timeout_s} s (lockstep)"
                         )
 
     def read(self) -> CameraFrame | None:
