@@ -122,7 +122,7 @@ def test_a_stalled_stream_is_restarted_without_raising() -> None:
     ts = np.array([f[0] for f in frames])
     assert np.diff(ts).max() > 0.3  # the stall, then frames again
     assert ts[-1] > ts[0] + 1.2
-    assert frames[-1][1] < frames[0][1] + 40  # frame numbers started again with the new pipeline
+    assert (np.diff([f[1] for f in frames]) < 0).sum() == 1  # frame numbers started again with the new pipeline
 
 
 def test_an_unplugged_camera_is_waited_for_and_streams_again() -> None:
@@ -130,10 +130,10 @@ def test_an_unplugged_camera_is_waited_for_and_streams_again() -> None:
     with RealSenseCamera(cfg, sdk=_emu(unplug_at_s=0.5, replug_after_s=0.8)) as cam:
         frames = _frames(cam, 2.5)
         stats = cam.stats
+        assert frames[-1][0] > time.monotonic() - 0.6  # streaming again at the end
     assert stats.restarts == 1
     gap = np.diff([f[0] for f in frames]).max()
     assert 0.7 < gap < 1.8
-    assert frames[-1][0] > time.monotonic() - 0.6  # streaming again at the end
 
 
 def test_a_killed_capture_process_is_started_again() -> None:
