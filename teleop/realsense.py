@@ -183,6 +183,7 @@ class RealSenseCamera(Camera):
             self._info = json.loads(msg[1:])
         except BaseException:
             self._end_worker()
+            proc.stdout.close()
             raise
 
     def _end_worker(self) -> None:
@@ -235,6 +236,10 @@ class RealSenseCamera(Camera):
         kind = msg[:1]
         if kind == MSG_FRAME and len(msg) > 1 + FRAME_HEADER.size:
             t, number, width, height = FRAME_HEADER.unpack_from(msg, 1)
+            if not (math.isfinite(t) and width > 0 and height > 0):
+                with self._lock:
+                    self._stats.drop("bad_message")
+                return
             frame = CameraFrame(
                 t=t, name=self.name, width=width, height=height, format="jpeg", data=msg[1 + FRAME_HEADER.size :],
                 seq=number,
@@ -251,14 +256,18 @@ class RealSenseCamera(Camera):
                 if self._frame is not None:
                     s.drop("unread")
                 self._frame = frame
-        elif kind == MSG_STATUS:
-            event = json.loads(msg[1:]).get("event")
+            return
+        try:
+            body = json.loads(msg[1:]) if kind in (MSG_STATUS, MSG_READY) else None
+        except ValueError:
+            body = None
+        if isinstance(body, dict) and kind == MSG_STATUS:
             with self._lock:
-                if event == "restart":
+                if body.get("event") == "restart":
                     self._stats.restarts += 1
                     self._last_number = None  # (frame numbers may start again)
-        elif kind == MSG_READY:  # a restarted capture process
-            self._info = json.loads(msg[1:])
+        elif isinstance(body, dict) and kind == MSG_READY:
+            self._info = body
         else:
             with self._lock:
                 self._stats.drop("bad_message")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import os
 import signal
 import time
@@ -150,6 +151,25 @@ def test_a_killed_capture_process_is_started_again() -> None:
     assert stats.worker_exits == 1
     assert len(frames) > 10
     assert proc.poll() is not None
+
+
+def test_a_malformed_message_is_dropped_and_counted() -> None:
+    import struct
+
+    from teleop.realsense_worker import FRAME_HEADER
+
+    with RealSenseCamera(RealSenseConfig(name="wrist"), sdk=_emu()) as cam:
+        for msg in (
+            b"S{not json",
+            b"R[1, 2]",
+            b"X",
+            b"F" + b"short",
+            b"F" + FRAME_HEADER.pack(math.nan, 1, 640, 480) + b"\xff",
+        ):
+            cam._handle(msg)
+        assert cam.stats.dropped["bad_message"] == 5
+        assert struct.calcsize("<dqII") == FRAME_HEADER.size
+        assert cam.wait_frame(5.0) is not None  # the stream goes on
 
 
 def test_disconnect_ends_the_capture_process() -> None:
