@@ -321,3 +321,18 @@ def test_open_devices_leaves_out_a_missing_optional_camera() -> None:
     with ExitStack() as stack, pytest.warns(UserWarning, match="recording without the wrist camera"):
         d = open_devices(cfg, stack)
         assert d.cameras == []
+
+
+def test_bench_loop_with_emulated_cameras_says_it_is_not_like_for_like(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.cli import main
+
+    base = tmp_path / "base.json"
+    assert main(["bench", "loop", "--duration", "0.5", "--bare", "0", "--save", str(base)]) == 0
+    out = tmp_path / "cam.json"
+    args = ["bench", "loop", "--duration", "1.5", "--bare", "0", "--cameras", "wrist", "--camera-device", "emulated"]
+    assert main([*args, "--json", str(out), "--compare", str(base)]) == 0
+    assert "not like for like: cameras ['wrist'] against the baseline's []" in capsys.readouterr().out
+    res = json.loads(out.read_text())["cameras"]
+    assert res["device"] == "emulated" and res["streams"] == ["wrist"] and res["counters"]["wrist"]["read"] >= 20

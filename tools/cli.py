@@ -215,7 +215,7 @@ def _cmd_bench_loop(a: argparse.Namespace) -> int:
     from tools import teleop_run as T
 
     base = read_baseline(a.compare, "loop", ("loop",))
-    result = T.bench_loop(a.duration, a.bare, a.rt_priority)
+    result = T.bench_loop(a.duration, a.bare, a.rt_priority, _cameras_arg(a.cameras), a.camera_device)
     t = result["loop"]
     print(
         f"loop {t['ticks']} ticks at {t['rate_hz']:.0f} Hz over {a.duration:.0f} s: period error p50 "
@@ -497,6 +497,11 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
     bl.add_argument("--bare", type=float, default=15.0, help="seconds of work-free pacing to compare (0: none)")
     bl.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority for the loop thread (root/CAP_SYS_NICE)")
+    bl.add_argument("--cameras", metavar="NAMES", help="camera streams too, e.g. wrist,front (default none)")
+    bl.add_argument(
+        "--camera-device", choices=["sim", "emulated"], default="sim",
+        help="the simulator's cameras, or the RealSense driver on its SDK stand-in",
+    )  # fmt: skip
     bl.add_argument("--json", help="write the result JSON here")
     _baseline_args(bl, "loop")
     bl.set_defaults(func=_cmd_bench_loop)

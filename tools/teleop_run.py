@@ -203,12 +203,22 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
     return report
 
 
-def bench_loop(duration_s: float = 60.0, bare_s: float = 15.0, realtime_priority: int | None = None) -> dict[str, Any]:
+def bench_loop(
+    duration_s: float = 60.0,
+    bare_s: float = 15.0,
+    realtime_priority: int | None = None,
+    cameras: tuple[str, ...] = (),
+    camera_device: str = "sim",
+) -> dict[str, Any]:
     """60 s at 120 Hz: simulated robot, stand-in devices, scripted operator (takeovers every 5 s); then,
-    for comparison, `bare_s` seconds of the same pacing with no work (the machine's own jitter)."""
+    for comparison, `bare_s` seconds of the same pacing with no work (the machine's own jitter). `cameras`: these
+    streams too, from `camera_device` (the simulator's, or the RealSense driver on its stand-in: "emulated")."""
     if bare_s < 0:
         raise ConfigError(f"bare_s (--bare) must be >= 0 s (0: no bare pacing), got {bare_s}")
-    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=duration_s, realtime_priority=realtime_priority))
+    devices = DevicesConfig(cameras=tuple(cameras), camera_device=camera_device)  # type: ignore[arg-type]
+    report = run_teleop(
+        TeleopRunConfig(devices=devices, scripted=True, duration_s=duration_s, realtime_priority=realtime_priority)
+    )
     bare = bare_pacing(bare_s) if bare_s > 0 else None
     return {
         "duration_s": duration_s,
@@ -222,6 +232,7 @@ def bench_loop(duration_s: float = 60.0, bare_s: float = 15.0, realtime_priority
         "human_transitions": report.human_transitions,
         "counters": report.counters,
         "glove_dropped": report.glove_dropped,
+        "cameras": {"device": camera_device, "streams": list(cameras), "counters": report.cameras},
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
     }
 
@@ -239,4 +250,8 @@ COMPARE_KEYS = (
 
 def compare_loop(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     parts = [f"{k} {current['loop'][k]:.3g}/{baseline['loop'][k]:.3g}" for k in COMPARE_KEYS if k in baseline["loop"]]
-    return "comparison with baseline (current / baseline): " + ", ".join(parts)
+    note = ""
+    mine, theirs = current.get("cameras", {}), baseline.get("cameras", {"device": "sim", "streams": []})
+    if (mine.get("device"), mine.get("streams")) != (theirs.get("device"), theirs.get("streams")):
+        note = f" (not like for like: cameras {mine.get('streams')} against the baseline's {theirs.get('streams')})"
+    return "comparison with baseline (current / baseline): " + ", ".join(parts) + note
