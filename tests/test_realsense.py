@@ -228,7 +228,7 @@ _WORKER_USES = {  # every pyrealsense2 class member teleop.realsense_worker call
     "pipeline": ["start", "stop", "try_wait_for_frames"],
     "config": ["enable_device", "enable_stream"],
     "composite_frame": ["get_color_frame"],
-    "frame": ["get_frame_number", "get_timestamp", "get_frame_timestamp_domain", "get_data"],
+    "frame": ["get_frame_number", "get_timestamp", "get_frame_timestamp_domain", "get_data", "__bool__"],
     "camera_info": ["serial_number", "name", "firmware_version"],
     "stream": ["color"],
     "format": ["rgb8"],
