@@ -4,7 +4,8 @@
 on errors) and returns a `Devices` bundle. Stand-ins are the honest lowest level: the glove stand-in is
 a ZeroMQ PUSH socket on loopback speaking the Manus bridge's format to the real `ManusZmqGlove`, the
 SpaceMouse stand-in feeds raw HID reports to pyspacemouse under the real `SpaceMouseDriver`, the pedal
-stand-in injects evdev events into the real `EvdevPedal`.
+stand-in injects evdev events into the real `EvdevPedal`. Cameras: the simulator's (`teleop.sim.camera`), or
+RealSense devices through `teleop.realsense`, whose stand-in is the SDK itself (`teleop.realsense_emulator`).
 
 With a simulated clock (`open_devices(..., clock=SimulatedClock())`, faster-than-real-time experiments) every
 driver stamps and debounces on that clock, and the glove stand-in is the in-process `LiveGlovePublisher` in
