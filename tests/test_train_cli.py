@@ -83,9 +83,11 @@ def test_prior_hide_from_the_command_line(sessions, tmp_path) -> None:
     assert BehaviourPrior.load(out).config.hide == ("arm_dq",)
     run = tmp_path / "run"
     assert main(["train", "--sessions", str(sessions), "--method", "bc", "--prior-steps", "3", "--steps", "1",
-                 "--prior-hide", "arm_dq,hand_q", "--output", str(run)]) == 0  # fmt: skip
-    assert json.loads((run / "config.json").read_text())["learner"]["prior"]["hide"] == ["arm_dq", "hand_q"]
-    assert BehaviourPrior.load(run / "prior.pt").policy.net[0].in_features == 36 + 7 + 3 - 7 - 16
+                 "--prior-hide", "arm_dq,hand_q", "--prior-chunk", "4", "--output", str(run)]) == 0  # fmt: skip
+    prior_cfg = json.loads((run / "config.json").read_text())["learner"]["prior"]
+    assert prior_cfg["hide"] == ["arm_dq", "hand_q"] and prior_cfg["chunk"] == 4
+    net = BehaviourPrior.load(run / "prior.pt").policy
+    assert net.net[0].in_features == 36 + 7 + 3 - 7 - 16 and net.chunk == 4
     assert main([*args[:-1], "velocity"]) == 2  # a typed error, listing the groups
 
 

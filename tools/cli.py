@@ -306,7 +306,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
     out = train(
         a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
         precision=a.precision, cameras=_cameras_arg(a.cameras), image_pool=a.image_pool,
-        prior_hide=_cameras_arg(a.prior_hide),
+        prior_hide=_cameras_arg(a.prior_hide), prior_chunk=a.prior_chunk,
     )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
@@ -624,6 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--method", choices=list(LEARN_METHODS), default="whirl")
     tr.add_argument("--steps", type=int, default=1000)
     tr.add_argument("--prior-steps", type=int, help="behaviour-prior fitting steps (default: the config's)")
+    tr.add_argument("--prior-chunk", type=int, help="actions per prior prediction, H (default 10: 0.5 s at 20 Hz)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue the run in --output")
     tr.add_argument(

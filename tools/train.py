@@ -114,6 +114,7 @@ def train(
     cameras: tuple[str, ...] = (),
     image_pool: str = "flatten",
     prior_hide: tuple[str, ...] = (),
+    prior_chunk: int | None = None,
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
@@ -121,7 +122,7 @@ def train(
     learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`). `cameras`: the
     prior and the critic encoder also see these recorded camera streams (`learning.images`; every session,
     demonstrations included, must hold them); a resumed run keeps the cameras it was started with. `prior_hide`:
-    observation groups the prior does not see (`PriorConfig.hide`)."""
+    observation groups the prior does not see (`PriorConfig.hide`); `prior_chunk`: its chunk length H (None: 10)."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
     run = Path(output)
@@ -150,6 +151,8 @@ def train(
     task_meta = (meta[Path(f)] if Path(f) in meta else session_metadata(f) for f in session_files(demos or sessions))
     task = _sessions_task(task_meta)
     prior_cfg = dataclasses.replace(_task_objects(task, config.prior), images=config.images, hide=tuple(prior_hide))
+    if prior_chunk is not None:
+        prior_cfg = dataclasses.replace(prior_cfg, chunk=prior_chunk)
     config = dataclasses.replace(config, prior=prior_cfg)
     img = config.images
     data_images = transition_images(data, img) if img.enabled else None  # (the prior's and the encoder's)
