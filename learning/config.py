@@ -197,7 +197,9 @@ class ImageConfig:
 
 
 #: Observation groups a prior can be kept from seeing (`PriorConfig.hide`; slices in `teleop.observation`).
-PRIOR_HIDEABLE: tuple[str, ...] = ("arm_q", "arm_dq", "flange_pos", "flange_rot", "hand_q", "task_state")
+PRIOR_HIDEABLE: tuple[str, ...] = (
+    "arm_q", "arm_dq", "flange_pos", "flange_xy", "flange_z", "flange_rot", "hand_q", "task_state",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)

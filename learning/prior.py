@@ -43,7 +43,10 @@ from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 from teleop.observation import ARM_DQ, ARM_Q, FLANGE_POS, FLANGE_ROT, HAND_Q, ROBOT_OBS_DIM
 from teleop.record.reader import TransitionBatch
 
-_GROUPS = {"arm_q": ARM_Q, "arm_dq": ARM_DQ, "flange_pos": FLANGE_POS, "flange_rot": FLANGE_ROT, "hand_q": HAND_Q}
+_GROUPS = {
+    "arm_q": ARM_Q, "arm_dq": ARM_DQ, "flange_pos": FLANGE_POS, "flange_rot": FLANGE_ROT, "hand_q": HAND_Q,
+    "flange_xy": slice(FLANGE_POS.start, FLANGE_POS.stop - 1), "flange_z": slice(FLANGE_POS.stop - 1, FLANGE_POS.stop),
+}  # fmt: skip
 
 
 def seen_columns(obs_dim: int, hide: tuple[str, ...]) -> list[int]:

@@ -590,6 +590,19 @@ def test_a_prior_does_not_see_what_it_hides(data, tmp_path):
     p2 = BehaviourPrior.load(tmp_path / "prior.pt")
     assert p2.config.hide == ("arm_dq",) and np.array_equal(p2.predict_chunk(o), base)
 
+    xy, _ = fit_prior(data, replace(cfg, hide=("flange_xy",)), seed=0)  # the flange's height alone of its position
+    assert xy.policy.net[0].in_features == OBS_DIM - 2 + 3
+    moved = o.copy()
+    moved[14:16] += 0.05
+    net_xy = xy.policy
+    with torch.no_grad():
+        f0, f1 = (net_xy.features(torch.as_tensor(v[None], dtype=torch.float32)) for v in (o, moved))
+    assert torch.equal(f0[:, : OBS_DIM - 2], f1[:, : OBS_DIM - 2])  # the seen columns; the object offset moves
+    moved[16] += 0.05
+    with torch.no_grad():
+        f2 = net_xy.features(torch.as_tensor(moved[None], dtype=torch.float32))
+    assert not torch.equal(f0[:, : OBS_DIM - 2], f2[:, : OBS_DIM - 2])  # z is seen
+
     blind, _ = fit_prior(data, replace(cfg, hide=("arm_dq", "task_state")), seed=0)
     assert not blind.policy.sees_object and blind.policy.net[0].in_features == 36 - 7
     moved = o.copy()

@@ -642,8 +642,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     tr.add_argument(
         "--prior-hide", metavar="GROUPS",
-        help="observation groups the prior does not see, e.g. arm_dq (of arm_q, arm_dq, flange_pos, flange_rot, "
-        "hand_q, task_state)",
+        help="observation groups the prior does not see, e.g. arm_dq (of arm_q, arm_dq, flange_pos, flange_xy, "
+        "flange_z, flange_rot, hand_q, task_state)",
     )  # fmt: skip
     tr.add_argument("--output", help="run folder")
     tr.set_defaults(func=_cmd_train, train_command=None)
