@@ -40,6 +40,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from retarget.errors import ConfigError
+from teleop.observation import OBS_GROUPS
 
 
 @dataclass(frozen=True)
@@ -196,10 +197,8 @@ class ImageConfig:
         return len(self.cameras), 3, self.height, self.width
 
 
-#: Observation groups a prior can be kept from seeing (`PriorConfig.hide`; slices in `teleop.observation`).
-PRIOR_HIDEABLE: tuple[str, ...] = (
-    "arm_q", "arm_dq", "flange_pos", "flange_xy", "flange_z", "flange_rot", "hand_q", "task_state",
-)  # fmt: skip
+#: Observation groups a prior can be kept from seeing (`PriorConfig.hide`; `teleop.observation.OBS_GROUPS`).
+PRIOR_HIDEABLE: tuple[str, ...] = tuple(OBS_GROUPS)
 
 
 @dataclass(frozen=True)

@@ -40,21 +40,13 @@ from learning.config import PriorConfig
 from learning.images import ImageEncoder, TransitionImages, random_shift
 from learning.networks import ACTION_DIM, Normalizer
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
-from teleop.observation import ARM_DQ, ARM_Q, FLANGE_POS, FLANGE_ROT, HAND_Q, ROBOT_OBS_DIM
+from teleop.observation import FLANGE_POS, OBS_GROUPS, ROBOT_OBS_DIM
 from teleop.record.reader import TransitionBatch
-
-_GROUPS = {
-    "arm_q": ARM_Q, "arm_dq": ARM_DQ, "flange_pos": FLANGE_POS, "flange_rot": FLANGE_ROT, "hand_q": HAND_Q,
-    "flange_xy": slice(FLANGE_POS.start, FLANGE_POS.stop - 1), "flange_z": slice(FLANGE_POS.stop - 1, FLANGE_POS.stop),
-}  # fmt: skip
 
 
 def seen_columns(obs_dim: int, hide: tuple[str, ...]) -> list[int]:
-    """The observation columns a prior with `hide` sees (`PriorConfig.hide`)."""
-    hidden: set[int] = set()
-    for name in hide:
-        cols = range(ROBOT_OBS_DIM, obs_dim) if name == "task_state" else range(obs_dim)[_GROUPS[name]]
-        hidden.update(cols)
+    """The observation columns a prior with `hide` sees (`PriorConfig.hide`, groups of `OBS_GROUPS`)."""
+    hidden = {i for name in hide for i in range(obs_dim)[OBS_GROUPS[name]]}
     return [i for i in range(obs_dim) if i not in hidden]
 
 

@@ -24,6 +24,12 @@ FLANGE_POS = slice(14, 17)  # the flange position [m]
 FLANGE_ROT = slice(17, 20)  # the flange orientation, rotation vector from the reset orientation [rad]
 HAND_Q = slice(20, 36)  # hand joint positions [rad]
 TASK_STATE = slice(ROBOT_OBS_DIM, None)
+#: The observation's named groups (a prior can be kept from seeing any, `learning.config.PriorConfig.hide`).
+OBS_GROUPS: dict[str, slice] = {
+    "arm_q": ARM_Q, "arm_dq": ARM_DQ, "flange_pos": FLANGE_POS,
+    "flange_xy": slice(FLANGE_POS.start, FLANGE_POS.stop - 1), "flange_z": slice(FLANGE_POS.stop - 1, FLANGE_POS.stop),
+    "flange_rot": FLANGE_ROT, "hand_q": HAND_Q, "task_state": TASK_STATE,
+}  # fmt: skip
 
 #: Per task, where in its task state a 3-D position [m] (base frame) starts: pick tasks the object (pose (7,),
 #: position first), the drawer its handle (then the opening), the long-horizon task the handle and, at 4,
