@@ -17,6 +17,7 @@ Real devices cannot run on a simulated clock.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from typing import Literal, get_args
@@ -150,15 +151,30 @@ def _cameras(config: DevicesConfig, robot: Robot, stack: ExitStack, lockstep: bo
     from teleop.sim.rig import SimRig
 
     assert isinstance(robot, SimRig)
+    return _open_cameras(
+        config,
+        stack,
+        lambda name: SimCamera(robot, SimCameraConfig(camera=name, fps=config.camera_fps, lockstep=lockstep)),
+        (DeviceConnectionError,),
+    )
+
+
+def _open_cameras(
+    config: DevicesConfig,
+    stack: ExitStack,
+    make: Callable[[str], Camera],
+    cannot_open: tuple[type[Exception], ...] = (DeviceConnectionError, DeviceTimeoutError),
+) -> list[Camera]:
+    """Each of `config.cameras` made and connected into `stack`; with `cameras_optional`, one whose connect raises
+    one of `cannot_open` is left out with a warning."""
     cams: list[Camera] = []
     for name in config.cameras:
         try:
-            cfg = SimCameraConfig(camera=name, fps=config.camera_fps, lockstep=lockstep)
-            cams.append(stack.enter_context(SimCamera(robot, cfg)))
-        except DeviceConnectionError as exc:
+            cams.append(stack.enter_context(make(name)))
+        except cannot_open as exc:
             if not config.cameras_optional:
                 raise
-            warnings.warn(f"recording without the {name} camera: {exc}", stacklevel=2)
+            warnings.warn(f"recording without the {name} camera: {exc}", stacklevel=3)
     return cams
 
 
@@ -179,18 +195,14 @@ def _realsense_cameras(config: DevicesConfig, stack: ExitStack) -> list[Camera]:
             )
         )
     width, height = config.camera_size
-    cams: list[Camera] = []
-    for name in config.cameras:
+
+    def make(name: str) -> Camera:
         cfg = RealSenseConfig(
             name=name, serial=serials.get(name), width=width, height=height, fps=int(config.camera_fps)
         )
-        try:
-            cams.append(stack.enter_context(RealSenseCamera(cfg, sdk=sdk)))
-        except (DeviceConnectionError, DeviceTimeoutError) as exc:
-            if not config.cameras_optional:
-                raise
-            warnings.warn(f"recording without the {name} camera: {exc}", stacklevel=2)
-    return cams
+        return RealSenseCamera(cfg, sdk=sdk)
+
+    return _open_cameras(config, stack, make)
 
 
 def open_devices(

@@ -9,7 +9,8 @@ data; joint vectors follow `retarget.convention` (LEAP motor order, radians, 0 =
 from __future__ import annotations
 
 from abc import abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +32,10 @@ class StreamStats:
     @property
     def dropped_total(self) -> int:
         return sum(self.dropped.values())
+
+    def copy(self) -> Self:
+        """A snapshot (its own `dropped` dict), safe to keep while the driver goes on counting."""
+        return replace(self, dropped=dict(self.dropped))
 
 
 class Glove(Device):

@@ -285,11 +285,7 @@ class RealSenseCamera(Camera):
     @property
     def stats(self) -> RealSenseStats:
         with self._lock:
-            s = self._stats
-            return RealSenseStats(
-                received=s.received, dropped=dict(s.dropped), captured=s.captured, encoded=s.encoded, read=s.read,
-                restarts=s.restarts, worker_exits=s.worker_exits,
-            )  # fmt: skip
+            return self._stats.copy()
 
     def wait_frame(self, timeout_s: float) -> CameraFrame | None:
         """Block until a frame is ready (tests, tools; not for the control loop)."""
@@ -313,17 +309,16 @@ def _read_message(stream: Any) -> bytes | None:
 
 def list_realsense(sdk: str | EmulatedRealSense = "pyrealsense2") -> list[dict[str, Any]]:
     """Connected devices with their RGB8 color profiles (in this process: for a command line, not the loop)."""
-    from teleop.realsense_worker import SetupError, color_profiles, list_devices, load_sdk
+    from teleop.realsense_worker import SetupError, color_profiles, device_info, load_sdk
 
     try:
         rs = sdk if isinstance(sdk, EmulatedRealSense) else load_sdk(sdk)
     except SetupError as exc:
         raise DeviceConnectionError(f"{exc}; {_HINTS[exc.kind]}") from exc
-    ctx = rs.context()
-    out = []
-    for dev, info in zip(list(ctx.query_devices()), list_devices(rs, ctx), strict=True):
-        out.append(info | {"color_profiles": [f"{w}x{h}@{f}" for w, h, f in color_profiles(rs, dev)]})
-    return out
+    return [
+        device_info(rs, dev) | {"color_profiles": [f"{w}x{h}@{f}" for w, h, f in color_profiles(rs, dev)]}
+        for dev in rs.context().query_devices()
+    ]
 
 
 __all__ = ["RealSenseCamera", "RealSenseConfig", "RealSenseStats", "list_realsense"]

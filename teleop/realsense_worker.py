@@ -96,18 +96,13 @@ def load_sdk(spec: str) -> Any:
     return rs
 
 
-def list_devices(rs: Any, ctx: Any) -> list[dict[str, str]]:
-    """Every connected device: serial, name, firmware."""
-    out = []
-    for dev in ctx.query_devices():
-        out.append(
-            {
-                "serial": str(dev.get_info(rs.camera_info.serial_number)),
-                "name": str(dev.get_info(rs.camera_info.name)),
-                "firmware": str(dev.get_info(rs.camera_info.firmware_version)),
-            }
-        )
-    return out
+def device_info(rs: Any, dev: Any) -> dict[str, str]:
+    """A device's serial, name and firmware."""
+    return {
+        "serial": str(dev.get_info(rs.camera_info.serial_number)),
+        "name": str(dev.get_info(rs.camera_info.name)),
+        "firmware": str(dev.get_info(rs.camera_info.firmware_version)),
+    }
 
 
 def color_profiles(rs: Any, dev: Any) -> list[tuple[int, int, int]]:
@@ -122,8 +117,8 @@ def color_profiles(rs: Any, dev: Any) -> list[tuple[int, int, int]]:
 
 
 def _find_device(rs: Any, ctx: Any, serial: str | None) -> Any:
-    devices = list(ctx.query_devices())
-    listed = list_devices(rs, ctx)
+    devices = list(ctx.query_devices())  # (once: a device plugged in meanwhile must not shift the two lists)
+    listed = [device_info(rs, dev) for dev in devices]
     if not devices:
         raise SetupError("not_found", "no RealSense connected (check the USB 3 cable and `rs-enumerate-devices`)")
     if serial is None:
@@ -138,7 +133,8 @@ def _find_device(rs: Any, ctx: Any, serial: str | None) -> Any:
 
 def _start(rs: Any, ctx: Any, cfg: WorkerConfig) -> tuple[Any, dict[str, Any]]:
     dev = _find_device(rs, ctx, cfg.serial)
-    serial = str(dev.get_info(rs.camera_info.serial_number))
+    info: dict[str, Any] = device_info(rs, dev)
+    serial = info["serial"]
     profiles = color_profiles(rs, dev)
     if (cfg.width, cfg.height, cfg.fps) not in profiles:
         shown = ", ".join(f"{w}x{h}@{f}" for w, h, f in profiles)
@@ -154,15 +150,7 @@ def _start(rs: Any, ctx: Any, cfg: WorkerConfig) -> tuple[Any, dict[str, Any]]:
         pipe.start(rs_cfg)
     except RuntimeError as exc:
         raise SetupError("sdk", f"RealSense {serial}: the pipeline did not start: {exc}") from exc
-    info = {
-        "serial": serial,
-        "name": str(dev.get_info(rs.camera_info.name)),
-        "firmware": str(dev.get_info(rs.camera_info.firmware_version)),
-        "width": cfg.width,
-        "height": cfg.height,
-        "fps": cfg.fps,
-    }
-    return pipe, info
+    return pipe, info | {"width": cfg.width, "height": cfg.height, "fps": cfg.fps}
 
 
 class CaptureClock:
@@ -295,7 +283,7 @@ __all__ = [
     "SetupError",
     "WorkerConfig",
     "color_profiles",
-    "list_devices",
+    "device_info",
     "main",
     "send_message",
     "serve",

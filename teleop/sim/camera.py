@@ -320,8 +320,7 @@ class SimCamera(Camera):
     @property
     def stats(self) -> CameraStats:
         with self._cond:
-            s = self._stats
-            return CameraStats(captured=s.captured, encoded=s.encoded, read=s.read, dropped=dict(s.dropped))
+            return self._stats.copy()
 
     def frame_times(self) -> NDArray[np.float64]:
         """Per-frame durations `(n, 2)` [s]: (render incl. kinematics and readback, JPEG encode), the
