@@ -142,9 +142,16 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert head["init"]["steps"] == head["steps"]  # (the same rollouts, scored by the untrained model)
     assert head["wall_s"] > 0.0  # (what scoring a cell cost)
     # --steer on a scored cell runs only the steering rollouts, every policy on the same placements.
-    (steered,) = intervention_head(tmp_path, episodes=1, jobs=1, steer=1)["cells"]
+    (steered,) = intervention_head(tmp_path, episodes=1, jobs=1, steer=1, steer_steps=2)["cells"]
     assert {k: v for k, v in steered.items() if k != "steer"} == head  # (the scores are kept, not measured again)
     assert set(steered["steer"]) == {"prior", "trained", "head_greedy", "wm_greedy"}
+    assert [steered["steer"][k].get("greedy_steps") for k in steered["steer"]] == [None, None, 2, 2]
+    # other Adam steps redo the greedy rollouts only
+    (resteered,) = intervention_head(tmp_path, episodes=1, jobs=1, steer=1, steer_steps=1)["cells"]
+    assert all(resteered["steer"][k] == steered["steer"][k] for k in ("prior", "trained"))
+    assert [resteered["steer"][k]["greedy_steps"] for k in ("head_greedy", "wm_greedy")] == [1, 1]
+    with pytest.raises(ConfigError, match="steer_steps must be >= 1"):
+        intervention_head(tmp_path, steer=1, steer_steps=0)
     placements = [r["placements"] for r in steered["steer"].values()]
     assert all(r["episodes"] == 1 and r["wall_s"] > 0.0 for r in steered["steer"].values())
     assert all(p == placements[0] for p in placements) and len(placements[0]) == 1

@@ -395,7 +395,7 @@ def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
 def _cmd_experiment_intervention_head(a: argparse.Namespace) -> int:
     from tools.intervention_head import intervention_head
 
-    intervention_head(a.output, a.episodes, a.horizon, a.jobs, a.steer)
+    intervention_head(a.output, a.episodes, a.horizon, a.jobs, a.steer, a.steer_steps)
     return 0
 
 
@@ -763,6 +763,10 @@ def build_parser() -> argparse.ArgumentParser:
     ih.add_argument(
         "--steer", type=int, default=0,
         help="N: also N HIL rollouts each of the prior, the trained actor and a residual that minimises p_intv",
+    )  # fmt: skip
+    ih.add_argument(
+        "--steer-steps", type=int, default=15,
+        help="Adam steps a control step for the greedy residuals of --steer (default 15)",
     )  # fmt: skip
     ih.set_defaults(func=_cmd_experiment_intervention_head)
     pl = exsub.add_parser(

@@ -206,19 +206,30 @@ class HeadGreedyPolicy:
 STEER_POLICIES = ("prior", "trained", "head_greedy", "wm_greedy")
 
 
+#: Adam steps per control step of the greedy policies, unless told (`--steer-steps`).
+GREEDY_STEPS = 15
+
+
 def steer_cell(
-    cfg: Any, agent: Any, seed: int, method: str, episodes: int, names: tuple[str, ...] = STEER_POLICIES
+    cfg: Any,
+    agent: Any,
+    seed: int,
+    method: str,
+    episodes: int,
+    names: tuple[str, ...] = STEER_POLICIES,
+    greedy_steps: int = GREEDY_STEPS,
 ) -> dict[str, dict[str, Any]]:
     """HIL rollouts on the same placements by the prior alone, the trained actor and `HeadGreedyPolicy` on p_intv
-    (head_greedy) and on the actor's world-model loss (wm_greedy); `names`: which of them."""
+    (head_greedy) and on the actor's world-model loss (wm_greedy), each with `greedy_steps` Adam steps a control
+    step; `names`: which of them."""
     from learning.online import AgentPolicy
     from tools.sim_session import SimSessionConfig, run_sim_session
 
     make = {
         "prior": lambda: AgentPolicy(agent, deterministic=True, parts=()),
         "trained": lambda: AgentPolicy(agent, deterministic=True),
-        "head_greedy": lambda: HeadGreedyPolicy(agent),
-        "wm_greedy": lambda: HeadGreedyPolicy(agent, objective="actor_wm"),
+        "head_greedy": lambda: HeadGreedyPolicy(agent, steps=greedy_steps),
+        "wm_greedy": lambda: HeadGreedyPolicy(agent, steps=greedy_steps, objective="actor_wm"),
     }
     rows = {}
     for name in names:
@@ -237,10 +248,18 @@ def steer_cell(
             "takeovers_per_1000_autonomous": 1000 * sum(rep.operator_takeovers.values()) / max(1, steps - human),
             "placements": [e.placement for e in eps], "wall_s": round(time.perf_counter() - t0, 1),
         }  # fmt: skip
+        if name.endswith("_greedy"):
+            rows[name]["greedy_steps"] = greedy_steps
     return rows
 
 
-def steer_more(out: str, row: dict[str, Any], steer: int) -> dict[str, Any]:
+def _steered_with(row: dict[str, Any], greedy_steps: int) -> bool:
+    """Whether the greedy rollouts a row holds took `greedy_steps` Adam steps (rows before the option: 15)."""
+    steer = row.get("steer", {})
+    return all(steer[k].get("greedy_steps", GREEDY_STEPS) == greedy_steps for k in steer if k.endswith("_greedy"))
+
+
+def steer_more(out: str, row: dict[str, Any], steer: int, greedy_steps: int = GREEDY_STEPS) -> dict[str, Any]:
     """A scored row whose `steer` lacks some of `STEER_POLICIES`: run those (the others' rollouts are kept)."""
     from tools.experiment import trained_cell_agent
 
@@ -248,14 +267,17 @@ def steer_more(out: str, row: dict[str, Any], steer: int) -> dict[str, Any]:
     method, seed = row["method"], int(row["seed"])
     cfg, agent, _ = trained_cell_agent(out, seed, method)
     missing = tuple(n for n in STEER_POLICIES if n not in row.get("steer", {}))
-    row = {**row, "steer": {**row.get("steer", {}), **steer_cell(cfg, agent, seed, method, steer, missing)}}
+    added = steer_cell(cfg, agent, seed, method, steer, missing, greedy_steps)
+    row = {**row, "steer": {**row.get("steer", {}), **added}}
     print(f"{method} seed {seed} steer, added: " + "; ".join(
         f"{k} {row['steer'][k]['takeovers']} takeovers, {row['steer'][k]['successes']}/{steer}" for k in missing
     ), flush=True)  # fmt: skip
     return row
 
 
-def score_cell(out: str, method: str, seed: int, episodes: int, horizon: int, steer: int = 0) -> dict[str, Any]:
+def score_cell(
+    out: str, method: str, seed: int, episodes: int, horizon: int, steer: int = 0, greedy_steps: int = GREEDY_STEPS
+) -> dict[str, Any]:
     from learning.agent import WhirlAgent
     from learning.online import AgentPolicy
     from teleop.record.reader import load_transitions
@@ -285,7 +307,7 @@ def score_cell(out: str, method: str, seed: int, episodes: int, horizon: int, st
         flush=True,
     )
     if steer:
-        row["steer"] = steer_cell(cfg, agent, seed, method, steer)
+        row["steer"] = steer_cell(cfg, agent, seed, method, steer, greedy_steps=greedy_steps)
         print(f"{method} seed {seed} steer: " + "; ".join(
             f"{k} {v['takeovers']} takeovers, {v['successes']}/{v['episodes']}" for k, v in row["steer"].items()
         ), flush=True)  # fmt: skip
@@ -312,13 +334,20 @@ def _read_done(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
 
 
 def intervention_head(
-    output: str | Path, episodes: int = 20, horizon: int = 10, jobs: int = 2, steer: int = 0
+    output: str | Path,
+    episodes: int = 20,
+    horizon: int = 10,
+    jobs: int = 2,
+    steer: int = 0,
+    steer_steps: int = GREEDY_STEPS,
 ) -> dict[str, Any]:
-    """Score the intervention head of every trained whirl / whirl_ai0 cell of a ladder folder."""
+    """Score the intervention head of every trained whirl / whirl_ai0 cell of a ladder folder; with `steer`, the
+    greedy policies take `steer_steps` Adam steps each control step (a row steered with other steps is redone)."""
     out = Path(output)
-    if episodes < 1 or horizon < 1 or jobs < 1 or steer < 0:
+    if episodes < 1 or horizon < 1 or jobs < 1 or steer < 0 or steer_steps < 1:
         raise ConfigError(
-            f"episodes, horizon and jobs must be >= 1 and steer >= 0, got {episodes}, {horizon}, {jobs}, {steer}"
+            "episodes, horizon, jobs and steer_steps must be >= 1 and steer >= 0, got "
+            f"{episodes}, {horizon}, {jobs}, {steer_steps} and {steer}"
         )
     if not (out / "config.json").is_file():
         raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
@@ -333,15 +362,19 @@ def intervention_head(
         if r.get("episodes") == episodes and r.get("horizon") == horizon and "reach_within" in r
         and (not steer or r.get("steer", {}).get("prior", {}).get("episodes") in (None, steer))
     }  # fmt: skip
+    if steer:  # (greedy rollouts with other Adam steps are dropped; the rest of the row is kept and completed)
+        for k, r in done.items():
+            if not _steered_with(r, steer_steps):
+                done[k] = {**r, "steer": {n: v for n, v in r["steer"].items() if not n.endswith("_greedy")}}
     todo = [c for c in found if c not in done]
     more = [done[c] for c in found if c in done and steer and not set(STEER_POLICIES) <= set(done[c].get("steer", {}))]
-    args = [(str(out), m, s, episodes, horizon, steer) for m, s in todo]
+    args = [(str(out), m, s, episodes, horizon, steer, steer_steps) for m, s in todo]
     if jobs == 1 or len(todo) + len(more) <= 1:
-        rows = [score_cell(*a) for a in args] + [steer_more(str(out), r, steer) for r in more]
+        rows = [score_cell(*a) for a in args] + [steer_more(str(out), r, steer, steer_steps) for r in more]
     else:
         with worker_pool(jobs) as pool:
             jobs_ = [pool.submit(score_cell, *a) for a in args] + [
-                pool.submit(steer_more, str(out), r, steer) for r in more
+                pool.submit(steer_more, str(out), r, steer, steer_steps) for r in more
             ]
             rows = [j.result() for j in jobs_]
     done |= {(r["method"], r["seed"]): r for r in rows}
