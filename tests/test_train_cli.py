@@ -79,8 +79,9 @@ def test_prior_hide_from_the_command_line(sessions, tmp_path) -> None:
 
     out = tmp_path / "p.pt"
     args = ["train", "prior", "--sessions", str(sessions), "--output", str(out), "--steps", "3", "--hide", "arm_dq"]
-    assert main(args) == 0
-    assert BehaviourPrior.load(out).config.hide == ("arm_dq",)
+    assert main([*args, "--chunk", "3"]) == 0
+    alone = BehaviourPrior.load(out)
+    assert alone.config.hide == ("arm_dq",) and alone.config.chunk == 3 == alone.policy.chunk
     run = tmp_path / "run"
     assert main(["train", "--sessions", str(sessions), "--method", "bc", "--prior-steps", "3", "--steps", "1",
                  "--prior-hide", "arm_dq,hand_q", "--prior-chunk", "4", "--output", str(run)]) == 0  # fmt: skip
@@ -133,6 +134,7 @@ def test_train_needs_sessions(tmp_path) -> None:
         (["bench", "record", "--kills", "-1"], "kills must be >= 1"),
         (["bench", "loop", "--bare", "-1"], r"bare_s \(--bare\) must be >= 0 s"),
         (["train", "prior", "--sessions", "S", "--output", "P", "--steps", "0"], "the prior's steps, chunk and batch"),
+        (["train", "prior", "--sessions", "S", "--output", "P", "--chunk", "0"], "the prior's steps, chunk and batch"),
         (["train", "--sessions", "S", "--method", "whirl", "--steps", "-2", "--output", "R"], "steps must be >= 1"),
     ],
 )

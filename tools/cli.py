@@ -286,7 +286,8 @@ def _cmd_synergies_fit(a: argparse.Namespace) -> int:
 def _cmd_train_prior(a: argparse.Namespace) -> int:
     from tools.train import train_prior
 
-    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, _cameras_arg(a.cameras), _cameras_arg(a.hide))
+    cams, hide = _cameras_arg(a.cameras), _cameras_arg(a.hide)
+    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, cams, hide, a.chunk)
     print(f"prior: {len(losses)} steps, L1 {losses[0]:.4f} -> {losses[-1]:.4f} -> {a.output}")
     return 0
 
@@ -655,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
     trp.add_argument("--seed", type=int, default=0)
     trp.add_argument("--cameras", metavar="NAMES", help="the prior also sees these recorded camera streams")
     trp.add_argument("--hide", metavar="GROUPS", help="observation groups the prior does not see, e.g. arm_dq")
+    trp.add_argument("--chunk", type=int, help="actions per prior prediction, H (default 10: 0.5 s at 20 Hz)")
     trp.set_defaults(func=_cmd_train_prior)
 
     from teleop.workspace import SIMULATED_TASKS

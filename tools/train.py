@@ -69,13 +69,16 @@ def train_prior(
     seed: int,
     cameras: tuple[str, ...] = (),
     hide: tuple[str, ...] = (),
+    chunk: int | None = None,
 ) -> tuple[BehaviourPrior, list[float]]:
     """`cameras`: the prior also sees these recorded camera streams (`learning.images`); `hide`: observation groups
-    it does not see (`PriorConfig.hide`)."""
+    it does not see (`PriorConfig.hide`); `chunk`: its chunk length H (None: 10)."""
     cfg = _task_objects(_sessions_task(map(session_metadata, session_files(sessions))), LearnerConfig().prior)
     cfg = dataclasses.replace(cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide))
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
+    if chunk is not None:
+        cfg = dataclasses.replace(cfg, chunk=chunk)
     batch = _load(sessions)
     prior, losses = fit_prior(batch, cfg, seed, transition_images(batch, cfg.images) if cameras else None)
     prior.save(output)
