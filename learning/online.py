@@ -111,22 +111,14 @@ def run_images(meta: dict[str, Any], run: Path) -> ImageConfig | None:
         raise ConfigError(f"{run / 'config.json'}: unreadable image config {held!r}: {exc}") from None
 
 
-class RunPolicy(LoopSink):
-    """A `whirl train` run's policy for the loop (weights swapped in by an `OnlineLearner`); also a sink, as
-    `AgentPolicy`."""
+class _AgentActs(LoopSink):
+    """A `WhirlAgent` acting in the loop, with the camera frames it needs: their frames as the loop delivers them,
+    and the loop's time (the hand state's, each tick before the control tick) to pick the frames a step sees
+    (`learning.images`). Also a sink: each step's executed action reaches the agent (`observe_executed`)."""
 
-    def __init__(self, run_dir: str | Path, deterministic: bool = True) -> None:
-        # Batch-1 inference gains nothing from a second intra-op thread, and an OpenMP worker spinning on
-        # the other core after every call starves the 120 Hz loop (tick work p99 20 ms here with 2).
-        torch.set_num_threads(1)
-        self.agent, self.meta = load_run(run_dir)
-        self.run_dir = Path(run_dir)
-        self.deterministic = deterministic
-        self.lock = threading.Lock()
-        self.swaps = 0
-        # a run that sees cameras: their frames as the loop delivers them, and the loop's time (the hand state's,
-        # each tick before the control tick) to pick the frames the step sees (`learning.images`)
-        self.frames = FrameBuffer(self.agent.image_config) if self.agent.cameras else None
+    def __init__(self, agent: WhirlAgent, deterministic: bool) -> None:
+        self.agent, self.deterministic = agent, deterministic
+        self.frames = FrameBuffer(agent.image_config) if agent.cameras else None
         self._now = float("-inf")
         # steps a camera had no frame in time: acted with a state prior alone, or no action (the mux holds the
         # last safe target) where the prior sees the cameras
@@ -150,21 +142,40 @@ class RunPolicy(LoopSink):
         if self.frames is not None:
             self.frames.add(frame.name, frame.t, frame.data)
 
-    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput | None:
+    def _act(self, obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """(a, a_bc), or None: no action this step (a camera's frame is missing and the prior needs it)."""
         images = None if self.frames is None else self.frames.at(self._now)
-        with self.lock, torch.no_grad():
+        with torch.no_grad():
             if self.frames is not None and images is None:
                 self.steps_without_image += 1
                 if self.agent.prior is not None and self.agent.prior.cameras:
                     return None
-                a, a_bc = self.agent.act_prior(obs)
-            else:
-                a, a_bc = self.agent.act(obs, deterministic=self.deterministic, images=images)
-        return PolicyOutput(a, a_bc)
+                return self.agent.act_prior(obs)
+            return self.agent.act(obs, deterministic=self.deterministic, images=images)
 
     def transition(self, tr: Transition) -> None:
         if tr.prior_action is not None:
             self.agent.observe_executed(tr.action, tr.prior_action)
+
+
+class RunPolicy(_AgentActs):
+    """A `whirl train` run's policy for the loop (weights swapped in by an `OnlineLearner`); also a sink, as
+    `AgentPolicy`."""
+
+    def __init__(self, run_dir: str | Path, deterministic: bool = True) -> None:
+        # Batch-1 inference gains nothing from a second intra-op thread, and an OpenMP worker spinning on
+        # the other core after every call starves the 120 Hz loop (tick work p99 20 ms here with 2).
+        torch.set_num_threads(1)
+        agent, self.meta = load_run(run_dir)
+        super().__init__(agent, deterministic)
+        self.run_dir = Path(run_dir)
+        self.lock = threading.Lock()
+        self.swaps = 0
+
+    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput | None:
+        with self.lock:
+            out = self._act(obs)
+        return None if out is None else PolicyOutput(*out)
 
     def take_weights(self, learner: WhirlAgent) -> None:
         states = {n: getattr(learner, n).state_dict() for n in _ACTING}
@@ -343,9 +354,10 @@ def add_pairs(
 RESIDUAL_PARTS = ("arm", "hand")
 
 
-class AgentPolicy(LoopSink):
-    """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks). Also a sink:
-    each step's executed action reaches the agent (`WhirlAgent.observe_executed`).
+class AgentPolicy(_AgentActs):
+    """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks, and with the
+    camera frames the loop delivers where it sees cameras). Also a sink: each step's executed action reaches the
+    agent (`WhirlAgent.observe_executed`).
 
     `parts` keeps only those parts of the residual (`RESIDUAL_PARTS`) and drops the rest: the action is the base
     plus the kept dimensions of (a - base), for asking which part of a trained residual helps or hurts."""
@@ -354,7 +366,7 @@ class AgentPolicy(LoopSink):
         bad = [p for p in parts if p not in RESIDUAL_PARTS]
         if bad or len(set(parts)) != len(parts):
             raise ConfigError(f"residual parts must be distinct names from {RESIDUAL_PARTS}, got {parts}")
-        self.agent, self.deterministic = agent, deterministic
+        super().__init__(agent, deterministic)
         self.parts = tuple(parts)
         keep = np.zeros(ACTION_DIM)
         if "arm" in parts:
@@ -363,30 +375,33 @@ class AgentPolicy(LoopSink):
             keep[HAND] = 1.0
         self._keep = None if keep.all() else keep  # (22,) 1 where the residual is kept; None: all of it
 
-    def reset(self) -> None:
-        self.agent.reset()
-
-    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput:
-        with torch.no_grad():
-            a, a_bc = self.agent.act(obs, deterministic=self.deterministic)
+    def __call__(self, obs: NDArray[np.float64]) -> PolicyOutput | None:
+        out = self._act(obs)
+        if out is None:
+            return None
+        a, a_bc = out
         if self._keep is not None:
             a = a_bc + self._keep * (a - a_bc)
         return PolicyOutput(a, a_bc)
-
-    def transition(self, tr: Transition) -> None:
-        if tr.prior_action is not None:
-            self.agent.observe_executed(tr.action, tr.prior_action)
 
 
 class SyncLearner(LoopSink):
     """Updates inside the loop thread, `updates_per_step` per new transition once `min_rows` rows are in replay.
 
     It blocks the loop while it learns, so it is for simulated-clock runs only (`whirl experiment`), where
-    blocking costs no simulated time and makes the update-to-data ratio exact and the run deterministic."""
+    blocking costs no simulated time and makes the update-to-data ratio exact and the run deterministic. Where the
+    agent's encoder sees cameras, each row holds the frames its two steps saw (the replay must hold images)."""
 
     def __init__(
         self, agent: WhirlAgent, replay: Replay, updates_per_step: int = 1, min_rows: int = 256, seed: int = 0
     ) -> None:
+        img = agent.config.images
+        if img.enabled != (replay.image_shape is not None):
+            raise ConfigError(
+                f"the agent's encoder sees {list(img.cameras) or 'no camera'}, the replay holds "
+                f"{'images' if replay.image_shape is not None else 'none'}: give Replay(image_shape=...) to match"
+            )
+        self.frames = FrameBuffer(img) if img.enabled else None
         self.agent, self.replay = agent, replay
         self.updates_per_step, self.min_rows = updates_per_step, min_rows
         self.updates = 0
@@ -406,11 +421,20 @@ class SyncLearner(LoopSink):
             self.metrics.append({"updates": self.updates, **{k: v / self._n for k, v in self._sum.items()}})
             self._sum, self._n = {}, 0
 
+    def camera(self, frame: CameraFrame) -> None:
+        if self.frames is not None:
+            self.frames.add(frame.name, frame.t, frame.data)
+
     def transition(self, tr: Transition) -> None:
         pair = self._pairer.pair(tr)
         if pair is None:
             return
-        self.rows += add_pairs(self.replay, [pair])
+        images = None
+        if self.frames is not None:
+            images = [
+                (self.frames.images(self.frames.pick(pair[0].t)), self.frames.images(self.frames.pick(pair[1].t)))
+            ]
+        self.rows += add_pairs(self.replay, [pair], images)
         if sum(self.replay.sizes) < self.min_rows:
             return
         for _ in range(self.updates_per_step):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -52,6 +53,9 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert "Residual use in the evaluation" in (tmp_path / "report.md").read_text()
     # every evaluation rollout says how far it got; the report counts where the failures stopped
     assert all(e["stage"] in STAGES for e in bc["eval_episodes"])
+    # --quick's episodes are 100 steps long (the demonstrations the task's 300), and the report says so
+    assert cfg.horizon == 100 and max(e["steps"] for e in bc["eval_episodes"]) <= 100
+    assert "training and evaluation episodes of 100 steps" in (tmp_path / "report.md").read_text()
     for m, counts in report["failure_stages"].items():
         cell_eps = json.loads((tmp_path / "cells" / f"{m}_seed0.json").read_text())["eval_episodes"]
         assert counts["failed"] == sum(e["outcome"] != "success" for e in cell_eps) == sum(counts[s] for s in STAGES)
@@ -405,6 +409,37 @@ def test_ladder_cli_prior_targets(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert LadderConfig(task="long_horizon", prior_objects=(0, 8)).prior_objects == (0, 8)
     with pytest.raises(ConfigError, match="long_horizon's task state has 11 entries"):
         LadderConfig(task="long_horizon", prior_objects=(9,))
+
+
+def test_ladder_cli_observations_and_horizon(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    """--cameras, --no-task-state, --prior-hide and --horizon reach the ladder's config (and its prior's); bad
+    values are refused before anything runs."""
+    from tools.cli import main
+
+    seen = _captured_ladder_configs(monkeypatch)
+    argv = ["experiment", "ladder", "--output", str(tmp_path)]
+    assert main(argv) == 1
+    assert (seen[-1].cameras, seen[-1].task_state, seen[-1].prior_hide, seen[-1].horizon) == ((), True, (), None)
+    flags = ["--cameras", "wrist,front", "--no-task-state", "--prior-hide", "arm_q,arm_dq", "--horizon", "120"]
+    assert main([*argv, *flags]) == 1
+    cfg = seen[-1]
+    assert (cfg.cameras, cfg.task_state, cfg.prior_hide, cfg.horizon) == (
+        ("wrist", "front"),
+        False,
+        ("arm_q", "arm_dq"),
+        120,
+    )
+    prior = cfg.prior_config(PriorConfig())
+    assert prior.images.cameras == ("wrist", "front") and prior.hide == ("arm_q", "arm_dq")
+    session = cfg.eval_session(0, "bc")
+    assert (session.cameras, session.task_state, session.horizon) == (("wrist", "front"), False, 120)
+    for bad, message in (
+        (["--cameras", "wrist,wrist"], "cameras must be distinct"),
+        (["--prior-hide", "velocity"], r"hide: \['velocity'\] unknown"),
+        (["--horizon", "0"], "horizon must be None .* or >= 1 steps, got 0"),
+    ):
+        assert main([*argv, *bad]) == 2  # a typed error, printed
+        assert re.search(message, capsys.readouterr().err), bad
 
 
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]

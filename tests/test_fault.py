@@ -116,12 +116,18 @@ def test_the_pairing_rule() -> None:
 
 def test_the_online_learners_pair_nothing_into_a_fault(monkeypatch: pytest.MonkeyPatch) -> None:
     added: list[tuple[Transition, Transition]] = []
-    monkeypatch.setattr(online, "add_pairs", lambda replay, pairs: added.extend(pairs) or len(pairs))
+    monkeypatch.setattr(online, "add_pairs", lambda replay, pairs, images=None: added.extend(pairs) or len(pairs))
 
     class Replay:
         sizes = (0,)
+        image_shape = None
 
-    sync = online.SyncLearner(agent=None, replay=Replay(), min_rows=10**9)  # type: ignore[arg-type]
+    from types import SimpleNamespace
+
+    from learning.config import ImageConfig
+
+    agent = SimpleNamespace(config=SimpleNamespace(images=ImageConfig()))  # (a run without cameras)
+    sync = online.SyncLearner(agent=agent, replay=Replay(), min_rows=10**9)  # type: ignore[arg-type]
     # The threaded learner's loop side only queues pairs for its thread (not started here).
     threaded = object.__new__(online.OnlineLearner)
     threaded._pairer, threaded._pending, threaded._lock = online.StepPairer(), [], threading.Lock()

@@ -240,6 +240,47 @@ def test_acting_with_images_and_the_checkpoint_round_trip(tmp_path) -> None:
         state.load(tmp_path / "agent.pt")  # a state-only agent cannot take an image agent's weights
 
 
+def test_in_process_policy_and_learner_take_the_loops_frames() -> None:
+    """`AgentPolicy` and `SyncLearner` (the ladder's): the policy acts on the newest frames captured before the
+    step (without them, a state prior acts alone); the learner's rows hold the frames each of their steps saw."""
+    from learning.online import AgentPolicy, SyncLearner
+    from learning.prior import fit_prior
+    from teleop.camera import CameraFrame
+    from teleop.interfaces import HandState
+    from teleop.mux import Mode, Transition
+
+    cfg = method_config("residual_rl", LearnerConfig(images=CAMS, seed=1))
+    data = synthetic_batch(episodes=4, steps=20, seed=1)
+    prior, _ = fit_prior(data, dataclasses.replace(cfg.prior, steps=3), seed=1)
+    agent = WhirlAgent(cfg, OBS_DIM, fit_synergies(data, cfg.residual.synergies), prior)
+    with pytest.raises(ConfigError, match=r"encoder sees \['wrist', 'front'\], the replay holds none"):
+        SyncLearner(agent, Replay(cfg.replay, OBS_DIM, True))
+    replay = Replay(cfg.replay, OBS_DIM, True, CAMS.shape)
+    learner = SyncLearner(agent, replay, min_rows=10**6)  # (rows only: no update)
+    policy = AgentPolicy(agent, deterministic=True)
+    assert policy.cameras == CAMS.cameras
+    obs = data.obs[0]
+    policy.hand_state(HandState(0.0, np.zeros(16), np.zeros(16), np.zeros(16)))
+    no_frame = policy(obs)  # no frame yet: the state prior alone, counted
+    assert no_frame is not None and policy.steps_without_image == 1
+    np.testing.assert_array_equal(no_frame.action, no_frame.prior_action)
+    level = {0.01: 40, 0.06: 200}  # each capture time's grey level
+    for t, v in level.items():
+        for name in CAMS.cameras:
+            frame = CameraFrame(t, name, 160, 120, "jpeg", _jpeg(np.full((120, 160, 3), v, np.uint8)))
+            policy.camera(frame)
+            learner.camera(frame)
+    policy.hand_state(HandState(0.05, np.zeros(16), np.zeros(16), np.zeros(16)))
+    seen = policy(obs)
+    assert seen is not None and policy.steps_without_image == 1 and not np.allclose(seen.action, seen.prior_action)
+    a = np.zeros(22)
+    for k, t in enumerate((0.05, 0.10)):
+        learner.transition(Transition(t, data.obs[k], a, a, a, 0, Mode.AUTONOMOUS, False, episode=0, step=k))
+    assert learner.rows == 1
+    b = replay.sample(generator=torch.Generator().manual_seed(0))
+    assert abs(int(b.images[0].float().mean()) - 40) <= 3 and abs(int(b.next_images[0].float().mean()) - 200) <= 3
+
+
 def _goal_in_the_image(n_ep: int = 80, steps: int = 5, seed: int = 0):
     """A reach whose arm target is the goal itself, the goal shown only in a 16 x 16 image (a bright square
     where it lies) and the observations noise (as on a rig without an object pose, and with nothing else that
@@ -446,3 +487,35 @@ def test_keypoints_are_where_the_feature_map_peaks() -> None:
     assert enc.log_temperature.grad is not None  # the temperature is learned
     with pytest.raises(ConfigError, match=r"pool must be one of \('flatten', 'keypoints'\), got 'mean'"):
         ImageConfig(pool="mean")
+
+
+def test_ladder_with_a_camera_and_without_the_task_state(camera_sessions, tmp_path) -> None:
+    """`whirl experiment ladder --cameras wrist --no-task-state --prior-hide arm_dq`: the demonstrations record the
+    camera, the prior sees it (and not the arm's velocities), the residual method's encoder and replay see it in
+    training, the evaluation renders it; the report says so; controls that read the networks on states alone refuse
+    it, and a resume with other observations is refused."""
+    from learning.prior import BehaviourPrior
+    from tools.experiment import LadderConfig, quick, run_ladder, trained_cell_agent
+    from tools.intervention_head import intervention_head
+    from tools.ladder_diagnose import diagnose
+
+    cfg = quick(LadderConfig(task="pick_cube", cameras=("wrist",), task_state=False, prior_hide=("arm_dq",)))
+    cfg = dataclasses.replace(cfg, demos=1, eval_episodes=1, methods=("residual_rl",), jobs=1)
+    report = run_ladder(cfg, tmp_path)
+    assert [r["method"] for r in report["success"]] == ["residual_rl"]
+    prior = BehaviourPrior.load(tmp_path / "seed0" / "prior.pt")
+    assert prior.cameras == ("wrist",) and prior.config.hide == ("arm_dq",) and prior.obs_dim == 36
+    _, agent, demos = trained_cell_agent(tmp_path, 0, "residual_rl")
+    assert agent.config.images.cameras == ("wrist",) and agent.obs_dim == 36 == demos.obs.shape[1]
+    cell = json.loads((tmp_path / "cells" / "residual_rl_seed0.json").read_text())
+    assert cell["learner"]["rows"] > 0 and cell["learner"]["updates"] > 0  # rows with their frames, learnt from
+    md = (tmp_path / "report.md").read_text()
+    assert "observations of the robot alone (no task state); the prior and the critic encoder also see the " in md
+    assert "cameras wrist; the prior does not see arm_dq" in md
+    for call in (lambda: diagnose(tmp_path), lambda: intervention_head(tmp_path)):
+        with pytest.raises(ConfigError, match=r"the state alone; this one's also see the cameras \['wrist'\]"):
+            call()
+    with pytest.raises(ConfigError, match=r"cameras: \['wrist'\] -> \[\]"):
+        run_ladder(dataclasses.replace(cfg, cameras=()), tmp_path)
+    with pytest.raises(ConfigError, match="hide"):
+        LadderConfig(prior_hide=("velocity",))

@@ -370,6 +370,8 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
         penalty_anneal_start=a.penalty_anneal_start, arm_scale=a.arm_scale,
         arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
         prior_objects=a.prior_objects, object_mass_scale=a.object_mass, updates_per_step=a.updates_per_step,
+        cameras=_cameras_arg(a.cameras), task_state=not a.no_task_state, prior_hide=_cameras_arg(a.prior_hide),
+        horizon=a.horizon,
     )  # fmt: skip
     if a.quick:
         cfg = quick(cfg)
@@ -730,6 +732,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--object-mass", type=float, default=1.0, metavar="X",
         help="pick tasks: the object in training and evaluation weighs X times the demonstrations' one "
         "(a deployment shift the residual has to make up; default 1)",
+    )  # fmt: skip
+    la.add_argument(
+        "--cameras", metavar="NAMES",
+        help="simulator cameras rendered in lockstep in every session, which the prior and the critic encoder also "
+        "see, e.g. wrist,front (default: none, the state vector alone)",
+    )  # fmt: skip
+    la.add_argument(
+        "--no-task-state", action="store_true",
+        help="observations of the robot alone, without the task state (as on a rig without an object pose)",
+    )  # fmt: skip
+    la.add_argument(
+        "--prior-hide", metavar="GROUPS",
+        help="observation groups the prior does not see, e.g. arm_q,arm_dq,flange_rot,flange_xy (see whirl train)",
+    )  # fmt: skip
+    la.add_argument(
+        "--horizon", type=int, metavar="STEPS",
+        help="training and evaluation episodes' length in 20 Hz steps (default: the task's, e.g. pick_cube 300)",
     )  # fmt: skip
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
     la.add_argument("--output", required=True)

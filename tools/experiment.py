@@ -87,6 +87,15 @@ class LadderConfig:
     # pick tasks: the object in the training and evaluation sessions weighs this many times the demonstrations'
     # (a deployment shift, `teleop/sim/shift.py`; 1: none)
     object_mass_scale: float = 1.0
+    # what the policy observes (`whirl demos --cameras --no-task-state`): simulator cameras rendered in lockstep in
+    # every session, which the prior and the critic encoder also see (`learning.images`; (): the state alone), and
+    # whether the observation holds the task state (False: the robot's 36 entries, as on a rig without an object pose)
+    cameras: tuple[str, ...] = ()
+    task_state: bool = True
+    prior_hide: tuple[str, ...] = ()  # observation groups the prior does not see (`PriorConfig.hide`)
+    # training and evaluation episodes' length in 20 Hz steps (None: the task's, `tab:workspace`; the demonstrations
+    # always have the task's)
+    horizon: int | None = None
 
     def __post_init__(self) -> None:
         from teleop.sim.registry import SIMULATED_TASKS
@@ -101,6 +110,14 @@ class LadderConfig:
         from learning.config import PriorConfig
 
         objects = PriorConfig(objects=objects).objects  # validated; a tuple
+        from learning.config import ImageConfig
+
+        object.__setattr__(self, "cameras", ImageConfig(cameras=tuple(self.cameras)).cameras)  # validated
+        object.__setattr__(self, "prior_hide", PriorConfig(hide=tuple(self.prior_hide)).hide)
+        if not isinstance(self.task_state, bool):
+            raise ConfigError(f"task_state must be a bool, got {self.task_state!r}")
+        if self.horizon is not None and not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ConfigError(f"horizon must be None (the task's) or >= 1 steps, got {self.horizon!r}")
         object.__setattr__(self, "prior_objects", objects)
         dim = TASK_STATE_DIMS[self.task]
         if max(objects) + 3 > dim:
@@ -168,9 +185,41 @@ class LadderConfig:
     def prior_config(self, base: PriorConfig) -> PriorConfig:
         """The learner's prior config with this ladder's prior settings (the ladder and `prior-spread` fit so)."""
         assert self.prior_objects is not None  # (resolved in __post_init__)
+        from learning.config import ImageConfig
+
         return dataclasses.replace(
-            base, steps=self.prior_steps, relative=self.prior_relative, objects=self.prior_objects
-        )
+            base, steps=self.prior_steps, relative=self.prior_relative, objects=self.prior_objects,
+            images=ImageConfig(cameras=self.cameras), hide=self.prior_hide,
+        )  # fmt: skip
+
+    @property
+    def observed(self) -> dict[str, Any]:
+        """What every session of this ladder records beside the robot (`SimSessionConfig` fields)."""
+        return {"cameras": self.cameras, "task_state": self.task_state}
+
+    def session(self, **fields: Any) -> SimSessionConfig:
+        """A training or evaluation session of this ladder: its task, object, observations and horizon, and
+        `fields` (`SimSessionConfig`'s others)."""
+        from tools.sim_session import SimSessionConfig
+
+        return SimSessionConfig(task=self.task, shift=self.shift, horizon=self.horizon, **self.observed, **fields)
+
+    def images(self, batch: Any) -> Any:
+        """The camera images of a batch's transitions, as the prior and the encoder see them (None: no cameras)."""
+        if not self.cameras:
+            return None
+        from learning.config import ImageConfig
+        from learning.images import transition_images
+
+        return transition_images(batch, ImageConfig(cameras=self.cameras))
+
+    def state_only(self, what: str) -> None:
+        """`what` reads the cells' networks on recorded states alone: refused where they also see cameras."""
+        if self.cameras:
+            raise ConfigError(
+                f"{what} is for ladders whose policies see the state alone; this one's also see the cameras "
+                f"{list(self.cameras)}"
+            )
 
     @property
     def shift(self) -> ObjectShift:
@@ -182,12 +231,7 @@ class LadderConfig:
     def eval_session(self, seed: int, method: str) -> SimSessionConfig:
         """The autonomous evaluation of a cell of `seed` (pedal off; every policy of a seed meets the same
         placements); the controls (placebo, parts, squeeze) evaluate through it too."""
-        from tools.sim_session import SimSessionConfig
-
-        return SimSessionConfig(
-            task=self.task, episodes=self.n_eval, operator=False, seed=20_000 + 100 * seed, method=method,
-            shift=self.shift,
-        )  # fmt: skip
+        return self.session(episodes=self.n_eval, operator=False, seed=20_000 + 100 * seed, method=method)
 
     @property
     def n_eval(self) -> int:
@@ -208,8 +252,10 @@ class LadderConfig:
 
 def quick(config: LadderConfig) -> LadderConfig:
     """A tiny budget for CI smoke tests: one seed, 2 demos, 64 prior steps, 60 online steps (one training episode),
-    2 evaluations (the cells still run in `config.jobs` workers)."""
-    return dataclasses.replace(config, seeds=1, demos=2, prior_steps=64, steps=60, eval_episodes=2, min_rows=32)
+    2 evaluations, training and evaluation episodes of 100 steps (the cells still run in `config.jobs` workers)."""
+    return dataclasses.replace(
+        config, seeds=1, demos=2, prior_steps=64, steps=60, eval_episodes=2, min_rows=32, horizon=100
+    )
 
 
 # -- the work of one seed / one cell (run in worker processes) ---------------------------------------------
@@ -241,7 +287,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
         _log(f"seed {seed}: preparation was cut short; recording its demonstrations again")
         shutil.rmtree(demos_dir)
     t0 = time.perf_counter()
-    rep = record_demos(cfg.task, cfg.n_demos, demos_dir, seed=seed, max_episodes=3 * cfg.n_demos)
+    rep = record_demos(cfg.task, cfg.n_demos, demos_dir, seed=seed, max_episodes=3 * cfg.n_demos, **cfg.observed)
     t_demos = time.perf_counter() - t0
     batch = load_transitions(demos_dir, outcomes=("success",))
     if len(batch) == 0:
@@ -255,7 +301,7 @@ def prepare_seed(cfg: LadderConfig, seed: int, out: str) -> dict[str, Any]:
     else:  # (kept as recorded: the seed's cells were trained on it)
         check_same_basis(recorded_basis, synergy, sdir)
     torch.manual_seed(seed)
-    prior, losses = fit_prior(batch, cfg.prior_config(lc.prior), seed)
+    prior, losses = fit_prior(batch, cfg.prior_config(lc.prior), seed, cfg.images(batch))
     prior.save(sdir / "prior.pt")
     info = {
         "seed": seed,
@@ -351,7 +397,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
 
     from learning.online import AgentPolicy, SyncLearner
     from learning.replay import Replay
-    from tools.sim_session import SimSessionConfig, run_sim_session
+    from tools.sim_session import run_sim_session
 
     path = Path(out) / "cells" / f"{method}_seed{seed}.json"
     done = _read_json(path)
@@ -390,14 +436,17 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     }  # fmt: skip
     t0 = time.perf_counter()
     if config.method.learn_residual:
-        replay = Replay(config.replay, agent.obs_dim, use_interventions=config.method.use_interventions)
-        replay.add_transitions(demos, demo=True, prior=prior, carry=arm_carry(res))
+        img = config.images
+        replay = Replay(
+            config.replay, agent.obs_dim, config.method.use_interventions, img.shape if img.enabled else None
+        )
+        replay.add_transitions(demos, demo=True, prior=prior, carry=arm_carry(res), images=cfg.images(demos))
         learner = SyncLearner(agent, replay, cfg.updates_per_step, cfg.min_rows, seed=seed)
         progress = _Progress(f"{method} seed {seed}", cfg.steps, learner)
         hil = method in HIL_METHODS
         train = run_sim_session(
-            SimSessionConfig(task=cfg.task, episodes=10**6, steps=cfg.steps, role="intervene", operator=hil,
-                             seed=10_000 + 100 * seed, method=method, shift=cfg.shift),
+            cfg.session(episodes=10**6, steps=cfg.steps, role="intervene", operator=hil, seed=10_000 + 100 * seed,
+                        method=method),
             AgentPolicy(agent, deterministic=False),
             sinks=(learner,),
             on_episode=progress,
@@ -437,8 +486,12 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
     sdir = Path(out) / f"seed{seed}"
     synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
     demos = load_transitions(sdir / "demos", outcomes=("success",))
+    from learning.config import ImageConfig
+
     config = dataclasses.replace(method_config(method), seed=seed, bf16=bool(cfg.bf16))
-    config = dataclasses.replace(config, residual=cfg.residual_config(config.residual))
+    config = dataclasses.replace(
+        config, residual=cfg.residual_config(config.residual), images=ImageConfig(cameras=cfg.cameras)
+    )
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
 
 
@@ -537,7 +590,10 @@ RESUME_FREE = ("seeds", "first_seed", "methods", "ablations", "jobs")
 
 
 #: Fields added to LadderConfig since the first ladders, and what the runs before them did.
-_OLD_DEFAULTS: dict[str, Any] = {"prior_relative": False, "prior_objects": [0]}
+_OLD_DEFAULTS: dict[str, Any] = {
+    "prior_relative": False, "prior_objects": [0], "cameras": [], "task_state": True, "prior_hide": [],
+    "horizon": None,
+}  # fmt: skip
 
 
 def _with_old_defaults(raw: dict[str, Any]) -> dict[str, Any]:

@@ -223,7 +223,7 @@ def steer_cell(
     (head_greedy) and on the actor's world-model loss (wm_greedy), each with `greedy_steps` Adam steps a control
     step; `names`: which of them."""
     from learning.online import AgentPolicy
-    from tools.sim_session import SimSessionConfig, run_sim_session
+    from tools.sim_session import run_sim_session
 
     make = {
         "prior": lambda: AgentPolicy(agent, deterministic=True, parts=()),
@@ -236,8 +236,7 @@ def steer_cell(
         t0 = time.perf_counter()
         policy = make[name]()
         rep = run_sim_session(
-            SimSessionConfig(task=cfg.task, episodes=episodes, role="intervene", operator=True,
-                             seed=60_000 + 100 * seed, method=method, shift=cfg.shift),
+            cfg.session(episodes=episodes, role="intervene", operator=True, seed=60_000 + 100 * seed, method=method),
             policy,  # type: ignore[arg-type]
         )  # fmt: skip
         eps = rep.episodes
@@ -282,7 +281,7 @@ def score_cell(
     from learning.online import AgentPolicy
     from teleop.record.reader import load_transitions
     from tools.experiment import trained_cell_agent
-    from tools.sim_session import SimSessionConfig, run_sim_session
+    from tools.sim_session import run_sim_session
 
     init_worker()
     t0 = time.perf_counter()
@@ -290,8 +289,8 @@ def score_cell(
     start = WhirlAgent(agent.config, agent.obs_dim, agent.actor.synergy, agent.prior)  # (seeded: the cell's start)
     with tempfile.TemporaryDirectory(prefix="whirl-head-") as tmp:
         rep = run_sim_session(
-            SimSessionConfig(task=cfg.task, episodes=episodes, role="intervene", operator=True,
-                             seed=50_000 + 100 * seed, record=tmp, method=method, shift=cfg.shift),
+            cfg.session(episodes=episodes, role="intervene", operator=True, seed=50_000 + 100 * seed, record=tmp,
+                        method=method),
             AgentPolicy(agent, deterministic=False),
         )  # fmt: skip
         batch = load_transitions(tmp)
@@ -351,6 +350,9 @@ def intervention_head(
         )
     if not (out / "config.json").is_file():
         raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+    from tools.experiment import load_ladder_config
+
+    load_ladder_config(out).state_only("`whirl experiment intervention-head`")
     found = sorted(
         (m, int(s)) for m, s in (p.stem.rsplit("_seed", 1) for p in out.glob("cells/*_seed*.pt")) if m in WM_METHODS
     )

@@ -135,6 +135,9 @@ def diagnose(output: str | Path) -> list[dict[str, Any]]:
     cells = sorted((out / "cells").glob("*.pt"))
     if not cells:
         raise ConfigError(f"{out} has no trained cells (cells/*.pt): run `whirl experiment ladder --output {out}`")
+    from tools.experiment import load_ladder_config
+
+    load_ladder_config(out).state_only("`whirl experiment diagnose`")
     rows = []
     for f in cells:
         method, seed = f.stem.rsplit("_seed", 1)

@@ -414,8 +414,23 @@ def _faults_text(faults: dict[str, int] | None) -> str:
 def _prior_targets(cfg: dict[str, Any]) -> str:
     if not cfg.get("prior_relative"):
         return "absolute arm targets"
+    if not cfg.get("task_state", True):
+        return "flange-relative arm targets"
     at = ", ".join(map(str, cfg["prior_objects"]))  # (resolved: `LadderConfig`, old runs via its old defaults)
     return f"flange-relative arm targets, the task-state positions at {at} seen from the flange"
+
+
+def _observed_text(cfg: dict[str, Any]) -> str:
+    """What the policies observe, where it is not the default state vector (robot + task state), and the episodes'
+    length where it is not the task's."""
+    parts = [] if cfg.get("horizon") is None else [f"training and evaluation episodes of {cfg['horizon']} steps"]
+    if not cfg.get("task_state", True):
+        parts.append("observations of the robot alone (no task state)")
+    if cfg.get("cameras"):
+        parts.append(f"the prior and the critic encoder also see the cameras {', '.join(cfg['cameras'])}")
+    if cfg.get("prior_hide"):
+        parts.append(f"the prior does not see {', '.join(cfg['prior_hide'])}")
+    return "".join(f"; {p}" for p in parts)
 
 
 def _wall_text(r: dict[str, Any]) -> str:
@@ -452,7 +467,7 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{cfg['demos']} demonstrations per seed, prior {cfg['prior_steps']} steps "
         f"({_prior_targets(cfg)}), "
         f"{cfg['updates_per_step']} update(s) per transition, evaluation {cfg['eval_episodes'] or 'default'} "
-        f"rollouts per cell (pedal disabled){_shift_text(cfg)}. {_wall_text(r)}",
+        f"rollouts per cell (pedal disabled){_shift_text(cfg)}{_observed_text(cfg)}. {_wall_text(r)}",
         "",
         _faults_text(r.get("physics_faults")),
         "",

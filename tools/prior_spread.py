@@ -36,7 +36,7 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
     demos = load_transitions(sdir / "demos", outcomes=("success",))
     torch.manual_seed(fit_seed)  # (as the ladder's preparation does, with fit seed = seed)
-    prior, losses = fit_prior(demos, cfg.prior_config(LearnerConfig().prior), fit_seed)
+    prior, losses = fit_prior(demos, cfg.prior_config(LearnerConfig().prior), fit_seed, cfg.images(demos))
     agent = WhirlAgent(method_config("bc"), demos.obs.shape[1], SynergyBasis.load(sdir / "synergy.npz"), prior)
     ev, _, wall = _evaluate(cfg, seed, "bc", agent)
     s = ev["summary"]

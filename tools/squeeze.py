@@ -132,6 +132,7 @@ def squeeze(
     from teleop.sim.registry import PICK_TASKS
     from tools.experiment import load_ladder_config
 
+    load_ladder_config(out).state_only("`whirl experiment squeeze`")
     if (task := load_ladder_config(out).task) not in PICK_TASKS:
         raise ConfigError(f"the squeeze is for a pick task's grasp ({PICK_TASKS}), not {task}")
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prior.pt"))
