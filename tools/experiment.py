@@ -37,7 +37,7 @@ from retarget.errors import CheckpointError, ConfigError
 from tools.worker_pool import init_worker, sigterm_raises, worker_pool
 
 if TYPE_CHECKING:
-    from learning.config import PriorConfig, ResidualConfig
+    from learning.config import ImageConfig, PriorConfig, ResidualConfig
     from learning.synergy import SynergyBasis
     from teleop.sim.shift import ObjectShift
     from tools.sim_session import EpisodeLog, SimSessionConfig
@@ -110,9 +110,7 @@ class LadderConfig:
         from learning.config import PriorConfig
 
         objects = PriorConfig(objects=objects).objects  # validated; a tuple
-        from learning.config import ImageConfig
-
-        object.__setattr__(self, "cameras", ImageConfig(cameras=tuple(self.cameras)).cameras)  # validated
+        object.__setattr__(self, "cameras", self.image_config.cameras)  # validated; a JSON list back to a tuple
         object.__setattr__(self, "prior_hide", PriorConfig(hide=tuple(self.prior_hide)).hide)
         if not isinstance(self.task_state, bool):
             raise ConfigError(f"task_state must be a bool, got {self.task_state!r}")
@@ -185,12 +183,17 @@ class LadderConfig:
     def prior_config(self, base: PriorConfig) -> PriorConfig:
         """The learner's prior config with this ladder's prior settings (the ladder and `prior-spread` fit so)."""
         assert self.prior_objects is not None  # (resolved in __post_init__)
-        from learning.config import ImageConfig
-
         return dataclasses.replace(
             base, steps=self.prior_steps, relative=self.prior_relative, objects=self.prior_objects,
-            images=ImageConfig(cameras=self.cameras), hide=self.prior_hide,
+            images=self.image_config, hide=self.prior_hide,
         )  # fmt: skip
+
+    @property
+    def image_config(self) -> ImageConfig:
+        """The cameras the prior and the critic encoder see (none: the state alone)."""
+        from learning.config import ImageConfig
+
+        return ImageConfig(cameras=self.cameras)
 
     @property
     def observed(self) -> dict[str, Any]:
@@ -208,10 +211,9 @@ class LadderConfig:
         """The camera images of a batch's transitions, as the prior and the encoder see them (None: no cameras)."""
         if not self.cameras:
             return None
-        from learning.config import ImageConfig
         from learning.images import transition_images
 
-        return transition_images(batch, ImageConfig(cameras=self.cameras))
+        return transition_images(batch, self.image_config)
 
     def state_only(self, what: str) -> None:
         """`what` reads the cells' networks on recorded states alone: refused where they also see cameras."""
@@ -486,12 +488,8 @@ def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[An
     sdir = Path(out) / f"seed{seed}"
     synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
     demos = load_transitions(sdir / "demos", outcomes=("success",))
-    from learning.config import ImageConfig
-
     config = dataclasses.replace(method_config(method), seed=seed, bf16=bool(cfg.bf16))
-    config = dataclasses.replace(
-        config, residual=cfg.residual_config(config.residual), images=ImageConfig(cameras=cfg.cameras)
-    )
+    config = dataclasses.replace(config, residual=cfg.residual_config(config.residual), images=cfg.image_config)
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos
 
 
