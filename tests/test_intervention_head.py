@@ -62,7 +62,9 @@ def test_takeover_within_looks_ahead_inside_each_episode_only() -> None:
 
 
 def test_bad_arguments_and_folders_are_refused(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="episodes, horizon and jobs must be >= 1 and steer >= 0, got 0, 10, 2, 0"):
+    with pytest.raises(
+        ConfigError, match="episodes, horizon, jobs and steer_steps must be >= 1 and steer >= 0, got 0, 10, 2, 15 and 0"
+    ):
         intervention_head(tmp_path, episodes=0)
     with pytest.raises(ConfigError, match="not a ladder's output folder"):
         intervention_head(tmp_path)
