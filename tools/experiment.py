@@ -598,8 +598,16 @@ def _with_old_defaults(raw: dict[str, Any]) -> dict[str, Any]:
     return {**_OLD_DEFAULTS, **raw}
 
 
+def require_ladder_folder(out: Path) -> None:
+    """A ConfigError unless `out` holds a ladder run (its config.json)."""
+    if not (out / "config.json").is_file():
+        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+
+
 def load_ladder_config(out: str | Path) -> LadderConfig:
-    """The config a ladder run in `out` recorded (config.json; JSON lists back to tuples)."""
+    """The config a ladder run in `out` recorded (config.json; JSON lists back to tuples); a ConfigError where
+    `out` holds none."""
+    require_ladder_folder(Path(out))
     raw: dict[str, Any] = _with_old_defaults(json.loads((Path(out) / "config.json").read_text()))
     if raw.get("methods"):
         raw["methods"] = tuple(raw["methods"])

@@ -348,11 +348,11 @@ def intervention_head(
             "episodes, horizon, jobs and steer_steps must be >= 1 and steer >= 0, got "
             f"{episodes}, {horizon}, {jobs}, {steer_steps} and {steer}"
         )
-    if not (out / "config.json").is_file():
-        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
     from tools.experiment import load_ladder_config
 
-    load_ladder_config(out).state_only("`whirl experiment intervention-head`")
+    load_ladder_config(out).state_only(
+        "`whirl experiment intervention-head`"
+    )  # (a ConfigError where out holds no ladder)
     found = sorted(
         (m, int(s)) for m, s in (p.stem.rsplit("_seed", 1) for p in out.glob("cells/*_seed*.pt")) if m in WM_METHODS
     )

@@ -27,6 +27,7 @@ from scipy import stats
 from learning.config import METHODS
 from learning.metrics import mcnemar_one_sided
 from retarget.errors import ConfigError
+from tools.experiment import require_ladder_folder
 from tools.ladder_report import final_rho_k, load_cells, paired_comparison
 
 
@@ -67,8 +68,7 @@ def pool_units(folders: Sequence[str | Path], a: str = "whirl", b: str = "residu
     seen: dict[tuple[str, int], str] = {}
     for folder in folders:
         out = Path(folder)
-        if not (out / "config.json").is_file():
-            raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+        require_ladder_folder(out)
         task = str(json.loads((out / "config.json").read_text())["task"])
         cells = load_cells(out)
         common = sorted(set(cells.get(a, {})) & set(cells.get(b, {})))

@@ -113,11 +113,9 @@ def placebo(
     out = Path(output)
     if draws < 1 or jobs < 1:
         raise ConfigError(f"draws and jobs must be >= 1, got draws={draws}, jobs={jobs}")
-    if not (out / "config.json").is_file():
-        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
     from tools.experiment import load_ladder_config
 
-    load_ladder_config(out).state_only("`whirl experiment placebo`")
+    load_ladder_config(out).state_only("`whirl experiment placebo`")  # (a ConfigError where out holds no ladder)
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prior.pt"))
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds with a prior (seed*/prior.pt): run `whirl experiment ladder`")

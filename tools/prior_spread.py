@@ -66,8 +66,9 @@ def prior_spread(output: str | Path, fits: int = 6, jobs: int = 2) -> dict[str, 
     out = Path(output)
     if fits < 1 or jobs < 1:
         raise ConfigError(f"fits and jobs must be >= 1, got fits={fits}, jobs={jobs}")
-    if not (out / "config.json").is_file():
-        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+    from tools.experiment import require_ladder_folder
+
+    require_ladder_folder(out)
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prepared.json"))
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds (seed*/prepared.json): run `whirl experiment ladder`")

@@ -53,8 +53,9 @@ def residual_parts(output: str | Path, methods: tuple[str, ...] = (), jobs: int 
     out = Path(output)
     if jobs < 1:
         raise ConfigError(f"jobs must be >= 1, got {jobs}")
-    if not (out / "config.json").is_file():
-        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
+    from tools.experiment import require_ladder_folder
+
+    require_ladder_folder(out)
     cells = sorted(out.glob("cells/*_seed*.pt"))
     found = [(p.stem.rsplit("_seed", 1)[0], int(p.stem.rsplit("_seed", 1)[1])) for p in cells]
     if methods:

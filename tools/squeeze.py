@@ -127,13 +127,12 @@ def squeeze(
         raise ConfigError(f"need levels and jobs >= 1, got levels={levels}, jobs={jobs}")
     if not all(0.0 <= v <= 1.0 for v in levels):
         raise ConfigError(f"squeeze levels are shares of the synergy scale in [0, 1] (0: the prior), got {levels}")
-    if not (out / "config.json").is_file():
-        raise ConfigError(f"{out} is not a ladder's output folder (no config.json): run `whirl experiment ladder`")
     from teleop.sim.registry import PICK_TASKS
     from tools.experiment import load_ladder_config
 
-    load_ladder_config(out).state_only("`whirl experiment squeeze`")
-    if (task := load_ladder_config(out).task) not in PICK_TASKS:
+    cfg = load_ladder_config(out)  # (a ConfigError where out holds no ladder)
+    cfg.state_only("`whirl experiment squeeze`")
+    if (task := cfg.task) not in PICK_TASKS:
         raise ConfigError(f"the squeeze is for a pick task's grasp ({PICK_TASKS}), not {task}")
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prior.pt"))
     if not seeds:
