@@ -111,7 +111,7 @@ def run_images(meta: dict[str, Any], run: Path) -> ImageConfig | None:
         raise ConfigError(f"{run / 'config.json'}: unreadable image config {held!r}: {exc}") from None
 
 
-class _AgentActs(LoopSink):
+class AgentActs(LoopSink):
     """A `WhirlAgent` acting in the loop, with the camera frames it needs: their frames as the loop delivers them,
     and the loop's time (the hand state's, each tick before the control tick) to pick the frames a step sees
     (`learning.images`). Also a sink: each step's executed action reaches the agent (`observe_executed`)."""
@@ -158,7 +158,7 @@ class _AgentActs(LoopSink):
             self.agent.observe_executed(tr.action, tr.prior_action)
 
 
-class RunPolicy(_AgentActs):
+class RunPolicy(AgentActs):
     """A `whirl train` run's policy for the loop (weights swapped in by an `OnlineLearner`); also a sink, as
     `AgentPolicy`."""
 
@@ -354,7 +354,7 @@ def add_pairs(
 RESIDUAL_PARTS = ("arm", "hand")
 
 
-class AgentPolicy(_AgentActs):
+class AgentPolicy(AgentActs):
     """An in-process `WhirlAgent` as the loop's policy (it acts with the learner's own networks, and with the
     camera frames the loop delivers where it sees cameras). Also a sink: each step's executed action reaches the
     agent (`WhirlAgent.observe_executed`).

@@ -629,24 +629,14 @@ def test_a_seed_without_its_prior_is_prepared_again_and_checked(tmp_path: Path) 
     assert not (sdir / "prior.pt").exists() and not (sdir / "demos").exists()
 
 
-def test_the_controls_that_read_recorded_states_refuse_an_image_ladder(tmp_path: Path) -> None:
-    """diagnose, placebo, squeeze and intervention-head run the cells' networks on recorded states without their
-    frames: on a ladder whose policies see cameras each refuses, naming them, before any work."""
-    from tools.intervention_head import intervention_head
-    from tools.ladder_diagnose import diagnose
-    from tools.placebo import placebo
+def test_the_squeeze_refuses_an_image_ladder(tmp_path: Path) -> None:
+    """The squeeze runs the prior on observations alone (and reads the object's place from the task state): on a
+    ladder whose policies see cameras it refuses, naming them, before any work (the other controls take it:
+    `test_images`)."""
     from tools.squeeze import squeeze
 
     cfg = LadderConfig(task="pick_cube", cameras=("wrist", "front"), task_state=False)
     (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
-    (tmp_path / "cells").mkdir()
-    (tmp_path / "cells" / "whirl_seed0.pt").write_bytes(b"")
-    for name, call in (
-        ("diagnose", lambda: diagnose(tmp_path)),
-        ("placebo", lambda: placebo(tmp_path)),
-        ("squeeze", lambda: squeeze(tmp_path)),
-        ("intervention-head", lambda: intervention_head(tmp_path)),
-    ):
-        said = rf"`whirl experiment {name}` is for ladders whose policies see the state alone; this one's also see "
-        with pytest.raises(ConfigError, match=said + r"the cameras \['wrist', 'front'\]"):
-            call()
+    said = r"`whirl experiment squeeze` is for ladders whose policies see the state alone; this one's also see "
+    with pytest.raises(ConfigError, match=said + r"the cameras \['wrist', 'front'\]"):
+        squeeze(tmp_path)

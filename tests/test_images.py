@@ -492,15 +492,17 @@ def test_keypoints_are_where_the_feature_map_peaks() -> None:
 def test_ladder_with_a_camera_and_without_the_task_state(camera_sessions, tmp_path) -> None:
     """`whirl experiment ladder --cameras wrist --no-task-state --prior-hide arm_dq`: the demonstrations record the
     camera, the prior sees it (and not the arm's velocities), the residual method's encoder and replay see it in
-    training, the evaluation renders it; the report says so; controls that read the networks on states alone refuse
-    it, and a resume with other observations is refused."""
+    training, the evaluation renders it; the report says so; the controls read the networks with the recorded
+    frames; a resume with other observations is refused."""
     from learning.prior import BehaviourPrior
-    from tools.experiment import LadderConfig, quick, run_ladder, trained_cell_agent
-    from tools.intervention_head import intervention_head
-    from tools.ladder_diagnose import diagnose
+    from tools.demo_states import demo_states
+    from tools.experiment import LadderConfig, _cell_agent, quick, run_ladder, trained_cell_agent
+    from tools.intervention_head import intervention_head, steer_cell
+    from tools.ladder_diagnose import _residual_units, diagnose
+    from tools.placebo import placebo, placebo_agent
 
     cfg = quick(LadderConfig(task="pick_cube", cameras=("wrist",), task_state=False, prior_hide=("arm_dq",)))
-    cfg = dataclasses.replace(cfg, demos=1, eval_episodes=1, methods=("residual_rl",), jobs=1)
+    cfg = dataclasses.replace(cfg, demos=1, eval_episodes=1, methods=("residual_rl",), jobs=1, horizon=60)
     report = run_ladder(cfg, tmp_path)
     assert [r["method"] for r in report["success"]] == ["residual_rl"]
     prior = BehaviourPrior.load(tmp_path / "seed0" / "prior.pt")
@@ -512,9 +514,24 @@ def test_ladder_with_a_camera_and_without_the_task_state(camera_sessions, tmp_pa
     md = (tmp_path / "report.md").read_text()
     assert "observations of the robot alone (no task state); the prior and the critic encoder also see the " in md
     assert "cameras wrist; the prior does not see arm_dq" in md
-    for call in (lambda: diagnose(tmp_path), lambda: intervention_head(tmp_path)):
-        with pytest.raises(ConfigError, match=r"the state alone; this one's also see the cameras \['wrist'\]"):
-            call()
+    # the controls read the networks with the cameras' recorded frames: diagnose and placebo on the demonstrations'
+    # states, intervention-head on HIL rollouts of its own (recorded with the camera) and steering with the frames
+    (row,) = diagnose(tmp_path)
+    assert row["states"] + row["states_without_frames"] == len(demos) and row["states"] > 0.9 * len(demos)
+    assert np.isfinite(row["grad_p50"]) and row["grad_p50"] > 0 and row["hand_cos_close"] is None  # (no task state)
+    (draw,) = placebo(tmp_path, draws=1, jobs=1, arm=0.05, synergy=0.05)["draws"]
+    assert draw["episodes"] == 1 and draw["residual_usage"]["steps"] > 0
+    agent, _ = placebo_agent(str(tmp_path), 0, 0, 0.05, 0.05)
+    ds = demo_states(demos, agent)
+    use = np.abs(_residual_units(agent, ds, torch.as_tensor(ds.a_bc, dtype=torch.float32))).mean(0)
+    assert use[:6].mean() == pytest.approx(0.05, rel=1e-3) and use[6:].mean() == pytest.approx(0.05, rel=1e-3)
+    # intervention-head: an untrained whirl agent of this seed (training one here would double the test's time)
+    whirl, _ = _cell_agent(cfg, 0, "whirl", str(tmp_path))
+    whirl.save(tmp_path / "cells" / "whirl_seed0.pt")
+    (head,) = intervention_head(tmp_path, episodes=1, horizon=5, jobs=1)["cells"]
+    assert head["steps"] > 0 and np.isfinite(head["p_intv_elsewhere"]) and head["init"]["steps"] == head["steps"]
+    (greedy,) = steer_cell(cfg, whirl, 0, "whirl", 1, ("head_greedy",), greedy_steps=1).values()  # (one of --steer's)
+    assert greedy["steps"] > 0 and greedy["steps_without_image"] <= 1 and greedy["greedy_steps"] == 1
     with pytest.raises(ConfigError, match=r"cameras: \['wrist'\] -> \[\]"):
         run_ladder(dataclasses.replace(cfg, cameras=()), tmp_path)
     with pytest.raises(ConfigError, match="hide"):

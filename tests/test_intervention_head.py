@@ -82,7 +82,9 @@ def test_the_residual_reach_brackets_the_zero_residual() -> None:
 
     agent, data = _untrained_whirl(seed=0, episodes=3, steps=20)
     base = np.nan_to_num(data.prior_action[:40], nan=0.0)
-    reach = residual_reach(agent, data.obs[:40], base, steps=30)
+    with torch.no_grad():
+        z = agent.encode(torch.as_tensor(data.obs[:40], dtype=torch.float32))
+    reach = residual_reach(agent, z, base, steps=30)
     assert 0.0 < reach["min"] < reach["zero"] < reach["max"] < 1.0  # the search moved it both ways
     # and it only moves the residual inside its range: the action never leaves base +- the residual's scales
     res = agent.config.residual

@@ -216,7 +216,7 @@ class LadderConfig:
         return transition_images(batch, self.image_config)
 
     def state_only(self, what: str) -> None:
-        """`what` reads the cells' networks on recorded states alone: refused where they also see cameras."""
+        """`what` runs the prior on observations alone: refused where the ladder's policies also see cameras."""
         if self.cameras:
             raise ConfigError(
                 f"{what} is for ladders whose policies see the state alone; this one's also see the cameras "

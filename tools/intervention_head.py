@@ -21,6 +21,8 @@ With `steer` N, the causal question behind the last one: N more HIL rollouts per
 `HeadGreedyPolicy`, which at every step takes the residual in the actor's range that minimises the head's p_intv.
 If following the head lowers the operator's real takeovers below the prior's, the head's sense of the action is
 causal and the actor's intervention term has something to learn from; if not, it steers a prediction only.
+On an image ladder the rollouts record the cameras, each scored step is read with its recorded frames (a step
+without a frame of every camera is left out, as replay leaves it out) and the greedy policies see the loop's.
 Written to DIR/intervention_head.json (cells already there are kept).
 """
 
@@ -35,6 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from learning.online import AgentActs
 from retarget.errors import ConfigError
 from tools.worker_pool import init_worker, worker_pool
 
@@ -74,26 +77,38 @@ def score_head(agent: Any, batch: Any, horizon: int, chunk: int = 2048, authorit
     import torch
 
     from learning.arm_carry import arm_carry
+    from learning.images import transition_images
     from learning.replay import prior_actions
 
-    a_bc, _ = prior_actions(batch, agent.prior, arm_carry(agent.config.residual))
+    imgs = transition_images(batch, agent.image_config) if agent.cameras else None
+    a_bc, _ = prior_actions(batch, agent.prior, arm_carry(agent.config.residual), imgs)
     within = takeover_within(batch.label, batch.episode, horizon)
     sel = (batch.label == 0) & (batch.mask == 1) & np.isfinite(batch.next_label)
+    if imgs is not None:
+        sel &= imgs.ok  # (a step without a frame of every camera is scored nowhere, as replay leaves it out)
+    seen = imgs is not None and agent.encoder.images is not None  # the encoder sees the images
+    if seen:
+        chunk = min(chunk, 256)  # (the image trunks' activations grow with the chunk)
     y_next, y_within = batch.next_label[sel] == 1, within[sel]
-    p, u = [], []
+    p, u, zs = [], [], []
     rows = np.flatnonzero(sel)
     with torch.no_grad():
         for k in range(0, len(rows), chunk):
             r = rows[k : k + chunk]
-            z = agent.encode(torch.as_tensor(batch.obs[r], dtype=torch.float32))
+            img = torch.from_numpy(imgs.images[r]) if seen and imgs is not None else None
+            z = agent.encode(torch.as_tensor(batch.obs[r], dtype=torch.float32), images=img)
             a = torch.as_tensor(batch.action[r], dtype=torch.float32)
             out = agent.world_model(z, agent.features(a, torch.as_tensor(a_bc[r], dtype=torch.float32)))
             p.append(torch.sigmoid(out.intervention_logit).double().numpy())
             u.append(out.disagreement.double().numpy())
+            zs.append(z)
     p_all = np.concatenate(p) if p else np.zeros(0)
     u_all = np.concatenate(u) if u else np.zeros(0)
-    ahead = rows[y_within]  # the steps before a takeover: the head's p_intv there, at the residual's extremes
-    reach = residual_reach(agent, batch.obs[ahead], a_bc[ahead]) if authority and len(ahead) else None
+    ahead = np.flatnonzero(y_within)  # the steps before a takeover: the head's p_intv there, at the residual's extremes
+    if authority and len(ahead):
+        reach = residual_reach(agent, torch.cat(zs)[ahead], a_bc[rows[ahead]])
+    else:
+        reach = None
 
     def mean(x: NDArray[np.float64]) -> float | None:
         return float(x.mean()) if len(x) else None
@@ -113,16 +128,13 @@ def score_head(agent: Any, batch: Any, horizon: int, chunk: int = 2048, authorit
     }
 
 
-def residual_reach(
-    agent: Any, obs: NDArray[np.float64], base: NDArray[np.float64], steps: int = 60
-) -> dict[str, float]:
-    """How far the residual's whole range moves p_intv on these states: the mean p_intv with the residual at zero,
-    and at the (6 + K)-dim squashed residual that minimises / maximises it (Adam on the pre-tanh value, from zero,
-    through the frozen world model; the actor's own map from squashed values to the action)."""
+def residual_reach(agent: Any, z: Any, base: NDArray[np.float64], steps: int = 60) -> dict[str, float]:
+    """How far the residual's whole range moves p_intv on the states of latents `z` (N, d_z): the mean p_intv with
+    the residual at zero, and at the (6 + K)-dim squashed residual that minimises / maximises it (Adam on the
+    pre-tanh value, from zero, through the frozen world model; the actor's own map from squashed values to the
+    action)."""
     import torch
 
-    with torch.no_grad():
-        z = agent.encode(torch.as_tensor(obs, dtype=torch.float32))
     b = torch.as_tensor(base, dtype=torch.float32)
 
     def p_intv(x: torch.Tensor) -> torch.Tensor:
@@ -150,17 +162,19 @@ def residual_reach(
 OBJECTIVES = ("p_intv", "actor_wm")
 
 
-class HeadGreedyPolicy:
+class HeadGreedyPolicy(AgentActs):
     """The prior's action plus, at each step, the residual (anywhere in the actor's range) that minimises
     `objective` there: the best of `steps` Adam steps on the pre-tanh residual from 0 (0 included), through the
-    frozen world model."""
+    frozen world model. With cameras it sees the loop's frames as `AgentPolicy` does (a step without them: the
+    state prior alone, or no action where the prior sees the cameras)."""
 
     def __init__(self, agent: Any, steps: int = 15, lr: float = 0.3, objective: str = "p_intv") -> None:
         if agent.prior is None or agent.carry is not None:
             raise ConfigError("HeadGreedyPolicy needs the agent's prior and the offset arm residual (arm_mode offset)")
         if objective not in OBJECTIVES:
             raise ConfigError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-        self.agent, self.steps, self.lr, self.objective = agent, steps, lr, objective
+        super().__init__(agent, deterministic=True)
+        self.steps, self.lr, self.objective = steps, lr, objective
 
     def _loss(self, out: Any) -> Any:
         if self.objective == "p_intv":
@@ -172,18 +186,21 @@ class HeadGreedyPolicy:
         return L.actor_wm_loss(t.gate, L.wm_utility(t.r_hat, t.d_hat, t.p_intv, t.u, c.alpha_d, ag.config.alpha_i,
                                                     c.alpha_u))  # fmt: skip
 
-    def reset(self) -> None:
-        self.agent.reset()
-
     def __call__(self, obs: NDArray[np.float64]) -> Any:
         import torch
 
         from teleop.mux import PolicyOutput
 
-        ag = self.agent
-        a_bc = ag.prior.act(obs)
+        ag, prior = self.agent, self.agent.prior
+        assert prior is not None  # (checked at construction)
+        images = None if self.frames is None else self.frames.at(self._now)
+        if self.frames is not None and images is None:
+            out = self._act(obs)  # (no frame in time: counted there, the prior alone or no action)
+            return None if out is None else PolicyOutput(*out)
+        a_bc = prior.act(obs, images) if getattr(prior, "cameras", ()) else prior.act(obs)
+        img = None if images is None else torch.from_numpy(images).unsqueeze(0)
         with torch.no_grad():
-            z = ag.encode(torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, -1))
+            z = ag.encode(torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, -1), images=img)
         b = torch.as_tensor(np.asarray(a_bc, dtype=np.float32)).view(1, -1)
         x = torch.zeros(1, 6 + ag.actor.k, requires_grad=True)
         opt = torch.optim.Adam([x], lr=self.lr)
@@ -246,6 +263,7 @@ def steer_cell(
             "takeovers": sum(rep.operator_takeovers.values()), "operator_takeovers": rep.operator_takeovers,
             "takeovers_per_1000_autonomous": 1000 * sum(rep.operator_takeovers.values()) / max(1, steps - human),
             "placements": [e.placement for e in eps], "wall_s": round(time.perf_counter() - t0, 1),
+            "steps_without_image": policy.steps_without_image,  # (a camera's frame late: `AgentActs`)
         }  # fmt: skip
         if name.endswith("_greedy"):
             rows[name]["greedy_steps"] = greedy_steps
@@ -294,10 +312,11 @@ def score_cell(
             AgentPolicy(agent, deterministic=False),
         )  # fmt: skip
         batch = load_transitions(tmp)
-    trained = score_head(agent, batch, horizon)
+        trained = score_head(agent, batch, horizon)  # (in the block: an image ladder's frames are read from tmp)
+        init = score_head(start, batch, horizon, authority=False)
     row = {"method": method, "seed": seed, "episodes": len(rep.episodes), "horizon": horizon,
            "successes": rep.successes, "operator_takeovers": rep.operator_takeovers, **trained,
-           "init": score_head(start, batch, horizon, authority=False)}  # fmt: skip
+           "init": init}  # fmt: skip
     row["wall_s"] = round(time.perf_counter() - t0, 1)  # (the rollouts and both scorings; not the steer rollouts)
     print(
         f"{method} seed {seed}: {trained['steps']} steps, {trained['takeovers_next']} takeovers; AUC next "
@@ -350,9 +369,7 @@ def intervention_head(
         )
     from tools.experiment import load_ladder_config
 
-    load_ladder_config(out).state_only(
-        "`whirl experiment intervention-head`"
-    )  # (a ConfigError where out holds no ladder)
+    load_ladder_config(out)  # (a ConfigError where out holds no ladder)
     found = sorted(
         (m, int(s)) for m, s in (p.stem.rsplit("_seed", 1) for p in out.glob("cells/*_seed*.pt")) if m in WM_METHODS
     )

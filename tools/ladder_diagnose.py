@@ -1,6 +1,7 @@
 """`whirl experiment diagnose --output DIR`: does each trained cell's critic know which way its residual should go?
 
-On the seed's demonstration states, with the prior's action a_bc there (temporal ensembling, per episode):
+On the seed's demonstration states, with the prior's action a_bc there (temporal ensembling, per episode) and on an
+image ladder the cameras' recorded frames (`tools.demo_states`):
 
 - `grad_p50`: the median norm of dQ/du, the gradient of the critic's min-Q w.r.t. the arm position residual at
   zero residual, per unit u of the residual's full scale (a_pos = a_bc + arm_scale * u);
@@ -21,7 +22,8 @@ On the seed's demonstration states, with the prior's action a_bc there (temporal
   `hand_penalty_grad_full` = 2 alpha_hand synergy_scale^2 (`hand_balance_fraction`); and on a pick task, on the
   states with the flange within `near_m` of the object (where the grasp is made), `hand_cos_close`: the mean
   cosine between dQ/dv and the prior's own closing direction W (a_bc,hand - q_open) (the squeeze of `whirl
-  experiment squeeze`): > 0 when the critic asks for a firmer grip than the prior's.
+  experiment squeeze`): > 0 when the critic asks for a firmer grip than the prior's (None where the observation holds
+  no task state: the object's place is not in it).
 
 Written to DIR/diagnose.json; one line per cell on stdout.
 """
@@ -30,12 +32,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from learning.networks import ARM_DIM
 from retarget.errors import ConfigError
+
+if TYPE_CHECKING:
+    from tools.demo_states import DemoStates
 
 
 def diagnose_cell(
@@ -45,21 +50,21 @@ def diagnose_cell(
 
     from calibration.reference import REFERENCE_Q
     from learning.arm_carry import arm_carry
-    from learning.replay import prior_actions
     from teleop.action import HAND
     from teleop.observation import FLANGE_POS
     from teleop.sim.registry import PICK_TASKS
+    from tools.demo_states import demo_states
     from tools.experiment import trained_cell_agent
     from tools.squeeze import OBJECT_POS
 
     cell = json.loads((out / "cells" / f"{method}_seed{seed}.json").read_text())
-    cfg, agent, demos = trained_cell_agent(out, seed, method)  # (the cell's config, penalties and anneal included)
+    cfg, agent, batch = trained_cell_agent(out, seed, method)  # (the cell's config, penalties and anneal included)
     prior, res = agent.prior, agent.config.residual
-    a_bc_np, _ = prior_actions(demos, prior, arm_carry(res))  # (with an increment arm residual, its bases)
+    demos = demo_states(batch, agent, arm_carry(res))  # (with an increment arm residual, its bases)
+    a_bc_np = demos.a_bc
     a_bc = torch.as_tensor(a_bc_np, dtype=torch.float32)
     a = a_bc.clone().requires_grad_(True)
-    with torch.no_grad():
-        z = agent.encode(torch.as_tensor(demos.obs, dtype=torch.float32))
+    z = demos.encode(agent)
     q = agent.critic(z, agent.features(a, a_bc)).min(0).values
     (g,) = torch.autograd.grad(q.sum(), a)
     g_u = g[:, :3].double().numpy() * res.arm_scale  # (N, 3) dQ per unit of full-scale residual
@@ -70,7 +75,7 @@ def diagnose_cell(
     from learning.agent import WhirlAgent
 
     start = WhirlAgent(agent.config, agent.obs_dim, agent.actor.synergy, prior)  # (seeded: the cell's start)
-    r0, r1 = (_residual_units(x, demos.obs, a_bc) for x in (start, agent))
+    r0, r1 = (_residual_units(x, demos, a_bc) for x in (start, agent))
     corr = [float(np.corrcoef(r0[:, j], r1[:, j])[0, 1]) for j in range(r0.shape[1])]
     k = res.penalty_factor(int(cell.get("learner", {}).get("updates", 0)))  # the anneal's factor at the end
     pen = 2.0 * k * res.alpha_arm * res.arm_scale**2
@@ -80,7 +85,7 @@ def diagnose_cell(
     gv_norm = np.linalg.norm(g_v, axis=1)
     close = (a_bc_np[:, HAND] - np.asarray(REFERENCE_Q["open"])) @ W.T  # (N, K) the prior's closing, in synergies
     cos_close = None
-    if cfg.task in PICK_TASKS:
+    if cfg.task in PICK_TASKS and cfg.task_state:  # (the object's place is in the observation's task state)
         near = np.linalg.norm(demos.obs[:, FLANGE_POS] - demos.obs[:, OBJECT_POS], axis=1) < near_m
         near &= np.linalg.norm(close, axis=1) > 1e-6
         c = (g_v[near] * close[near]).sum(1) / (gv_norm[near] * np.linalg.norm(close[near], axis=1) + 1e-12)
@@ -89,6 +94,7 @@ def diagnose_cell(
         "method": method,
         "seed": seed,
         "states": len(demos),
+        "states_without_frames": demos.dropped,
         "grad_p50": float(np.median(g_norm)),
         "penalty_grad_full": pen,
         "balance_fraction": float(np.median(g_norm) / pen) if pen > 0 else None,
@@ -119,13 +125,13 @@ def diagnose_table(out: Path) -> list[dict[str, Any]]:
     return sorted(rows, key=lambda r: (str(r["method"]), int(r["seed"])))
 
 
-def _residual_units(agent: Any, obs: np.ndarray, a_bc: Any) -> np.ndarray:
+def _residual_units(agent: Any, demos: DemoStates, a_bc: Any) -> np.ndarray:
     """(N, 6 + K) the deterministic residual [delta_arm / arm_scale, z_hand / synergy_scale] on those states."""
     import torch
 
     res = agent.config.residual
     with torch.no_grad():
-        s = agent.actor(agent.encode(torch.as_tensor(obs, dtype=torch.float32)), a_bc, deterministic=True)
+        s = agent.actor(demos.encode(agent), a_bc, deterministic=True)
     arm, syn = s.delta_arm.double().numpy() / res.arm_scale, s.z_hand.double().numpy() / res.synergy_scale
     return np.concatenate([arm, syn], axis=1)
 
@@ -137,7 +143,7 @@ def diagnose(output: str | Path) -> list[dict[str, Any]]:
         raise ConfigError(f"{out} has no trained cells (cells/*.pt): run `whirl experiment ladder --output {out}`")
     from tools.experiment import load_ladder_config
 
-    load_ladder_config(out).state_only("`whirl experiment diagnose`")
+    load_ladder_config(out)  # (a ConfigError where out holds no ladder)
     rows = []
     for f in cells:
         method, seed = f.stem.rsplit("_seed", 1)

@@ -7,6 +7,8 @@ uses as much of its range as the ladder's trained residuals did in their evaluat
 cells of `residual_usage` arm_mean and synergy_mean, unless given). It is a smooth function of the state like a
 learned residual, only not learned. How far its successes spread over draws is the evaluation's sensitivity to
 a perturbation of that size; a trained cell inside that spread is not told apart from one that learned nothing.
+On an image ladder the encoder's camera trunks are drawn afresh too, and the demonstration states carry their
+recorded frames (`tools.demo_states`).
 Written to DIR/placebo.json (draws already there are kept); the ladder report shows it.
 """
 
@@ -56,20 +58,25 @@ def placebo_agent(out: str, seed: int, draw: int, arm_use: float, synergy_use: f
     import torch
 
     from learning.networks import ARM_DIM
-    from learning.replay import prior_actions
+    from tools.demo_states import demo_states
     from tools.experiment import _cell_agent, load_ladder_config
 
     cfg = load_ladder_config(out)
-    agent, demos = _cell_agent(cfg, seed, "resfit", out)
+    agent, batch = _cell_agent(cfg, seed, "resfit", out)
     torch.manual_seed(1000 + draw)
     for m in [*agent.encoder.modules(), *agent.actor.net]:
-        if isinstance(m, torch.nn.Linear):
+        if isinstance(m, torch.nn.Linear | torch.nn.Conv2d):
             m.reset_parameters()
-    a_bc, _ = prior_actions(demos, agent.prior)
+    if (img := agent.encoder.images) is not None:  # (its cameras' linear maps are parameters, drawn as at start)
+        bound = 1.0 / img.flat**0.5
+        with torch.no_grad():
+            img.proj_w.uniform_(-bound, bound)
+            img.proj_b.uniform_(-bound, bound)
+    demos = demo_states(batch, agent)
     last = agent.actor.net[-1]
+    z = demos.encode(agent)
     with torch.no_grad():
-        z = agent.encode(torch.as_tensor(demos.obs, dtype=torch.float32))
-        mu = agent.actor.net(torch.cat([z, agent.bc_norm(torch.as_tensor(a_bc, dtype=torch.float32))], -1))
+        mu = agent.actor.net(torch.cat([z, agent.bc_norm(torch.as_tensor(demos.a_bc, dtype=torch.float32))], -1))
         mu = mu[:, : last.out_features // 2].double().numpy()  # (N, 6 + K): the means; the rest are log-stds
         c_arm = _scale_for(mu[:, :ARM_DIM], arm_use)
         c_syn = _scale_for(mu[:, ARM_DIM:], synergy_use)
@@ -115,7 +122,7 @@ def placebo(
         raise ConfigError(f"draws and jobs must be >= 1, got draws={draws}, jobs={jobs}")
     from tools.experiment import load_ladder_config
 
-    load_ladder_config(out).state_only("`whirl experiment placebo`")  # (a ConfigError where out holds no ladder)
+    load_ladder_config(out)  # (a ConfigError where out holds no ladder)
     seeds = sorted(int(p.parent.name[4:]) for p in out.glob("seed*/prior.pt"))
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds with a prior (seed*/prior.pt): run `whirl experiment ladder`")
