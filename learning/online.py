@@ -145,13 +145,18 @@ class AgentActs(LoopSink):
     def _act(self, obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """(a, a_bc), or None: no action this step (a camera's frame is missing and the prior needs it)."""
         images = None if self.frames is None else self.frames.at(self._now)
+        if self.frames is not None and images is None:
+            return self._without_image(obs)
         with torch.no_grad():
-            if self.frames is not None and images is None:
-                self.steps_without_image += 1
-                if self.agent.prior is not None and self.agent.prior.cameras:
-                    return None
-                return self.agent.act_prior(obs)
             return self.agent.act(obs, deterministic=self.deterministic, images=images)
+
+    def _without_image(self, obs: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """A step a camera had no frame in time for (counted): the state prior alone, or None where it sees them."""
+        self.steps_without_image += 1
+        if self.agent.prior is not None and self.agent.prior.cameras:
+            return None
+        with torch.no_grad():
+            return self.agent.act_prior(obs)
 
     def transition(self, tr: Transition) -> None:
         if tr.prior_action is not None:

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     from torch import Tensor
 
     from learning.arm_carry import ArmCarry
+    from learning.images import TransitionImages
     from teleop.record.reader import TransitionBatch
 
 
@@ -50,14 +51,23 @@ class DemoStates:
             return torch.cat(out)
 
 
-def demo_states(batch: TransitionBatch, agent: Any, carry: ArmCarry | None = None) -> DemoStates:
-    """The states of `batch` with the prior's actions (`prior_actions` with `agent`'s prior, `carry` as there) and,
-    where the agent sees cameras, the rows' images."""
+def recorded_inputs(
+    batch: TransitionBatch, agent: Any, carry: ArmCarry | None = None
+) -> tuple[NDArray[np.float64], TransitionImages | None]:
+    """(the prior's actions at every row of `batch` (`prior_actions` with `agent`'s prior, `carry` as there), the
+    rows' images where the agent sees cameras, else None): what a control reads a recorded batch with."""
     from learning.images import transition_images
     from learning.replay import prior_actions
 
     imgs = transition_images(batch, agent.image_config) if agent.cameras else None
     a_bc, _ = prior_actions(batch, agent.prior, carry, imgs)
+    return a_bc, imgs
+
+
+def demo_states(batch: TransitionBatch, agent: Any, carry: ArmCarry | None = None) -> DemoStates:
+    """The states of `batch` with the prior's actions and, where the agent sees cameras, the rows' images
+    (`recorded_inputs`)."""
+    a_bc, imgs = recorded_inputs(batch, agent, carry)
     if imgs is None:
         return DemoStates(batch.obs, batch.action, a_bc, None, 0)
     keep = imgs.ok

@@ -77,17 +77,13 @@ def score_head(agent: Any, batch: Any, horizon: int, chunk: int = 2048, authorit
     import torch
 
     from learning.arm_carry import arm_carry
-    from learning.images import transition_images
-    from learning.replay import prior_actions
+    from tools.demo_states import recorded_inputs
 
-    imgs = transition_images(batch, agent.image_config) if agent.cameras else None
-    a_bc, _ = prior_actions(batch, agent.prior, arm_carry(agent.config.residual), imgs)
+    a_bc, imgs = recorded_inputs(batch, agent, arm_carry(agent.config.residual))
     within = takeover_within(batch.label, batch.episode, horizon)
     sel = (batch.label == 0) & (batch.mask == 1) & np.isfinite(batch.next_label)
     if imgs is not None:
         sel &= imgs.ok  # (a step without a frame of every camera is scored nowhere, as replay leaves it out)
-    seen = imgs is not None and agent.encoder.images is not None  # the encoder sees the images
-    if seen:
         chunk = min(chunk, 256)  # (the image trunks' activations grow with the chunk)
     y_next, y_within = batch.next_label[sel] == 1, within[sel]
     p, u, zs = [], [], []
@@ -95,7 +91,7 @@ def score_head(agent: Any, batch: Any, horizon: int, chunk: int = 2048, authorit
     with torch.no_grad():
         for k in range(0, len(rows), chunk):
             r = rows[k : k + chunk]
-            img = torch.from_numpy(imgs.images[r]) if seen and imgs is not None else None
+            img = None if imgs is None else torch.from_numpy(imgs.images[r])  # (a state encoder ignores them)
             z = agent.encode(torch.as_tensor(batch.obs[r], dtype=torch.float32), images=img)
             a = torch.as_tensor(batch.action[r], dtype=torch.float32)
             out = agent.world_model(z, agent.features(a, torch.as_tensor(a_bc[r], dtype=torch.float32)))
@@ -195,7 +191,7 @@ class HeadGreedyPolicy(AgentActs):
         assert prior is not None  # (checked at construction)
         images = None if self.frames is None else self.frames.at(self._now)
         if self.frames is not None and images is None:
-            out = self._act(obs)  # (no frame in time: counted there, the prior alone or no action)
+            out = self._without_image(obs)
             return None if out is None else PolicyOutput(*out)
         a_bc = prior.act(obs, images) if getattr(prior, "cameras", ()) else prior.act(obs)
         img = None if images is None else torch.from_numpy(images).unsqueeze(0)
