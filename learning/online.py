@@ -31,7 +31,7 @@ from learning.config import METHODS, ImageConfig, method_config
 from learning.images import FrameBuffer, transition_images
 from learning.precision import native_bf16
 from learning.prior import BehaviourPrior
-from learning.replay import Replay
+from learning.replay import Replay, finite_rows
 from learning.synergy import SynergyBasis
 from retarget.errors import ConfigError, InvalidInputError
 from teleop.action import ACTION_DIM, ARM, HAND
@@ -333,20 +333,24 @@ def add_pairs(
 ) -> int:
     """Route new online transitions: label 0 -> autonomous buffer, label 1 -> intervention buffer (dropped
     when the method uses no interventions: ResFiT never sees them). `images`: per pair the images at o_k and
-    o_{k+1} (an image replay's; a pair with None is left out and counted in `replay.dropped_no_image`).
+    o_{k+1} (an image replay's; a pair with None is left out and counted in `replay.dropped_no_image`). A pair
+    with a NaN or inf (a device's bad sample reached the observation) is left out and counted in
+    `replay.dropped_non_finite`.
     -> rows taken."""
     if not pairs:
         return 0
     rows: dict[str, NDArray[Any]] = transition_rows(pairs)
-    keep = np.ones(len(pairs), dtype=bool)
+    keep = finite_rows(rows)
+    replay.dropped_non_finite += int((~keep).sum())
     if replay.image_shape is not None:
         if images is None or len(images) != len(pairs):
             raise InvalidInputError(f"an image replay needs the images of each of the {len(pairs)} pairs")
-        keep = np.array([p is not None and q is not None for p, q in images], dtype=bool)
+        framed = np.array([p is not None and q is not None for p, q in images], dtype=bool)
         blank = np.zeros(replay.image_shape, dtype=np.uint8)
         rows["images"] = np.stack([blank if p is None else p for p, _ in images])
         rows["next_images"] = np.stack([blank if q is None else q for _, q in images])
-        replay.dropped_no_image += int((~keep).sum())
+        replay.dropped_no_image += int((keep & ~framed).sum())
+        keep = keep & framed
     intv = rows["label"] > 0.5
     _demo, auto, intervention = replay.buffers
     auto.add({k: v[~intv & keep] for k, v in rows.items()})

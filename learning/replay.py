@@ -13,6 +13,11 @@ demonstrated states (25% of each batch), and the actor's -alpha_i p_intv term pu
 With camera images (`learning.images`), each row also holds the uint8 images at o_t and o_{t+1}; `add_transitions`
 then takes the batch's `TransitionImages` and leaves out (and counts, `Replay.dropped_no_image`) rows without them.
 
+A row with a NaN or inf in its observations, actions, prior actions or reward never enters a buffer (counted,
+`Replay.dropped_non_finite`): sampled, it would make every update that draws it non-finite (and dropped,
+`WhirlAgent.update`) for as long as it stays. Recorded sessions are screened already (`load_transitions`); this
+catches the live loop's pairs (`learning.online.add_pairs`) and a prior that returned a non-finite action.
+
 Missing prior actions (NaN, e.g. demonstrations recorded without a policy) are filled by running the frozen prior
 over each episode in step order (with its temporal ensembling, reset per episode) when a prior is given, and
 otherwise by the executed action (a zero residual).
@@ -36,6 +41,13 @@ from retarget.errors import InvalidInputError
 from teleop.record.reader import TransitionBatch
 
 DEMO, AUTO, INTERVENTION = 0, 1, 2
+_FINITE = ("obs", "action", "prior_action", "next_obs", "next_prior_action", "reward")  # (labels are 0/1)
+
+
+def finite_rows(rows: dict[str, NDArray[Any]]) -> NDArray[np.bool_]:
+    """(N,) True where each of a row's observations, actions, prior actions and reward is finite."""
+    n = len(rows["reward"])
+    return np.logical_and.reduce([np.isfinite(rows[k].reshape(n, -1)).all(axis=1) for k in _FINITE])
 
 
 class PriorPolicy(Protocol):
@@ -204,6 +216,7 @@ class Replay:
             ReplayBuffer(config.intervention_capacity, obs_dim, image_shape),
         )
         self.dropped_no_image = 0  # rows left out for want of a camera frame (`learning.images`)
+        self.dropped_non_finite = 0  # rows left out for a NaN or inf (the module docstring)
         self.mix = (config.mix[0], config.mix[1], config.mix[2] if use_interventions else 0.0)
 
     @property
@@ -253,11 +266,12 @@ class Replay:
         }
         is_demo = np.broadcast_to(np.asarray(demo, dtype=bool), (n,))
         rows["mask"] = np.where(is_demo, 0.0, batch.mask)  # (no takeover supervision from demonstrations)
-        keep = np.ones(n, dtype=bool)
+        keep = finite_rows(rows)
+        self.dropped_non_finite += int((~keep).sum())
         if images is not None:
             rows["images"], rows["next_images"] = images.images, images.next_images
-            keep = images.ok
-            self.dropped_no_image += int((~keep).sum())
+            self.dropped_no_image += int((keep & ~images.ok).sum())
+            keep = keep & images.ok
         intv = ~is_demo & (batch.label > 0.5)
         where = [is_demo, ~is_demo & ~intv, intv if self.use_interventions else np.zeros(n, bool)]
         added = []

@@ -12,13 +12,16 @@ Time comes from a `Clock` (teleop/clock.py): the wall clock on the rig, or a `Si
 the same loop runs faster than real time (experiments); durations and timestamps are then simulated.
 
 Device errors from the robot stop the loop with an emergency stop; a glove, SpaceMouse or policy that
-misbehaves is dropped and counted by the mux and drivers while the last safe command is held. Ctrl-C
-stops the loop cleanly and the report is still returned.
+misbehaves is dropped and counted by the mux and drivers while the last safe command is held. So is a robot
+reading with a NaN or inf in it (`bad_arm_state`, `bad_hand_state` in the report's counters): the last good
+reading stands in for it, so no target, policy input or command is ever derived from it (a robot that reads
+non-finite at the start is a `DeviceError`). Ctrl-C stops the loop cleanly and the report is still returned.
 """
 
 from __future__ import annotations
 
 import gc
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -130,6 +133,8 @@ class TeleopLoop:
         self.human_transitions = 0
         self.realtime = "off"
         self.clock: Clock = clock or WallClock()
+        self.bad_reads: dict[str, int] = {}  # robot readings dropped for a NaN or inf (`_read_robot`)
+        self._good: tuple[HandState, ArmState] | None = None
 
     def stop(self) -> None:
         """Ask the loop to finish after the current tick (thread-safe: a flag)."""
@@ -157,7 +162,9 @@ class TeleopLoop:
             clock = self.clock
             t0 = clock.now()
             robot.advance(t0)
-            mux.initialise(robot.arm.read(), robot.hand.read())
+            self._good = None
+            hand, arm = self._read_robot()
+            mux.initialise(arm, hand)
             end = None if self.config.duration_s is None else t0 + self.config.duration_s
             k = 0
             self._next_control_k = 0
@@ -202,7 +209,7 @@ class TeleopLoop:
             takeovers=mux.takeovers,
             transitions=self.transitions,
             human_transitions=self.human_transitions,
-            counters=dict(mux.counters),
+            counters=dict(mux.counters) | self.bad_reads,
             glove_dropped=dict(self.glove.stats.dropped),
             stopped_by=stopped_by,
             realtime=self.realtime,
@@ -231,8 +238,7 @@ class TeleopLoop:
             frame = cam.read()
             if frame is not None:
                 sink.camera(frame)
-        hand = robot.hand.read()
-        arm = robot.arm.read()
+        hand, arm = self._read_robot()
         sample = self.glove.poll()
         pedal = self.pedal.read() if self.config.pedal_enabled else _PEDAL_OFF
         if self._estop_request and mux.mode is not Mode.ESTOP:
@@ -297,10 +303,32 @@ class TeleopLoop:
         if self.reset_robot is not None:
             self.reset_robot()
             self.robot.advance(now)  # a simulator re-anchors its clock here
-            self.mux.initialise(self.robot.arm.read(), self.robot.hand.read())
+            hand, arm = self._read_robot()
+            self.mux.initialise(arm, hand)
             reset = getattr(self.policy, "reset", None)
             if callable(reset):
                 reset()
+
+    def _read_robot(self) -> tuple[HandState, ArmState]:
+        """This tick's (hand, arm) state, a non-finite reading replaced by the last good one (counted)."""
+        hand, arm = self.robot.hand.read(), self.robot.arm.read()
+        hand_ok = math.isfinite(float(hand.q.sum() + hand.dq.sum() + hand.current_ma.sum()))  # (NaN/inf propagate)
+        arm_ok = math.isfinite(float(arm.q.sum() + arm.dq.sum() + arm.T_base_ee.sum()))
+        if hand_ok and arm_ok:
+            self._good = hand, arm
+            return hand, arm
+        good = self._good
+        if good is None:
+            raise DeviceError(
+                f"the robot's first reading is not finite (hand {'ok' if hand_ok else 'NaN/inf'}, "
+                f"arm {'ok' if arm_ok else 'NaN/inf'}): no safe state to hold"
+            )
+        for ok, key in ((hand_ok, "bad_hand_state"), (arm_ok, "bad_arm_state")):
+            if not ok:
+                self.bad_reads[key] = self.bad_reads.get(key, 0) + 1
+        hand, arm = hand if hand_ok else good[0], arm if arm_ok else good[1]
+        self._good = hand, arm
+        return hand, arm
 
     def _close_episode(self) -> None:
         if self.episodes.active:
@@ -343,7 +371,7 @@ class TeleopLoop:
 
     def _emergency_hold(self, reason: str) -> None:
         try:
-            hand, arm = self.robot.hand.read(), self.robot.arm.read()
+            hand, arm = self._read_robot()
             self.mux.estop(self.clock.now(), hand, arm, reason)
             self.robot.arm.hold()
             self.robot.hand.command(hand.q)

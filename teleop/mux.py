@@ -16,6 +16,7 @@ Pure logic, no devices: the loop feeds it measurements and device readings and s
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -210,7 +211,10 @@ class TakeoverMux:
         c = self.config
         policy_action: NDArray[np.float64] | None = None
         prior: NDArray[np.float64] | None = None
-        if policy is not None and (self.mode is Mode.AUTONOMOUS or c.query_policy_during_takeover):
+        asked = policy is not None and (self.mode is Mode.AUTONOMOUS or c.query_policy_during_takeover)
+        if asked and not math.isfinite(float(obs.sum())):
+            self._count("non_finite_observation")  # (not asked: a policy's history would keep the NaN)
+        elif policy is not None and asked:
             out = policy(obs)
             raw = out.action if isinstance(out, PolicyOutput) else out
             checked = "no action" if raw is None else check_action(raw)

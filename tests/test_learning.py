@@ -424,6 +424,34 @@ def test_replay_routing_and_next_step_alignment(data, synergy):
     assert len(replay.sample(generator=torch.Generator().manual_seed(0))) == 128
 
 
+def test_a_non_finite_row_never_enters_replay_offline_or_online():
+    """A NaN or inf row would make every update that samples it non-finite for as long as it stays: left out,
+    counted (`Replay.dropped_non_finite`), from a batch and from the live loop's pairs alike."""
+    from learning.online import add_pairs
+    from teleop.mux import Mode, Transition
+
+    b = synthetic_batch(episodes=3, steps=10, seed=1)
+    b.obs[2, 4] = np.nan
+    b.next_obs[7, 0] = np.inf
+    b.reward[12] = np.nan
+    replay = Replay(small_config().replay, OBS_DIM)
+    assert sum(replay.add_transitions(b)) == len(b) - 3 and replay.dropped_non_finite == 3
+    kept = replay.buffers[1].data["obs"][: replay.sizes[1]]
+    assert bool(torch.isfinite(kept).all())
+
+    def tr(k: int, bad: str = "") -> Transition:
+        obs, act, prior = np.zeros(OBS_DIM), np.zeros(22), np.zeros(22)
+        {"obs": obs, "action": act, "prior": prior}.get(bad, np.zeros(1))[0] = np.nan
+        return Transition(
+            float(k), obs, act, prior, act, 0, Mode.AUTONOMOUS, False, reward=-0.01, episode=0, step=k
+        )  # fmt: skip
+
+    pairs = [(tr(0), tr(1)), (tr(1, "obs"), tr(2)), (tr(2), tr(3, "prior")), (tr(3, "action"), tr(4))]
+    pairs.append((tr(4), tr(5, "action")))  # (a_{k+1} is no part of the row: kept)
+    online = Replay(small_config().replay, OBS_DIM)
+    assert add_pairs(online, pairs) == 2 and online.dropped_non_finite == 3 and online.sizes[1] == 2
+
+
 def test_replay_ring_capacity():
     cfg = replace(small_config().replay, auto_capacity=50)
     replay = Replay(cfg, OBS_DIM)

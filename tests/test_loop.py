@@ -305,3 +305,69 @@ def test_a_glove_that_never_sends_holds_the_hand_and_says_so() -> None:
     q = np.array([q for _, q in sink.hand_commands])
     assert len(q) == 30
     np.testing.assert_array_equal(q, np.repeat(q[:1], len(q), axis=0))  # held, every tick
+
+
+class GlitchArm(MemArm):
+    """Reads NaN in the flange pose (and inf in a joint speed) on its reads numbered in `bad`."""
+
+    def __init__(self, bad: set[int]):
+        super().__init__()
+        self.bad, self.n = bad, 0
+        self.sent: list[np.ndarray] = []
+
+    def command_pose(self, T_base_ee):
+        self.sent.append(T_base_ee.copy())
+        super().command_pose(T_base_ee)
+
+    def read(self):
+        self.n += 1
+        s = super().read()
+        if self.n in self.bad:
+            s.T_base_ee[0, 3] = np.nan
+            s.dq[2] = np.inf
+        return s
+
+
+class GlitchHand(MemHand):
+    def __init__(self, bad: set[int]):
+        super().__init__()
+        self.bad = bad
+
+    def read(self):
+        s = super().read()
+        if self.n in self.bad:
+            s.q[4] = np.nan
+        return s
+
+
+def test_a_non_finite_robot_reading_is_dropped_counted_and_the_last_good_one_held() -> None:
+    """A robot reading with a NaN or inf (a driver's bad sample) never reaches a target, the policy, a
+    command or the recorded observation: the last good reading stands in, each bad one is counted. Glitches
+    land on a takeover tick too (whose targets restart from the measured state)."""
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    hand = GlitchHand(bad={30, 31, 60})
+    loop, robot, pedal, sink = make_loop(hand=hand, duration=1.0, clock=clock)
+    arm = GlitchArm(bad={7, 24, 25, 26, 42, 43, 90})
+    arm.now = clock
+    robot.arm = arm
+
+    def script(now: float) -> None:
+        pedal.engaged = 0.2 <= now < 0.5  # engaged at tick 24 (a bad arm read) ...
+
+    loop.on_tick = script
+    report = loop.run()
+    assert report.stopped_by == "duration" and report.takeovers == 1
+    # read 1 is the start's; tick k reads number k + 2 (an episode reset would add reads: none in 1 s)
+    assert report.counters["bad_arm_state"] == 7 and report.counters["bad_hand_state"] == 3
+    assert arm.sent and all(np.isfinite(T).all() for T in arm.sent)
+    assert all(np.isfinite(tr.obs).all() and np.isfinite(tr.action).all() for tr in sink.transitions)
+    assert all(np.isfinite(q).all() for _, q in sink.hand_commands)
+
+
+def test_a_robot_that_reads_non_finite_at_the_start_stops_the_loop_with_a_device_error() -> None:
+    loop, robot, pedal, sink = make_loop(hand=GlitchHand(bad={1}), duration=0.5)
+    report = loop.run()
+    assert report.stopped_by.startswith("error: DeviceError: the robot's first reading is not finite (hand NaN/inf")
+    assert report.timing["ticks"] == 0

@@ -208,6 +208,23 @@ def test_bad_policy_action_holds_the_last_target(mux: TakeoverMux) -> None:
     assert len(mux.events) == events
 
 
+def test_a_non_finite_observation_is_not_given_to_the_policy(mux: TakeoverMux) -> None:
+    """A NaN or inf in the observation (e.g. a task-state sensor's) is counted, the policy is not asked (its
+    temporal ensembling would keep the NaN for a chunk) and the last target is held."""
+    pol = ConstPolicy(policy_action())
+    arm = arm_state(0.0)
+    first = mux.control_tick(0.0, np.zeros(36), arm, None, pol)
+    for k, bad in enumerate((np.nan, np.inf, -np.inf)):
+        obs = np.zeros(36)
+        obs[35] = bad
+        tr = mux.control_tick(0.05 * (k + 1), obs, arm, None, pol)
+        np.testing.assert_allclose(tr.action, first.action)
+        assert tr.policy_action is None and tr.prior_action is None
+    assert pol.calls == 1 and mux.counters["non_finite_observation"] == 3
+    mux.control_tick(0.2, np.zeros(36), arm, None, pol)
+    assert pol.calls == 2
+
+
 def test_hand_rate_limit(mux: TakeoverMux) -> None:
     a = policy_action(q_hand=0.0)
     a[HAND] = Q_MAX

@@ -212,6 +212,28 @@ def test_transitions_against_a_hand_built_session(tmp_path) -> None:
     assert s.episodes[0].human_steps == 2
 
 
+def test_a_non_finite_transition_is_recorded_and_left_out_of_the_batch_counted(tmp_path) -> None:
+    """The recorder keeps what the loop gave it, NaN included (as null); `load_transitions` leaves out each pair it
+    touches (o_k, a_k, o_{k+1}, r_{k+1}) and counts them. A NaN prior action is no defect (filled later)."""
+    p = tmp_path / "nan.mcap"
+    steps = [_tr(k, 0) for k in range(7)]
+    steps[2].obs[5] = np.nan  # pairs (1, 2) and (2, 3)
+    steps[4].action[0] = np.inf  # pair (4, 5)
+    steps[6] = _tr(6, 0, reward=float("nan"), done=True)  # pair (5, 6)
+    steps[0].prior_action[:] = np.nan  # kept
+    with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim")) as rec:
+        rec.episode_begin(0.0, 0, "pick_cube")
+        for tr in steps:
+            rec.transition(tr)
+        rec.episode_end(0.35, 0, Outcome.SUCCESS, 7)
+    raw = read_session(p).messages[S.TRANSITION.topic]
+    assert len(raw) == 7 and raw[2]["obs"][5] is None  # (JSON has no NaN: null)
+    b = load_transitions(p)
+    np.testing.assert_array_equal(b.step, [0, 3])
+    assert b.non_finite == 4 and np.isfinite(b.obs).all() and np.isfinite(b.next_obs).all()
+    assert np.isnan(b.prior_action[0]).all()
+
+
 def test_queue_overflow_drops_and_counts(tmp_path) -> None:
     p = tmp_path / "overflow.mcap"
     rec = SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), RecorderConfig(queue_capacity=100))

@@ -194,7 +194,13 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
                 learner.save()
     if learner is not None:
         report = replace(
-            report, counters=report.counters | {"learner_updates": learner.updates, "learner_rows": learner.rows}
+            report,
+            counters=report.counters
+            | {
+                "learner_updates": learner.updates,
+                "learner_rows": learner.rows,
+                "learner_dropped_non_finite": learner.replay.dropped_non_finite,
+            },
         )
     if getattr(policy, "frames", None) is not None:  # a policy that sees cameras: the steps it had no frame
         report = replace(report, counters=report.counters | {"steps_without_image": policy.steps_without_image})  # type: ignore[attr-defined]

@@ -213,7 +213,11 @@ def train(
     print(file=sys.stderr)
     agent.save(ckpt)
     write_text_atomic(run / "progress.json", json.dumps({"step": steps}))
-    out: dict[str, Any] = {"run": str(run), "steps": steps, "transitions": len(data), "last": last}
+    non_finite = data.non_finite + (demo_batch.non_finite if demo_batch is not data else 0)
+    out: dict[str, Any] = {
+        "run": str(run), "steps": steps, "transitions": len(data), "last": last,
+        "dropped_non_finite": non_finite + replay.dropped_non_finite,  # (the sessions' pairs, then replay's rows)
+    }  # fmt: skip
     if img.enabled:
         out |= {"cameras": list(img.cameras), "dropped_no_image": replay.dropped_no_image}
     return out

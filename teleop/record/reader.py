@@ -138,6 +138,7 @@ class TransitionBatch:
     t: NDArray[np.float64]  # (N,) [s] loop time of o_k (aligns camera frames, `learning.images`)
     next_t: NDArray[np.float64]  # (N,) [s] loop time of o_{k+1}
     episodes: tuple[tuple[str, int], ...]  # (session path, episode index) per episode id
+    non_finite: int = 0  # pairs left out: a NaN or inf in o_k, a_k, o_{k+1} or r_{k+1} (`load_transitions`)
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -161,8 +162,12 @@ def load_transitions(
 ) -> TransitionBatch:
     """Every transition pair of the sessions; `outcomes` (e.g. ``("success",)``) keeps only episodes that
     ended so (the demonstrations a person would keep). The pair into a simulator's physics fault (an episode
-    ended as `fault`, `teleop.sim.fault`) is left out: its next observation is no state."""
+    ended as `fault`, `teleop.sim.fault`) is left out: its next observation is no state. So is a pair with a
+    non-finite observation, action or reward (the loop records what its devices gave; a learner cannot use it):
+    counted in `TransitionBatch.non_finite`, and the episode has a gap there. A missing or non-finite prior
+    action is no defect: it is filled later (`learning.replay.prior_actions`)."""
     rows: list[tuple[Any, ...]] = []
+    non_finite = 0
     episodes: list[tuple[str, int]] = []
     nan22 = np.full(22, np.nan)
     for path in session_files(paths):
@@ -183,6 +188,9 @@ def load_transitions(
                     continue  # a gap (dropped messages) or a step after the end
                 if b["truncated"] and ep in faulted:
                     continue  # into the state where the physics diverged: nothing to learn from
+                if not _finite(a["obs"], a["action"], b["obs"], b["reward"]):
+                    non_finite += 1  # (a sensor's bad sample, recorded as it came: nothing to learn from)
+                    continue
                 prior = a["prior_action"]
                 rows.append((
                     a["obs"], a["action"], nan22 if prior is None else prior, b["reward"], float(b["done"]),
@@ -193,7 +201,7 @@ def load_transitions(
         z = np.zeros((0,))
         return TransitionBatch(
             np.zeros((0, 0)), np.zeros((0, 22)), np.zeros((0, 22)), z, z, z, z, z, np.zeros((0, 0)),
-            np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, tuple(episodes),
+            np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, tuple(episodes), non_finite,
         )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     return TransitionBatch(
@@ -211,4 +219,9 @@ def load_transitions(
         t=np.asarray(cols[11], dtype=np.float64),
         next_t=np.asarray(cols[12], dtype=np.float64),
         episodes=tuple(episodes),
+        non_finite=non_finite,
     )
+
+
+def _finite(*values: Any) -> bool:
+    return all(bool(np.isfinite(np.asarray(v, dtype=np.float64)).all()) for v in values)
