@@ -640,3 +640,28 @@ def test_the_squeeze_refuses_an_image_ladder(tmp_path: Path) -> None:
     said = r"`whirl experiment squeeze` is for ladders whose policies see the state alone; this one's also see "
     with pytest.raises(ConfigError, match=said + r"the cameras \['wrist', 'front'\]"):
         squeeze(tmp_path)
+
+
+def test_a_control_refuses_a_seed_whose_demonstrations_are_damaged(tmp_path: Path) -> None:
+    """diagnose, placebo and the others read the states the cells trained on: a truncated demonstrations file
+    is an error naming it (training takes such a file's readable part and warns)."""
+    from retarget.errors import InvalidInputError
+    from teleop.episode import Outcome
+    from teleop.mux import Mode, Transition
+    from teleop.record.recorder import SessionMetadata, SessionRecorder
+    from tools.experiment import seed_demonstrations
+
+    sdir = tmp_path / "seed0"
+    path = sdir / "demos" / "demo.mcap"
+    path.parent.mkdir(parents=True)
+    with SessionRecorder(path, SessionMetadata(task="pick_cube", robot="sim")) as rec:
+        rec.episode_begin(0.0, 0, "pick_cube")
+        for k in range(200):
+            z = np.full(22, 0.01 * k)
+            rec.transition(Transition(0.05 * k, np.zeros(36), z, z, z, 1, Mode.HUMAN, False, episode=0, step=k))
+        rec.episode_end(10.0, 0, Outcome.SUCCESS, 200)
+    assert len(seed_demonstrations(sdir)) == 199
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InvalidInputError, match=r"seed0's demonstrations are truncated or damaged: \[.*demo\.mcap"):
+        seed_demonstrations(sdir)

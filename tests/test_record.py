@@ -120,6 +120,7 @@ def test_truncated_files_read_and_recover(recorded, tmp_path) -> None:
         rep = recover(cut, fixed)
         assert rep.messages == counts[-1]
         assert read_session(fixed).report.complete
+        assert load_transitions(cut).incomplete == (str(cut),) and load_transitions(fixed).incomplete == ()
     assert counts == sorted(counts) and counts[0] > 0
 
 

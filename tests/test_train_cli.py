@@ -160,3 +160,18 @@ def test_a_run_is_never_overwritten(sessions, tmp_path, capsys) -> None:
     (run / "config.json").write_text("{")
     assert main([*args, "--method", "residual_rl", "--resume"]) == 2
     assert "config.json is unreadable" in capsys.readouterr().err
+
+
+def test_a_truncated_session_trains_on_what_it_holds_and_says_so(sessions, tmp_path, capsys) -> None:
+    """A recording cut short (a crash) is still a recording: its readable transitions are used, the run names
+    the file and warns; a whole session gives no such list."""
+    src = next(sessions.glob("*.mcap"))
+    cut = tmp_path / "cut" / src.name
+    cut.parent.mkdir()
+    data = src.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    out = train([str(cut.parent)], None, "residual_rl", 2, str(tmp_path / "run"), prior_steps=2)
+    assert out["incomplete_sessions"] == [str(cut)] and out["dropped_non_finite"] == 0
+    assert f"warning: {cut} is truncated or damaged" in capsys.readouterr().err
+    whole = train([str(sessions)], None, "residual_rl", 2, str(tmp_path / "whole"), prior_steps=2)
+    assert whole["incomplete_sessions"] == [] and 0 < out["transitions"] < whole["transitions"]

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
-from retarget.errors import CheckpointError, ConfigError
+from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 from tools.worker_pool import init_worker, sigterm_raises, worker_pool
 
 if TYPE_CHECKING:
@@ -477,17 +477,31 @@ def trained_cell_agent(out: str | Path, seed: int, method: str) -> tuple[LadderC
     return cfg, agent, demos
 
 
+def seed_demonstrations(sdir: Path) -> Any:
+    """A prepared seed's successful demonstrations (a `TransitionBatch`), whole: a control reads the states its
+    cells were trained on, so a truncated or damaged file there is an error, not a smaller sample."""
+    from teleop.record.reader import load_transitions
+
+    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    if demos.incomplete:
+        raise InvalidInputError(
+            f"{sdir.name}'s demonstrations are truncated or damaged: {list(demos.incomplete)} (`whirl sessions "
+            f"verify` tells what is left), and its cells trained on whole ones; restore them, or delete {sdir} and "
+            f"the seed's cells to prepare and train it again"
+        )
+    return demos
+
+
 def _cell_agent(cfg: LadderConfig, seed: int, method: str, out: str) -> tuple[Any, Any]:
     """(the cell's untrained agent over its seed's prior and synergy basis, the seed's demonstrations)."""
     from learning.agent import WhirlAgent
     from learning.config import method_config
     from learning.prior import BehaviourPrior
     from learning.synergy import SynergyBasis
-    from teleop.record.reader import load_transitions
 
     sdir = Path(out) / f"seed{seed}"
     synergy, prior = SynergyBasis.load(sdir / "synergy.npz"), BehaviourPrior.load(sdir / "prior.pt")
-    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    demos = seed_demonstrations(sdir)
     config = dataclasses.replace(method_config(method), seed=seed, bf16=bool(cfg.bf16))
     config = dataclasses.replace(config, residual=cfg.residual_config(config.residual), images=cfg.image_config)
     return WhirlAgent(config, demos.obs.shape[1], synergy, prior), demos

@@ -29,12 +29,11 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
     from learning.config import LearnerConfig, method_config
     from learning.prior import fit_prior
     from learning.synergy import SynergyBasis
-    from teleop.record.reader import load_transitions
-    from tools.experiment import _evaluate, load_ladder_config
+    from tools.experiment import _evaluate, load_ladder_config, seed_demonstrations
 
     init_worker()
     cfg, sdir = load_ladder_config(out), Path(out) / f"seed{seed}"
-    demos = load_transitions(sdir / "demos", outcomes=("success",))
+    demos = seed_demonstrations(sdir)
     torch.manual_seed(fit_seed)  # (as the ladder's preparation does, with fit seed = seed)
     prior, losses = fit_prior(demos, cfg.prior_config(LearnerConfig().prior), fit_seed, cfg.images(demos))
     agent = WhirlAgent(method_config("bc"), demos.obs.shape[1], SynergyBasis.load(sdir / "synergy.npz"), prior)

@@ -41,6 +41,11 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> Transiti
     batch = load_transitions(files, outcomes)
     if len(batch) == 0:
         raise InvalidInputError(f"no transitions in {len(files)} session file(s) under {paths}")
+    for f in batch.incomplete:  # (what they hold is used: a recording cut short is still a recording)
+        print(
+            f"warning: {f} is truncated or damaged; its readable part is used (see: whirl sessions verify)",
+            file=sys.stderr,
+        )
     return batch
 
 
@@ -217,6 +222,7 @@ def train(
     out: dict[str, Any] = {
         "run": str(run), "steps": steps, "transitions": len(data), "last": last,
         "dropped_non_finite": non_finite + replay.dropped_non_finite,  # (the sessions' pairs, then replay's rows)
+        "incomplete_sessions": sorted(set(data.incomplete) | set(demo_batch.incomplete)),
     }  # fmt: skip
     if img.enabled:
         out |= {"cameras": list(img.cameras), "dropped_no_image": replay.dropped_no_image}

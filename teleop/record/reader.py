@@ -139,6 +139,7 @@ class TransitionBatch:
     next_t: NDArray[np.float64]  # (N,) [s] loop time of o_{k+1}
     episodes: tuple[tuple[str, int], ...]  # (session path, episode index) per episode id
     non_finite: int = 0  # pairs left out: a NaN or inf in o_k, a_k, o_{k+1} or r_{k+1} (`load_transitions`)
+    incomplete: tuple[str, ...] = ()  # session files read in part (truncated or damaged: `whirl sessions verify`)
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -165,13 +166,17 @@ def load_transitions(
     ended as `fault`, `teleop.sim.fault`) is left out: its next observation is no state. So is a pair with a
     non-finite observation, action or reward (the loop records what its devices gave; a learner cannot use it):
     counted in `TransitionBatch.non_finite`, and the episode has a gap there. A missing or non-finite prior
-    action is no defect: it is filled later (`learning.replay.prior_actions`)."""
+    action is no defect: it is filled later (`learning.replay.prior_actions`). A truncated or damaged file gives
+    what it holds (a recording cut short by a crash) and is named in `TransitionBatch.incomplete`."""
     rows: list[tuple[Any, ...]] = []
     non_finite = 0
+    incomplete: list[str] = []
     episodes: list[tuple[str, int]] = []
     nan22 = np.full(22, np.nan)
     for path in session_files(paths):
         s = read_session(path, topics=[S.TRANSITION.topic, S.EPISODE.topic, S.EVENT.topic])
+        if not s.report.ok:
+            incomplete.append(str(path))
         by_ep: dict[int, list[dict[str, Any]]] = {}
         keep = None if outcomes is None else {e.index for e in s.episodes if e.outcome in outcomes}
         faulted = {e.index for e in s.episodes if e.outcome == "fault"}  # (teleop.sim.fault)
@@ -201,7 +206,7 @@ def load_transitions(
         z = np.zeros((0,))
         return TransitionBatch(
             np.zeros((0, 0)), np.zeros((0, 22)), np.zeros((0, 22)), z, z, z, z, z, np.zeros((0, 0)),
-            np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, tuple(episodes), non_finite,
+            np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, tuple(episodes), non_finite, tuple(incomplete),
         )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     return TransitionBatch(
@@ -220,6 +225,7 @@ def load_transitions(
         next_t=np.asarray(cols[12], dtype=np.float64),
         episodes=tuple(episodes),
         non_finite=non_finite,
+        incomplete=tuple(incomplete),
     )
 
 
