@@ -36,7 +36,7 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert cells == {"bc_seed0", "resfit_seed0", "residual_rl_seed0", "whirl_seed0"}
     whirl = json.loads((tmp_path / "cells" / "whirl_seed0.json").read_text())
     assert whirl["train"]["transitions"] >= cfg.steps  # tallied at the first episode end past the budget
-    assert whirl["learner"]["updates"] > 0
+    assert whirl["learner"]["updates"] > 0 and whirl["learner"]["dropped_non_finite"] == 0
     # the evaluation measured how much of its range each learned residual used; bc's is the prior (none)
     usage = report["residual_usage"]
     assert set(usage) == {"resfit", "residual_rl", "whirl"} and usage["whirl"]["0"]["steps"] > 0

@@ -455,7 +455,10 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
         )  # fmt: skip
         result["train"] = train.summary()
         result["train_episodes"] = [dataclasses.asdict(e) for e in train.episodes]
-        result["learner"] |= {"updates": learner.updates, "rows": learner.rows, "per_episode": learner.metrics}
+        result["learner"] |= {
+            "updates": learner.updates, "rows": learner.rows, "dropped_non_finite": replay.dropped_non_finite,
+            "per_episode": learner.metrics,
+        }  # fmt: skip
         agent.save(path.with_suffix(".pt"))
         _tensorboard(Path(out) / "tb" / f"{method}_seed{seed}", result)
     result["train_wall_s"] = time.perf_counter() - t0
