@@ -233,6 +233,7 @@ def test_a_non_finite_transition_is_recorded_and_left_out_of_the_batch_counted(t
     np.testing.assert_array_equal(b.step, [0, 3])
     assert b.non_finite == 4 and np.isfinite(b.obs).all() and np.isfinite(b.next_obs).all()
     assert np.isnan(b.prior_action[0]).all()
+    assert info(p)["non_finite_transitions"] == 3  # (steps 2, 4 and 6)
 
 
 def test_queue_overflow_drops_and_counts(tmp_path) -> None:

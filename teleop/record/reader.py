@@ -193,7 +193,7 @@ def load_transitions(
                     continue  # a gap (dropped messages) or a step after the end
                 if b["truncated"] and ep in faulted:
                     continue  # into the state where the physics diverged: nothing to learn from
-                if not _finite(a["obs"], a["action"], b["obs"], b["reward"]):
+                if not finite_values(a["obs"], a["action"], b["obs"], b["reward"]):
                     non_finite += 1  # (a sensor's bad sample, recorded as it came: nothing to learn from)
                     continue
                 prior = a["prior_action"]
@@ -229,5 +229,6 @@ def load_transitions(
     )
 
 
-def _finite(*values: Any) -> bool:
+def finite_values(*values: Any) -> bool:
+    """Every number of each value (a list from JSON, null read as NaN) is finite."""
     return all(bool(np.isfinite(np.asarray(v, dtype=np.float64)).all()) for v in values)

@@ -11,7 +11,7 @@ from mcap.writer import CompressionType, Writer
 
 from retarget.errors import WhirlError
 from teleop.record import schema as S
-from teleop.record.reader import read_session
+from teleop.record.reader import finite_values, read_session
 from teleop.record.scan import Records, ScanReport, scan
 
 
@@ -76,6 +76,8 @@ def info(path: str | Path) -> dict[str, Any]:
     stats = s.messages.get(S.RECORDER.topic, [])
     dropped = stats[-1]["dropped"] if stats else {}
     takeovers = sum(1 for ev in s.messages.get(S.EVENT.topic, []) if ev["kind"] == "takeover")
+    steps = s.messages.get(S.TRANSITION.topic, [])
+    non_finite = sum(not finite_values(tr["obs"], tr["action"], tr["reward"]) for tr in steps)  # (JSON null is NaN)
     return {
         "path": str(s.path),
         "complete": s.report.complete,
@@ -96,6 +98,7 @@ def info(path: str | Path) -> dict[str, Any]:
         ],
         "takeovers": takeovers,
         "dropped": dropped,
+        "non_finite_transitions": non_finite,  # steps with a NaN or inf in o, a or r: no learner uses them
     }
 
 
@@ -113,6 +116,8 @@ def format_info(d: dict[str, Any]) -> str:
         )
     if d["dropped"]:
         lines.append("  dropped by the recorder: " + ", ".join(f"{k} {v}" for k, v in d["dropped"].items()))
+    if d["non_finite_transitions"]:
+        lines.append(f"  {d['non_finite_transitions']} transitions with a NaN or inf (left out of training)")
     for p in d["problems"]:
         lines.append(f"  problem: {p}")
     return "\n".join(lines)
