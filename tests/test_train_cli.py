@@ -165,6 +165,8 @@ def test_a_run_is_never_overwritten(sessions, tmp_path, capsys) -> None:
 def test_a_truncated_session_trains_on_what_it_holds_and_says_so(sessions, tmp_path, capsys) -> None:
     """A recording cut short (a crash) is still a recording: its readable transitions are used, the run names
     the file and warns; a whole session gives no such list."""
+    from teleop.record.reader import load_transitions
+
     src = next(sessions.glob("*.mcap"))
     cut = tmp_path / "cut" / src.name
     cut.parent.mkdir()
@@ -173,5 +175,5 @@ def test_a_truncated_session_trains_on_what_it_holds_and_says_so(sessions, tmp_p
     out = train([str(cut.parent)], None, "residual_rl", 2, str(tmp_path / "run"), prior_steps=2)
     assert out["incomplete_sessions"] == [str(cut)] and out["dropped_non_finite"] == 0
     assert f"warning: {cut} is truncated or damaged" in capsys.readouterr().err
-    whole = train([str(sessions)], None, "residual_rl", 2, str(tmp_path / "whole"), prior_steps=2)
-    assert whole["incomplete_sessions"] == [] and 0 < out["transitions"] < whole["transitions"]
+    whole = load_transitions(sessions)
+    assert whole.incomplete == () and 0 < out["transitions"] < len(whole)
