@@ -396,9 +396,10 @@ def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
 
 
 def _cmd_experiment_intervention_head(a: argparse.Namespace) -> int:
-    from tools.intervention_head import intervention_head
+    from tools.intervention_head import GREEDY_STEPS, intervention_head
 
-    intervention_head(a.output, a.episodes, a.horizon, a.jobs, a.steer, a.steer_steps)
+    steps = GREEDY_STEPS if a.steer_steps is None else a.steer_steps
+    intervention_head(a.output, a.episodes, a.horizon, a.jobs, a.steer, steps)
     return 0
 
 
@@ -786,8 +787,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="N: also N HIL rollouts each of the prior, the trained actor and a residual that minimises p_intv",
     )  # fmt: skip
     ih.add_argument(
-        "--steer-steps", type=int, default=15,
-        help="Adam steps a control step for the greedy residuals of --steer (default 15)",
+        "--steer-steps", type=int, default=None,
+        help="Adam steps a control step for the greedy residuals of --steer "
+        "(default: GREEDY_STEPS of tools/intervention_head.py)",
     )  # fmt: skip
     ih.set_defaults(func=_cmd_experiment_intervention_head)
     pl = exsub.add_parser(
