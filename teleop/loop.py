@@ -15,7 +15,8 @@ Device errors from the robot stop the loop with an emergency stop; a glove, Spac
 misbehaves is dropped and counted by the mux and drivers while the last safe command is held. So is a robot
 reading with a NaN or inf in it (`bad_arm_state`, `bad_hand_state` in the report's counters): the last good
 reading stands in for it, so no target, policy input or command is ever derived from it (a robot that reads
-non-finite at the start is a `DeviceError`). Ctrl-C stops the loop cleanly and the report is still returned.
+non-finite at the start, or more than `LoopConfig.max_bad_readings` times in a row, is a `DeviceError`: the loop
+stops with an emergency stop on the last good state). Ctrl-C stops the loop cleanly and the report is still returned.
 """
 
 from __future__ import annotations
@@ -67,6 +68,9 @@ class LoopConfig:
     pedal_enabled: bool = True
     #: Episode length in 20 Hz steps (None: the task's horizon from tab:workspace).
     horizon: int | None = None
+    #: Non-finite robot readings in a row (120 Hz ticks) held through on the last good one; one more stops the
+    #: loop with an emergency stop, as a device error does (12: 0.1 s of a stale state).
+    max_bad_readings: int = 12
 
     def __post_init__(self) -> None:
         if self.spin_s < 0:
@@ -75,6 +79,8 @@ class LoopConfig:
             raise ConfigError(f"duration_s must be > 0, got {self.duration_s}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise ConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {self.realtime_priority}")
+        if self.max_bad_readings < 0:
+            raise ConfigError(f"max_bad_readings must be >= 0 (0: stop at the first), got {self.max_bad_readings}")
         if self.horizon is not None and self.horizon < 1:
             raise ConfigError(f"horizon must be >= 1 step (20 Hz) or None for the task's, got {self.horizon}")
         if self.cpu_affinity is not None:
@@ -135,6 +141,7 @@ class TeleopLoop:
         self.clock: Clock = clock or WallClock()
         self.bad_reads: dict[str, int] = {}  # robot readings dropped for a NaN or inf (`_read_robot`)
         self._good: tuple[HandState, ArmState] | None = None
+        self._bad_run = 0  # non-finite readings in a row (`LoopConfig.max_bad_readings`)
 
     def stop(self) -> None:
         """Ask the loop to finish after the current tick (thread-safe: a flag)."""
@@ -162,7 +169,7 @@ class TeleopLoop:
             clock = self.clock
             t0 = clock.now()
             robot.advance(t0)
-            self._good = None
+            self._good, self._bad_run = None, 0
             hand, arm = self._read_robot()
             mux.initialise(arm, hand)
             end = None if self.config.duration_s is None else t0 + self.config.duration_s
@@ -239,6 +246,8 @@ class TeleopLoop:
             if frame is not None:
                 sink.camera(frame)
         hand, arm = self._read_robot()
+        if self._bad_run > self.config.max_bad_readings:
+            raise DeviceError(f"the robot read non-finite {self._bad_run} times in a row: {dict(self.bad_reads)}")
         sample = self.glove.poll()
         pedal = self.pedal.read() if self.config.pedal_enabled else _PEDAL_OFF
         if self._estop_request and mux.mode is not Mode.ESTOP:
@@ -315,8 +324,9 @@ class TeleopLoop:
         hand_ok = math.isfinite(float(hand.q.sum() + hand.dq.sum() + hand.current_ma.sum()))  # (NaN/inf propagate)
         arm_ok = math.isfinite(float(arm.q.sum() + arm.dq.sum() + arm.T_base_ee.sum()))
         if hand_ok and arm_ok:
-            self._good = hand, arm
+            self._good, self._bad_run = (hand, arm), 0
             return hand, arm
+        self._bad_run += 1
         good = self._good
         if good is None:
             raise DeviceError(

@@ -371,3 +371,26 @@ def test_a_robot_that_reads_non_finite_at_the_start_stops_the_loop_with_a_device
     report = loop.run()
     assert report.stopped_by.startswith("error: DeviceError: the robot's first reading is not finite (hand NaN/inf")
     assert report.timing["ticks"] == 0
+
+
+def test_a_robot_that_keeps_reading_non_finite_is_emergency_stopped_on_its_last_good_state() -> None:
+    """12 bad readings in a row are held through (0.1 s); the 13th stops the loop with an emergency stop, the
+    arm held and the hand commanded to its last good pose."""
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    hand = GlitchHand(bad=set(range(40, 1000)))
+    loop, robot, pedal, sink = make_loop(hand=hand, duration=2.0, clock=clock)
+    holds = []
+    robot.arm.hold = lambda: holds.append(clock.now())  # type: ignore[method-assign]
+    report = loop.run()
+    assert (
+        report.stopped_by == "error: DeviceError: the robot read non-finite 13 times in a row: {'bad_hand_state': 13}"
+    )
+    assert loop.mux.mode is Mode.ESTOP and len(holds) == 1
+    # tick k reads number k + 2 (read 1 is the start's): bad from tick 38, the 13th bad is tick 50's, the last
+    assert np.isfinite(hand.q).all() and report.timing["ticks"] == 51
+    from retarget.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="max_bad_readings must be >= 0"):
+        LoopConfig(max_bad_readings=-1)
