@@ -60,7 +60,7 @@ def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
     except _READ_ERRORS as e:
         raise CheckpointError(
             f"unreadable {what} ({path.stat().st_size} bytes: truncated, or not a torch file of plain tensors): "
-            f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}; delete it to start afresh",
+            f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}",
             str(path),
         ) from e
 

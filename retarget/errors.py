@@ -29,7 +29,11 @@ class CheckpointError(WhirlError):
 
     def __init__(self, message: str, path: str | None = None) -> None:
         super().__init__(message if path is None else f"{path}: {message}")
-        self.path = path
+        self.message, self.path = message, path
+
+    def with_hint(self, hint: str) -> CheckpointError:
+        """The same error with what the caller's user can do about it appended."""
+        return CheckpointError(f"{self.message}; {hint}", self.path)
 
 
 class CalibrationError(WhirlError):

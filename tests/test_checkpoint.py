@@ -89,8 +89,10 @@ def test_agent_checkpoint_truncated_or_foreign(data, tmp_path: Path) -> None:
         assert torch.equal(a, b)
     raw = path.read_bytes()
     path.write_bytes(raw[:-100])
-    with pytest.raises(CheckpointError, match="agent checkpoint"):
+    with pytest.raises(CheckpointError, match="agent checkpoint") as info:
         other.load(path)
+    hinted = info.value.with_hint("restore it")
+    assert hinted.path == str(path) and str(hinted) == f"{info.value}; restore it"
     # a checkpoint of another agent's sizes: named, not a bare size-mismatch RuntimeError
     WhirlAgent(_config(), OBS_DIM + 1, synergy).save(path)
     with pytest.raises(CheckpointError, match=f"not a checkpoint of this agent .*obs_dim {OBS_DIM}"):

@@ -117,7 +117,8 @@ def test_train_resumes_after_a_crash(sessions, tmp_path, capsys) -> None:
     (run / "agent.pt").write_bytes(raw[: len(raw) // 3])
     capsys.readouterr()
     assert main([*args, "--steps", "20", "--resume"]) == 2
-    assert "agent.pt: unreadable agent checkpoint" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "agent.pt: unreadable agent checkpoint" in err and "delete it to train the run afresh" in err
 
 
 def test_train_needs_sessions(tmp_path) -> None:

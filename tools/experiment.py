@@ -476,7 +476,13 @@ def trained_cell_agent(out: str | Path, seed: int, method: str) -> tuple[LadderC
     demonstrations): what the controls (diagnose, residual-parts, intervention-head) start from."""
     cfg = load_ladder_config(out)
     agent, demos = _cell_agent(cfg, seed, method, str(out))
-    agent.load(Path(out) / "cells" / f"{method}_seed{seed}.pt")
+    try:
+        agent.load(Path(out) / "cells" / f"{method}_seed{seed}.pt")
+    except CheckpointError as e:
+        raise e.with_hint(
+            "a control needs the trained cell: restore the file, or delete it and its .json and run the ladder again "
+            "to train the cell anew"
+        ) from e
     return cfg, agent, demos
 
 

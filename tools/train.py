@@ -29,7 +29,7 @@ from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
 from learning.synergy import SynergyBasis, fit_synergies
 from learning.tensorboard import ScalarWriter
-from retarget.errors import ConfigError, InvalidInputError
+from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 from teleop.observation import TASK_STATE_POSITIONS
 from teleop.record.reader import TransitionBatch, load_transitions, session_files, session_metadata
 
@@ -181,7 +181,10 @@ def train(
     agent = WhirlAgent(config, data.obs.shape[1], synergy, prior)
     start = 0
     if resume and ckpt.is_file():
-        agent.load(ckpt)  # (a truncated or foreign checkpoint raises CheckpointError; saves are atomic)
+        try:
+            agent.load(ckpt)  # (saves are atomic: only outside hands truncate one)
+        except CheckpointError as e:
+            raise e.with_hint("delete it to train the run afresh, or resume from a copy of it") from e
         start = agent.updates  # the checkpoint is the one record of progress (progress.json is for people)
     _trim_metrics(run / "metrics.jsonl", start)
     replay = Replay(
