@@ -174,7 +174,7 @@ def test_a_truncated_session_trains_on_what_it_holds_and_says_so(sessions, tmp_p
     data = src.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.7)])
     out = train([str(cut.parent)], None, "residual_rl", 2, str(tmp_path / "run"), prior_steps=2)
-    assert out["incomplete_sessions"] == [str(cut)] and out["dropped_non_finite"] == 0
+    assert out["incomplete_sessions"] == [str(cut)] and out["dropped_non_finite"] == {"sessions": 0, "replay": 0}
     assert f"warning: {cut} is truncated or damaged" in capsys.readouterr().err
     whole = load_transitions(sessions)
     assert whole.incomplete == () and 0 < out["transitions"] < len(whole)

@@ -221,10 +221,12 @@ def train(
     print(file=sys.stderr)
     agent.save(ckpt)
     write_text_atomic(run / "progress.json", json.dumps({"step": steps}))
-    non_finite = data.non_finite + (demo_batch.non_finite if demo_batch is not data else 0)
+    # (per read: the demonstrations may be files the sessions hold too, so their counts do not add up)
+    dropped = {"sessions": data.non_finite, "replay": replay.dropped_non_finite}
+    if demo_batch is not data:
+        dropped["demonstrations"] = demo_batch.non_finite
     out: dict[str, Any] = {
-        "run": str(run), "steps": steps, "transitions": len(data), "last": last,
-        "dropped_non_finite": non_finite + replay.dropped_non_finite,  # (the sessions' pairs, then replay's rows)
+        "run": str(run), "steps": steps, "transitions": len(data), "last": last, "dropped_non_finite": dropped,
         "incomplete_sessions": sorted(set(data.incomplete) | set(demo_batch.incomplete)),
     }  # fmt: skip
     if img.enabled:
