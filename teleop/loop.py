@@ -13,10 +13,13 @@ the same loop runs faster than real time (experiments); durations and timestamps
 
 Device errors from the robot stop the loop with an emergency stop; a glove, SpaceMouse or policy that
 misbehaves is dropped and counted by the mux and drivers while the last safe command is held. So is a robot
-reading with a NaN or inf in it (`bad_arm_state`, `bad_hand_state` in the report's counters): the last good
-reading stands in for it, so no target, policy input or command is ever derived from it (a robot that reads
-non-finite at the start, or more than `LoopConfig.max_bad_readings` times in a row, is a `DeviceError`: the loop
-stops with an emergency stop on the last good state). Ctrl-C stops the loop cleanly and the report is still returned.
+reading with a NaN or inf in it (`bad_arm_state`, `bad_hand_state` in the report's counters, and a `bad_reading`
+event in the recording naming the fields): the last good reading stands in for it, so no target, policy input or
+command is ever derived from it. At the start and after an episode's reset there is no good reading of the robot's
+new state to stand in: the loop then commands and records nothing (the robot holds what it was last told) until one
+arrives, and starts its targets from it. More than `LoopConfig.max_bad_readings` bad readings in a row are a
+`DeviceError`: the loop stops with an emergency stop on the last good state. Ctrl-C stops the loop cleanly and the
+report is still returned.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from teleop.clock import Clock, WallClock
 from teleop.episode import NO_FEEDBACK, EpisodeTracker, Outcome, TaskMonitor
 from teleop.errors import DeviceError
 from teleop.interfaces import ArmState, Glove, HandState, Pedal, PedalState, Robot, SpaceMouse
-from teleop.mux import Mode, MuxConfig, Policy, TakeoverMux, Transition
+from teleop.mux import Mode, MuxConfig, MuxEvent, Policy, TakeoverMux, Transition
 from teleop.observation import build_observation
 from teleop.sink import LoopSink
 from teleop.timing import LoopReport, TimingStats
@@ -87,6 +90,9 @@ class LoopConfig:
             allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
             if not self.cpu_affinity or (allowed is not None and not set(self.cpu_affinity) <= set(allowed)):
                 raise ConfigError(f"cpu_affinity {self.cpu_affinity}: this process may run on CPUs {allowed}")
+
+
+_STATE_ARRAYS = {"hand": ("q", "dq", "current_ma"), "arm": ("q", "dq", "T_base_ee")}  # (what a bad reading names)
 
 
 class TeleopLoop:
@@ -140,8 +146,10 @@ class TeleopLoop:
         self.realtime = "off"
         self.clock: Clock = clock or WallClock()
         self.bad_reads: dict[str, int] = {}  # robot readings dropped for a NaN or inf (`_read_robot`)
+        #: the last good reading of the robot's present state (None at the start and after a reset, until one arrives)
         self._good: tuple[HandState, ArmState] | None = None
         self._bad_run = 0  # non-finite readings in a row (`LoopConfig.max_bad_readings`)
+        self._awaiting_state = True  # no good reading since the start or the last reset: the mux is not initialised
 
     def stop(self) -> None:
         """Ask the loop to finish after the current tick (thread-safe: a flag)."""
@@ -170,8 +178,7 @@ class TeleopLoop:
             t0 = clock.now()
             robot.advance(t0)
             self._good, self._bad_run = None, 0
-            hand, arm = self._read_robot()
-            mux.initialise(arm, hand)
+            self._restart_from(self._read_robot())
             end = None if self.config.duration_s is None else t0 + self.config.duration_s
             k = 0
             self._next_control_k = 0
@@ -245,9 +252,17 @@ class TeleopLoop:
             frame = cam.read()
             if frame is not None:
                 sink.camera(frame)
-        hand, arm = self._read_robot()
+        reading = self._read_robot()
         if self._bad_run > self.config.max_bad_readings:
-            raise DeviceError(f"the robot read non-finite {self._bad_run} times in a row: {dict(self.bad_reads)}")
+            since = " (no good reading since the start or the episode's reset)" if reading is None else ""
+            raise DeviceError(
+                f"the robot read non-finite {self._bad_run} times in a row{since}: {dict(self.bad_reads)}"
+            )
+        if self._awaiting_state:
+            self._restart_from(reading)
+        if reading is None:  # nothing to derive a command or an observation from: hold, record nothing
+            return
+        hand, arm = reading
         sample = self.glove.poll()
         pedal = self.pedal.read() if self.config.pedal_enabled else _PEDAL_OFF
         if self._estop_request and mux.mode is not Mode.ESTOP:
@@ -312,14 +327,21 @@ class TeleopLoop:
         if self.reset_robot is not None:
             self.reset_robot()
             self.robot.advance(now)  # a simulator re-anchors its clock here
-            hand, arm = self._read_robot()
-            self.mux.initialise(arm, hand)
+            self._good = None  # the reading before the reset is not the robot's state now
+            self._restart_from(self._read_robot())
             reset = getattr(self.policy, "reset", None)
             if callable(reset):
                 reset()
 
-    def _read_robot(self) -> tuple[HandState, ArmState]:
-        """This tick's (hand, arm) state, a non-finite reading replaced by the last good one (counted)."""
+    def _restart_from(self, reading: tuple[HandState, ArmState] | None) -> None:
+        """Start the mux's targets from the robot's measured state; without one, wait for it (`_awaiting_state`)."""
+        self._awaiting_state = reading is None
+        if reading is not None:
+            self.mux.initialise(reading[1], reading[0])
+
+    def _read_robot(self) -> tuple[HandState, ArmState] | None:
+        """This tick's (hand, arm) state, a non-finite reading replaced by the last good one (counted, and an event
+        naming the fields); None if a reading is not finite and there is no good one to stand in for it."""
         hand, arm = self.robot.hand.read(), self.robot.arm.read()
         hand_ok = math.isfinite(float(hand.q.sum() + hand.dq.sum() + hand.current_ma.sum()))  # (NaN/inf propagate)
         arm_ok = math.isfinite(float(arm.q.sum() + arm.dq.sum() + arm.T_base_ee.sum()))
@@ -327,15 +349,16 @@ class TeleopLoop:
             self._good, self._bad_run = (hand, arm), 0
             return hand, arm
         self._bad_run += 1
+        bad = []
+        for ok, key, state in ((hand_ok, "hand", hand), (arm_ok, "arm", arm)):
+            if not ok:
+                self.bad_reads[f"bad_{key}_state"] = self.bad_reads.get(f"bad_{key}_state", 0) + 1
+                names = [n for n in _STATE_ARRAYS[key] if not np.isfinite(getattr(state, n)).all()]
+                bad.append(f"{key}: {', '.join(names)}")
+        self.sink.event(MuxEvent(self.clock.now(), "bad_reading", detail="; ".join(bad)))
         good = self._good
         if good is None:
-            raise DeviceError(
-                f"the robot's first reading is not finite (hand {'ok' if hand_ok else 'NaN/inf'}, "
-                f"arm {'ok' if arm_ok else 'NaN/inf'}): no safe state to hold"
-            )
-        for ok, key in ((hand_ok, "bad_hand_state"), (arm_ok, "bad_arm_state")):
-            if not ok:
-                self.bad_reads[key] = self.bad_reads.get(key, 0) + 1
+            return None
         hand, arm = hand if hand_ok else good[0], arm if arm_ok else good[1]
         self._good = hand, arm
         return hand, arm
@@ -380,10 +403,14 @@ class TeleopLoop:
             self._old_sched = None
 
     def _emergency_hold(self, reason: str) -> None:
+        """Hold the arm and the hand at its last good pose (with no good reading of the present state: the arm alone,
+        the hand keeps its last command)."""
         try:
-            hand, arm = self._read_robot()
+            reading = self._read_robot()
+            hand, arm = (None, None) if reading is None else reading
             self.mux.estop(self.clock.now(), hand, arm, reason)
             self.robot.arm.hold()
-            self.robot.hand.command(hand.q)
+            if reading is not None:
+                self.robot.hand.command(reading[0].q)
         except DeviceError:
             pass  # the device is gone; the real robot's own safety takes over

@@ -102,7 +102,7 @@ class Transition:
 @dataclass(frozen=True)
 class MuxEvent:
     t: float
-    kind: str  # takeover | rebase | release | estop | glove_stale | glove_fresh | bad_policy_action
+    kind: str  # takeover | rebase | release | estop | glove_stale | glove_fresh | bad_policy_action | bad_reading
     q_hand: NDArray[np.float64] | None = None  # (16,) the measured hand pose at a takeover/rebase
     detail: str = ""
 
@@ -265,13 +265,16 @@ class TakeoverMux:
         )
 
     # -- emergency stop --------------------------------------------------------------------------
-    def estop(self, now: float, hand: HandState, arm: ArmState, reason: str = "") -> None:
+    def estop(self, now: float, hand: HandState | None, arm: ArmState | None, reason: str = "") -> None:
+        """Stop: the targets become the measured state (a state not given, None: its target stays as it was)."""
         self.mode = Mode.ESTOP
         self.rebase.release()
-        self._limiter.reset(hand.q)
-        self._hand_target = hand.q.copy()
-        self._T_target = arm.T_base_ee.copy()
-        self.events.append(MuxEvent(now, "estop", hand.q.copy(), reason))
+        if hand is not None:
+            self._limiter.reset(hand.q)
+            self._hand_target = hand.q.copy()
+        if arm is not None:
+            self._T_target = arm.T_base_ee.copy()
+        self.events.append(MuxEvent(now, "estop", None if hand is None else hand.q.copy(), reason))
 
     def clear_estop(self, now: float) -> None:
         if self.mode is Mode.ESTOP:

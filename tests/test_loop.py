@@ -364,13 +364,91 @@ def test_a_non_finite_robot_reading_is_dropped_counted_and_the_last_good_one_hel
     assert arm.sent and all(np.isfinite(T).all() for T in arm.sent)
     assert all(np.isfinite(tr.obs).all() and np.isfinite(tr.action).all() for tr in sink.transitions)
     assert all(np.isfinite(q).all() for _, q in sink.hand_commands)
+    # each bad reading is recorded as an event naming what was not finite
+    bad = [e for e in sink.events if e.kind == "bad_reading"]
+    assert len(bad) == 10 and {e.detail for e in bad} == {"arm: dq, T_base_ee", "hand: q"}
 
 
-def test_a_robot_that_reads_non_finite_at_the_start_stops_the_loop_with_a_device_error() -> None:
-    loop, robot, pedal, sink = make_loop(hand=GlitchHand(bad={1}), duration=0.5)
+def test_a_robot_that_reads_non_finite_at_the_start_is_waited_for() -> None:
+    """No good reading to stand in for the first ones: nothing is commanded or recorded until one arrives (the
+    third, tick 1's), and the targets start from it."""
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(hand=GlitchHand(bad={1, 2}), duration=0.5, clock=clock)
     report = loop.run()
-    assert report.stopped_by.startswith("error: DeviceError: the robot's first reading is not finite (hand NaN/inf")
-    assert report.timing["ticks"] == 0
+    assert report.stopped_by == "duration" and report.counters["bad_hand_state"] == 2
+    assert len(sink.hand_commands) == report.timing["ticks"] - 1  # tick 0 commanded nothing
+    assert sink.transitions[0].t == pytest.approx(loop.period_s)  # 20 Hz deadline 0 served by tick 1, late
+    assert all(np.isfinite(tr.obs).all() for tr in sink.transitions)
+    assert report.transitions + report.timing["skipped_control_deadlines"] == 60 // 6
+
+
+def test_a_robot_that_never_reads_finite_stops_the_loop_with_a_device_error() -> None:
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(hand=GlitchHand(bad=set(range(1000))), duration=0.5, clock=clock)
+    holds = []
+    robot.arm.hold = lambda: holds.append(clock.now())  # type: ignore[method-assign]
+    report = loop.run()
+    assert report.stopped_by == (
+        "error: DeviceError: the robot read non-finite 13 times in a row (no good reading since the start or the "
+        "episode's reset): {'bad_hand_state': 13}"
+    )
+    assert report.timing["ticks"] == 12 and not sink.hand_commands and not sink.transitions
+    assert loop.mux.mode is Mode.ESTOP and len(holds) == 1  # the arm held; the hand had no good pose to go to
+
+
+class ResetArm(MemArm):
+    """Reads NaN (flange pose) the next `glitches` times; the test's reset moves it and sets those."""
+
+    def __init__(self):
+        super().__init__()
+        self.glitches = 0
+
+    def read(self):
+        s = super().read()
+        if self.glitches:
+            self.glitches -= 1
+            s.T_base_ee[1, 3] = np.nan
+        return s
+
+
+def test_after_a_reset_the_targets_start_from_the_first_good_reading_of_the_new_state() -> None:
+    """The robot is put back (5 cm away) at an episode's end and its next two readings are NaN: the reading from
+    before the reset does not stand in for them (the targets would pull the arm back there); the loop holds
+    until a good one and starts the targets from it."""
+    from teleop.clock import SimulatedClock
+    from teleop.episode import EpisodeTracker
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(duration=0.3, clock=clock)
+    arm = ResetArm()
+    arm.now = clock
+    robot.arm = arm
+    loop.episodes = EpisodeTracker(4)  # 4 steps (0.2 s), then the reset
+    T_new = TASK.T_reset.copy()
+    T_new[0, 3] += 0.05
+
+    def reset() -> None:
+        arm.T, arm.glitches = T_new.copy(), 2
+
+    loop.reset_robot = reset
+    starts: list[np.ndarray] = []
+    initialise = loop.mux.initialise
+    loop.mux.initialise = lambda a, h: (starts.append(a.T_base_ee.copy()), initialise(a, h))  # type: ignore
+    report = loop.run()
+    assert report.stopped_by == "duration" and report.counters["bad_arm_state"] == 2 and len(starts) == 2
+    np.testing.assert_array_equal(starts[0], TASK.T_reset)
+    np.testing.assert_array_equal(starts[1], T_new)  # not the pre-reset flange pose
+    second = [tr for tr in sink.transitions if tr.episode == 1]
+    assert second and np.isfinite(second[0].obs).all()
+    assert report.outcomes == {"timeout": 1, "aborted": 1}
+    # the reset's read (at the 4th step's tick, 0.15 s) and the next tick's were bad; the next 20 Hz step is on time
+    bad = [e.t for e in sink.events if e.kind == "bad_reading"]
+    np.testing.assert_allclose(bad, [0.15, 0.15 + loop.period_s])
+    assert second[0].t == pytest.approx(0.2) and report.timing["skipped_control_deadlines"] == 0
 
 
 def test_a_robot_that_keeps_reading_non_finite_is_emergency_stopped_on_its_last_good_state() -> None:

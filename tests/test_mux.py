@@ -247,6 +247,17 @@ def test_estop_holds_and_ignores_the_pedal(mux: TakeoverMux) -> None:
     assert mux.mode is Mode.AUTONOMOUS
 
 
+def test_estop_without_a_measured_state_keeps_the_targets(mux: TakeoverMux) -> None:
+    """The loop's emergency stop when no good reading of the robot exists: the targets stay as they were."""
+    hs = hand_state(0.0, np.full(16, 0.4))
+    arm = arm_state(0.0, p=(0.45, 0.0, 0.3))
+    mux.initialise(arm, hs)
+    mux.estop(0.1, None, None, "no state")
+    assert mux.mode is Mode.ESTOP and mux.events[-1].q_hand is None and mux.events[-1].detail == "no state"
+    np.testing.assert_array_equal(mux.arm_target, arm.T_base_ee)
+    np.testing.assert_allclose(mux.hand_tick(0.11, None, hs), np.clip(np.full(16, 0.4), Q_MIN, Q_MAX))
+
+
 def test_config_errors() -> None:
     with pytest.raises(ConfigError, match="integer multiple"):
         MuxConfig(hand_rate_hz=100.0, control_rate_hz=30.0)

@@ -236,6 +236,21 @@ def test_a_non_finite_transition_is_recorded_and_left_out_of_the_batch_counted(t
     assert info(p)["non_finite_transitions"] == 3  # (steps 2, 4 and 6)
 
 
+def test_sessions_info_counts_the_loops_bad_robot_readings(tmp_path) -> None:
+    from teleop.mux import MuxEvent
+    from teleop.record.repair import format_info
+
+    p = tmp_path / "bad.mcap"
+    with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim")) as rec:
+        rec.event(MuxEvent(0.1, "bad_reading", detail="arm: dq, T_base_ee"))
+        rec.event(MuxEvent(0.2, "bad_reading", detail="hand: q; arm: T_base_ee"))
+        rec.event(MuxEvent(0.3, "takeover", np.zeros(16)))
+    d = info(p)
+    assert d["bad_robot_readings"] == {"arm": 2, "hand": 1} and d["takeovers"] == 1
+    assert "robot readings with a NaN or inf (the last good one held): arm 2, hand 1" in format_info(d)
+    assert read_session(p).messages[S.EVENT.topic][0]["detail"] == "arm: dq, T_base_ee"
+
+
 def test_queue_overflow_drops_and_counts(tmp_path) -> None:
     p = tmp_path / "overflow.mcap"
     rec = SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), RecorderConfig(queue_capacity=100))

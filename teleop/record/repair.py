@@ -75,7 +75,12 @@ def info(path: str | Path) -> dict[str, Any]:
         streams[topic] = {"messages": len(times), "rate_hz": (len(times) - 1) / span if span > 0 else 0.0}
     stats = s.messages.get(S.RECORDER.topic, [])
     dropped = stats[-1]["dropped"] if stats else {}
-    takeovers = sum(1 for ev in s.messages.get(S.EVENT.topic, []) if ev["kind"] == "takeover")
+    events = s.messages.get(S.EVENT.topic, [])
+    takeovers = sum(1 for ev in events if ev["kind"] == "takeover")
+    bad_readings = {
+        part: sum(1 for ev in events if ev["kind"] == "bad_reading" and f"{part}:" in (ev.get("detail") or ""))
+        for part in ("arm", "hand")
+    }  # (the loop's robot readings with a NaN or inf, each held through on the last good one)
     steps = s.messages.get(S.TRANSITION.topic, [])
     non_finite = sum(not finite_values(tr["obs"], tr["action"], tr["reward"]) for tr in steps)  # (JSON null is NaN)
     return {
@@ -99,6 +104,7 @@ def info(path: str | Path) -> dict[str, Any]:
         "takeovers": takeovers,
         "dropped": dropped,
         "non_finite_transitions": non_finite,  # steps with a NaN or inf in o, a or r: no learner uses them
+        "bad_robot_readings": bad_readings,
     }
 
 
@@ -118,6 +124,11 @@ def format_info(d: dict[str, Any]) -> str:
         lines.append("  dropped by the recorder: " + ", ".join(f"{k} {v}" for k, v in d["dropped"].items()))
     if d["non_finite_transitions"]:
         lines.append(f"  {d['non_finite_transitions']} transitions with a NaN or inf (left out of training)")
+    if any(d["bad_robot_readings"].values()):
+        lines.append(
+            "  robot readings with a NaN or inf (the last good one held): "
+            + ", ".join(f"{k} {v}" for k, v in d["bad_robot_readings"].items())
+        )
     for p in d["problems"]:
         lines.append(f"  problem: {p}")
     return "\n".join(lines)

@@ -156,7 +156,8 @@ EPISODE = _stream(
 EVENT = _stream(
     "/events",
     "whirl.Event",
-    "Mux events: takeover, rebase, release, estop, glove_stale, glove_fresh, bad_policy_action ...",
+    "Mux events: takeover, rebase, release, estop, glove_stale, glove_fresh, bad_policy_action ...; the loop's "
+    "bad_reading (a robot reading with a NaN or inf; detail names the fields, e.g. 'arm: dq, T_base_ee').",
     {
         "kind": {"type": "string"},
         "q_hand": _nullable(_vec(16, "[rad] measured at the event")),
