@@ -63,6 +63,9 @@ class Retargeter(ABC):
             res = self._compute(sample)
         except Exception as exc:  # the loop must keep its last safe command whatever happens
             return self._refuse(f"{R.INTERNAL}: {type(exc).__name__}: {exc}")
+        if not math.isfinite(float(res.q.sum())):  # a solver's NaN must reach neither the hand nor the warm start
+            self.seed(self._last_q)
+            return self._refuse(R.NON_FINITE_OUTPUT)
         self._last_t = sample.t
         self._last_q = res.q
         self._last = res

@@ -16,6 +16,10 @@ from retarget.leap_model import LeapHandModel
 from retarget.result import RetargetResult
 from retarget.thumb_ik import ThumbIK, ThumbIKConfig
 
+#: Below this thumb-to-index distance the glove gives no opposition direction (coincident tips, all-zero tips):
+#: the frame's thumb IK then runs without the opposition term (its gradient and residual vanish at m = 0).
+MIN_OPPOSITION_M = 1e-4
+
 
 class HybridRetargeter(Retargeter):
     name = "hybrid"
@@ -60,7 +64,11 @@ class HybridRetargeter(Retargeter):
         self._target += self._t
         np.subtract(idx, th, out=self._d)
         np.dot(self._R, self._d, out=self._m)
-        self._m /= np.sqrt(self._m @ self._m)
+        n = np.sqrt(self._m @ self._m)
+        if n < MIN_OPPOSITION_M:  # thumb and index tip (nearly) at one point: no direction; m = 0 drops the term
+            self._m[:] = 0.0
+        else:
+            self._m /= n
 
     def _compute(self, sample: GloveSample) -> RetargetResult:
         q = self.affine(sample.ergonomics, np.empty(16))

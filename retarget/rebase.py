@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from retarget import result as R
 from retarget.base import Retargeter
 from retarget.convention import Q_MAX, Q_MIN
 from retarget.errors import InvalidInputError, WhirlError
@@ -31,12 +32,20 @@ class DeltaRebase:
         self.engaged = False
 
     def takeover(self, q_robot: NDArray[np.float64], sample: GloveSample) -> RetargetResult:
-        """Anchor at the robot's hand pose `q_robot  # (16,) [rad]` and this glove sample."""
+        """Anchor at the robot's hand pose `q_robot  # (16,) [rad]` and this glove sample; -> the first command,
+        the robot's pose. A sample that is not finite, or whose anchor is not, is refused (`ok` False, the rebase not
+        engaged, the command the robot's pose): take over again with the next sample."""
         q_robot = np.asarray(q_robot, dtype=np.float64)
         if q_robot.shape != (16,) or not np.isfinite(q_robot).all():
             raise InvalidInputError(f"q_robot must be a finite (16,) joint vector, got shape {q_robot.shape}")
         self._q_robot0 = np.clip(q_robot, Q_MIN, Q_MAX)
-        self._anchor = self.retargeter.memoryless(sample)
+        self._last_cmd = self._q_robot0.copy()
+        if not (np.isfinite(sample.ergonomics).all() and np.isfinite(sample.tips).all()):
+            return RetargetResult(self._last_cmd.copy(), False, R.NON_FINITE)  # not engaged: try the next sample
+        anchor = self.retargeter.memoryless(sample)
+        if not np.isfinite(anchor).all():  # (every later command would be NaN: q_robot0 + R(g) - anchor)
+            return RetargetResult(self._last_cmd.copy(), False, R.NON_FINITE_OUTPUT)
+        self._anchor = anchor
         self.retargeter.reset()
         self.retargeter.seed(self._anchor)
         self.retargeter.retarget(sample)  # consume g_t0 so the stream continues from it

@@ -9,6 +9,7 @@ from numpy.typing import NDArray
 
 OK = ""
 NON_FINITE = "non_finite_input"
+NON_FINITE_OUTPUT = "non_finite_output"  # the solver's result (never passed on; the warm start restarts)
 STALE = "stale_input"
 OUT_OF_ORDER = "out_of_order_input"
 INTERNAL = "internal_error"

@@ -123,6 +123,7 @@ class TakeoverMux:
         self._hand_target = np.zeros(16)  # what the hand tracks (through the rate limiter)
         self._T_target = task.T_reset.copy()
         self._rebase_pending = False
+        self._rebase_refused: GloveSample | None = None  # the sample a pending rebase was last refused on
         self._glove_stale = False
         self._last_sample: GloveSample | None = None
         self._initialised = False
@@ -183,11 +184,16 @@ class TakeoverMux:
                     self._glove_stale = False
                     self.events.append(MuxEvent(now, "glove_fresh"))
                 if self._rebase_pending:
-                    res = self.rebase.takeover(hand.q, s)
-                    self._rebase_pending = False
-                    self._limiter.reset(hand.q)
-                    self.events.append(MuxEvent(now, "rebase", hand.q.copy()))
-                    self._hand_target = res.q
+                    if s is self._rebase_refused:  # (tried: wait for the next sample)
+                        pass
+                    elif (res := self.rebase.takeover(hand.q, s)).ok:
+                        self._rebase_pending = False
+                        self._limiter.reset(hand.q)
+                        self.events.append(MuxEvent(now, "rebase", hand.q.copy()))
+                        self._hand_target = res.q
+                    else:  # a sample the anchor cannot come from: the hand holds, the next sample tries again
+                        self._rebase_refused = s
+                        self._count(f"rebase_{res.reason}")
                 elif sample is not None:
                     res = self.rebase.command(sample, now)
                     if res.ok:

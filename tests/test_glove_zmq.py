@@ -278,10 +278,11 @@ def test_two_glove_skeleton_selects_by_glove_id(pair, traj):
     ("fmt", "faults"),
     [
         ("msgpack", {"malformed": "malformed", "short": "wrong_count", "nan": "non_finite",
-                     "wrong_hand": "wrong_hand", "bad_version": "unknown_version"}),
+                     "wrong_hand": "wrong_hand", "bad_version": "unknown_version", "zero_tips": "tips_degenerate"}),
         ("bridge", {"malformed": "malformed", "short": "wrong_count", "nan": "non_finite",
-                    "wrong_hand": "wrong_glove"}),
-        ("skeleton_csv", {"malformed": "malformed", "short": "wrong_count", "nan": "non_finite"}),
+                    "wrong_hand": "wrong_glove", "zero_tips": "tips_degenerate"}),
+        ("skeleton_csv", {"malformed": "malformed", "short": "wrong_count", "nan": "non_finite",
+                          "zero_tips": "tips_degenerate"}),
     ],
 )  # fmt: skip
 def test_faults_are_dropped_counted_and_the_stream_continues(pair, traj, fmt, faults):

@@ -111,6 +111,26 @@ def test_takeover_first_command_is_robot_pose_then_follows_glove(mux: TakeoverMu
     assert np.all(q >= Q_MIN) and np.all(q <= Q_MAX)
 
 
+def test_a_takeover_on_a_non_finite_glove_sample_holds_and_rebases_on_the_next(mux: TakeoverMux) -> None:
+    """The rebase anchor cannot come from a NaN sample (every later command would be NaN): the hand holds the
+    robot's pose, the refusal is counted once, and the next sample anchors the rebase."""
+    gs = samples(0.5)
+    q_robot = np.clip(np.linspace(0.1, 0.9, 16), Q_MIN, Q_MAX)
+    hs = hand_state(gs[0].t, q_robot)
+    mux.set_pedal(gs[0].t, True, arm_state(gs[0].t), hs)
+    ergo = gs[0].ergonomics.copy()
+    ergo[4] = np.nan
+    bad = GloveSample.trusted(gs[0].t, ergo, gs[0].tips)
+    np.testing.assert_array_equal(mux.hand_tick(gs[0].t, bad, hs), q_robot)
+    np.testing.assert_array_equal(mux.hand_tick(gs[0].t + 0.004, None, hs), q_robot)  # (not tried twice)
+    assert mux.counters == {"rebase_non_finite_input": 1} and not mux.rebase.engaged
+    np.testing.assert_array_equal(mux.hand_tick(gs[1].t, gs[1], hs), q_robot)  # the rebase: no jump
+    assert mux.rebase.engaged and [e.kind for e in mux.events] == ["takeover", "rebase"]
+    for s in gs[2:]:
+        q = mux.hand_tick(s.t, s, hs)
+    assert np.isfinite(q).all() and not np.array_equal(q, q_robot)
+
+
 def test_labels_and_stored_actions(mux: TakeoverMux) -> None:
     pol = ConstPolicy(policy_action())
     gs = samples(1.0)

@@ -63,6 +63,66 @@ def test_bad_input_returns_last_good(cal, hand) -> None:
     assert r.retarget(traj.sample(4)).ok  # the stream continues
 
 
+@pytest.mark.parametrize("where", ["thumb_on_index", "all_zero"])
+def test_coincident_thumb_and_index_tips_give_a_finite_command_and_the_stream_recovers(where, cal, hand) -> None:
+    """The opposition direction (index tip - thumb tip) is undefined when the two meet: the frame is solved without
+    it, finite, and the next frames are as a fresh retargeter's would be near them (no NaN carried forward)."""
+    traj = SyntheticGlove(seed=3).demo(0.5)
+    tips = traj.tips.copy()
+    if where == "thumb_on_index":
+        tips[10, 0] = tips[10, 1]
+    else:
+        tips[10] = 0.0
+    r = HybridRetargeter(cal, hand)
+    out = [r.retarget(GloveSample.trusted(float(traj.t[i]), traj.ergonomics[i], tips[i])) for i in range(len(traj))]
+    assert all(o.ok and np.isfinite(o.q).all() for o in out)
+    assert np.isfinite(r.memoryless(GloveSample.trusted(0.0, traj.ergonomics[10], tips[10]))).all()
+    ref = HybridRetargeter(cal, hand)
+    ref_q = [ref.retarget(s).q for s in traj.samples()]
+    np.testing.assert_allclose(out[-1].q, ref_q[-1], atol=2e-3)  # 50 frames on, the thumb is where it would be
+
+
+def test_a_non_finite_solver_output_is_refused_and_the_warm_start_restarts(cal, hand, monkeypatch) -> None:
+    from retarget.result import NON_FINITE_OUTPUT
+
+    r = HybridRetargeter(cal, hand)
+    traj = SyntheticGlove(seed=3).demo(0.5)
+    good = r.retarget(traj.sample(0))
+    solve = r.ik.solve_into
+
+    def nan_solve(*args, **kw):
+        solve(*args, **kw)
+        r.ik.q[:] = np.nan
+
+    monkeypatch.setattr(r.ik, "solve_into", nan_solve)
+    res = r.retarget(traj.sample(1))
+    assert not res.ok and res.reason == NON_FINITE_OUTPUT and r.dropped == 1
+    np.testing.assert_array_equal(res.q, good.q)
+    monkeypatch.setattr(r.ik, "solve_into", solve)
+    nxt = r.retarget(traj.sample(2))
+    assert nxt.ok and np.isfinite(nxt.q).all()
+
+
+def test_a_rebase_on_a_sample_without_a_finite_anchor_is_refused_and_the_next_one_engages(cal, hand) -> None:
+    from retarget.result import NON_FINITE_OUTPUT
+
+    r = HybridRetargeter(cal, hand)
+    rebase = DeltaRebase(r)
+    traj = SyntheticGlove(seed=3).demo(0.5)
+    q_robot = np.full(16, 0.3)
+    bad = traj.ergonomics[5].copy()
+    bad[2] = np.nan
+    res = rebase.takeover(q_robot, GloveSample.trusted(float(traj.t[5]), bad, traj.tips[5]))
+    assert not res.ok and res.reason == NON_FINITE and not rebase.engaged
+    np.testing.assert_array_equal(res.q, q_robot)
+    r.memoryless = lambda sample: np.full(16, np.nan)  # type: ignore[method-assign]  # (a solver gone wrong)
+    res = rebase.takeover(q_robot, traj.sample(6))
+    assert not res.ok and res.reason == NON_FINITE_OUTPUT and not rebase.engaged
+    del r.memoryless
+    assert rebase.takeover(q_robot, traj.sample(7)).ok and rebase.engaged
+    assert np.isfinite(rebase.command(traj.sample(8)).q).all()
+
+
 def test_rebase(cal, hand) -> None:
     r = HybridRetargeter(cal, hand)
     rebase = DeltaRebase(r)

@@ -24,7 +24,8 @@ Drop reasons in `stats.dropped`: the `GloveWireError.reason` of the parse ("malf
 "non_finite", "unknown_version"), "unexpected_format" (a valid message of a kind `format` excludes),
 "wrong_hand" (msgpack of the other hand), "wrong_glove" (skeleton of another `glove_id`),
 "ambiguous_glove" (a two-glove skeleton with no `glove_id` to pick one), "out_of_range" (implausible
-values), "skeleton_stale", "glove_absent" (our half of an ergonomics message is exactly 20 zeros, the
+values), "tips_degenerate" (the five fingertips within `MIN_TIP_SPREAD_M` of one point, e.g. all zero: a skeleton
+not yet tracked), "skeleton_stale", "glove_absent" (our half of an ergonomics message is exactly 20 zeros, the
 bridge's value for a glove that is not connected; a real hand never reads exactly 0.000 everywhere),
 "socket_error" (a ZeroMQ receive error; counted, not a message). Messages superseded by a newer one
 in the same `poll()` are not dropped: they are received and replaced.
@@ -48,6 +49,8 @@ from retarget.synthetic_glove import HumanHand
 from teleop.errors import DeviceConnectionError
 from teleop.glove import wire
 from teleop.interfaces import Glove, StreamStats
+
+MIN_TIP_SPREAD_M = 0.005  # [m] the least extent of five real fingertips along some axis (a fist spans ~5 cm)
 
 GloveFormat = Literal["auto", "ergonomics_csv", "skeleton_csv", "msgpack"]
 FORMATS: tuple[str, ...] = ("auto", "ergonomics_csv", "skeleton_csv", "msgpack")
@@ -266,18 +269,27 @@ class ManusZmqGlove(Glove):
             self._stats.drop(exc.reason)
             return None
 
-    def _plausible(self, ergo: NDArray[np.float64] | None, tips: NDArray[np.float64] | None) -> bool:
+    def _implausible(self, ergo: NDArray[np.float64] | None, tips: NDArray[np.float64] | None) -> str | None:
+        """Why a frame's values cannot be a hand's (the drop reason), None if they can."""
         cfg = self.config
-        if ergo is not None and float(np.max(np.abs(ergo))) > cfg.max_abs_ergonomics_deg:
-            return False
-        return tips is None or float(np.max(np.abs(tips))) <= cfg.max_abs_tip_m
+        for x, limit in ((ergo, cfg.max_abs_ergonomics_deg), (tips, cfg.max_abs_tip_m)):
+            if x is None:
+                continue
+            top = float(np.max(np.abs(x)))
+            if not math.isfinite(top):
+                return "non_finite"
+            if top > limit:
+                return "out_of_range"
+        if tips is not None and float(np.ptp(tips, axis=0).max()) < MIN_TIP_SPREAD_M:
+            return "tips_degenerate"  # five fingertips at one point (e.g. all zero): a skeleton not yet tracked
+        return None
 
     def _on_msgpack(self, frame: wire.MsgpackFrame, now: float) -> GloveSample | None:
         if frame.hand != self.config.hand:
             self._stats.drop("wrong_hand")
             return None
-        if not self._plausible(frame.ergonomics, frame.tips):
-            self._stats.drop("out_of_range")
+        if (why := self._implausible(frame.ergonomics, frame.tips)) is not None:
+            self._stats.drop(why)
             return None
         if frame.seq is not None:
             last = self._stats.last_seq
@@ -292,8 +304,8 @@ class ManusZmqGlove(Glove):
         if not ergo.any():  # exactly 20 zeros: the bridge's ErgonomicsData_Init default, no glove on that side
             self._stats.drop("glove_absent")
             return None
-        if not self._plausible(ergo, None):
-            self._stats.drop("out_of_range")
+        if (why := self._implausible(ergo, None)) is not None:
+            self._stats.drop(why)
             return None
         self._ergo, self._ergo_t = ergo, now
         if self._skel_tips is not None and now - self._skel_t <= self.config.stale_after_s:
@@ -321,8 +333,8 @@ class ManusZmqGlove(Glove):
             self._stats.drop("ambiguous_glove")
             return None
         tips = wire.skeleton_to_tips(glove.nodes, self._axis, self.config.tip_nodes, self.config.root_node)
-        if not self._plausible(None, tips):
-            self._stats.drop("out_of_range")
+        if (why := self._implausible(None, tips)) is not None:
+            self._stats.drop(why)
             return None
         tips.flags.writeable = False
         self._skel_tips, self._skel_t = tips, now

@@ -42,7 +42,7 @@ from teleop.glove import wire
 PublisherFormat = Literal["bridge", "ergonomics_csv", "skeleton_csv", "msgpack"]
 PUBLISHER_FORMATS: tuple[str, ...] = ("bridge", "ergonomics_csv", "skeleton_csv", "msgpack")
 Fault = Literal["malformed", "short", "nan", "wrong_hand", "bad_version"]
-FAULTS: tuple[str, ...] = ("malformed", "short", "nan", "wrong_hand", "bad_version")
+FAULTS: tuple[str, ...] = ("malformed", "short", "nan", "wrong_hand", "bad_version", "zero_tips")
 
 
 def hand_frame_nodes(
@@ -271,11 +271,20 @@ class GlovePublisher:
     def fault_payload(self, fault: str) -> bytes:
         """A faulty message in this publisher's format. Expected drop reasons: malformed -> "malformed",
         short -> "wrong_count", nan -> "non_finite", wrong_hand -> "wrong_hand" (msgpack) or "wrong_glove"
-        (skeleton), bad_version -> "unknown_version" (msgpack only)."""
+        (skeleton), bad_version -> "unknown_version" (msgpack only), zero_tips -> "tips_degenerate" (a skeleton or
+        msgpack frame whose fingertips are all at the wrist: not yet tracked)."""
         if fault not in FAULTS:
             raise ConfigError(f"fault must be one of {FAULTS}, got {fault!r}")
         tr = self.trajectory
         ergo, tips = tr.ergonomics[0].copy(), tr.tips[0].copy()
+        if fault == "zero_tips":
+            if self.fmt == "msgpack":
+                return wire.encode_msgpack(0.0, self.hand, ergo, np.zeros_like(tips))
+            if self.fmt == "ergonomics_csv":
+                raise ConfigError("fault 'zero_tips' needs tips (fmt 'bridge', 'skeleton_csv' or 'msgpack')")
+            nodes = self.skeleton_nodes(0)
+            nodes[:, :3] = nodes[wire.SKELETON_ROOT_NODE, :3]  # every node at the root (wrist): all tips at 0
+            return self._skeleton_csv(nodes)
         if self.fmt == "msgpack":
             if fault == "malformed":
                 return wire.encode_msgpack(0.0, self.hand, ergo, tips)[:-7]  # truncated map
