@@ -104,6 +104,54 @@ def test_info_and_cli(recorded, capsys) -> None:
     assert main(["sessions", "verify", str(path)]) == 0
 
 
+def test_recover_refuses_before_writing_and_never_leaves_a_partial_file(recorded, tmp_path, capsys) -> None:
+    from retarget.errors import WhirlError
+
+    path, _, _ = recorded
+    out = tmp_path / "out" / "r.mcap"
+    for bad, words in ((tmp_path / "none.mcap", "no such file"), (tmp_path, "a directory")):
+        for _ in range(2):  # (a second try says the same: nothing was left behind)
+            with pytest.raises(WhirlError, match=words):
+                recover(bad, out)
+            assert not out.exists() and not list(tmp_path.glob("out/*"))
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    assert main(["sessions", "recover", str(empty), "--output", str(out)]) == 2
+    assert "error" in capsys.readouterr().err and not list(tmp_path.glob("out/*"))
+    assert recover(path, out).messages > 0 and read_session(out).report.complete
+    with pytest.raises(WhirlError, match="exists: recover writes a new file"):
+        recover(path, out)
+    with pytest.raises(WhirlError, match="is not a directory"):
+        recover(path, out / "x.mcap")
+
+
+def test_messages_unlike_their_schema_are_reported_not_crashed_on(tmp_path) -> None:
+    """A file from another program with whirl's topic names: verify and info name the messages and go on."""
+    from mcap.writer import Writer
+
+    p = tmp_path / "foreign.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        for topic, msgs in (
+            (S.EVENT.topic, [{"type": "note"}, {"t": 1.0, "kind": "takeover"}]),
+            (S.TRANSITION.topic, [{"t": 0.0, "foo": 1}]),
+            (S.EPISODE.topic, [[1, 2], {"t": 0.0, "kind": "begin", "episode": "zero"}]),
+        ):
+            cid = w.register_channel(topic, "json", sid)
+            for k, m in enumerate(msgs):
+                w.add_message(cid, k, json.dumps(m).encode(), k)
+        w.finish()
+    problems = verify(p)
+    assert any("/events left out: no 't'" in q for q in problems)
+    assert any("/transition left out: no 'episode'" in q for q in problems)
+    assert any("/episode left out: a JSON list, not an object" in q for q in problems)
+    assert any("/episode left out: 'episode' is str" in q for q in problems)
+    d = info(p)
+    assert d["takeovers"] == 1 and d["episodes"] == []
+
+
 def test_truncated_files_read_and_recover(recorded, tmp_path) -> None:
     path, _, _ = recorded
     data = path.read_bytes()

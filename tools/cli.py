@@ -604,7 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("file")
     si.add_argument("--json", action="store_true", help="print JSON")
     si.set_defaults(func=_cmd_sessions_info)
-    sv = ssub.add_parser("verify", help="exit 0 if the file is whole, else say what is wrong (exit 1)")
+    sv = ssub.add_parser(
+        "verify", help="exit 0 if the file is whole, else say what is wrong (exit 1); exit 2 if it cannot be opened"
+    )
     sv.add_argument("file")
     sv.set_defaults(func=_cmd_sessions_verify)
     sr = ssub.add_parser("recover", help="rebuild a valid file from every complete message of a damaged one")

@@ -72,6 +72,46 @@ def _check_versions(rec: Records, path: Path) -> None:
             )
 
 
+_JSON_TYPES: dict[str, tuple[type, ...]] = {
+    "integer": (int,),
+    "number": (int, float, type(None)),  # (a NaN or inf is written as null)
+    "string": (str,),
+    "boolean": (bool,),
+    "array": (list,),
+    "object": (dict,),
+}
+
+
+def _required_types(stream: S.Stream) -> tuple[tuple[str, tuple[type, ...], bool], ...]:
+    """(field, Python types, bool refused) of each required field of a whirl stream with a plain JSON type."""
+    out = []
+    for key in stream.required:
+        kind = stream.properties.get(key, {}).get("type")
+        types = _JSON_TYPES.get(kind, (object,)) if isinstance(kind, str) else (object,)
+        out.append((key, types, kind in ("integer", "number")))
+    return tuple(out)
+
+
+_REQUIRED = {topic: _required_types(st) for topic, st in S.STREAMS.items()}
+
+
+def _nonconforming(topic: str, msg: Any) -> str | None:
+    """What makes a decoded message unlike its whirl stream's schema (required fields and their JSON types), or
+    None; a file written by another program can hold anything on a whirl topic."""
+    req = _REQUIRED.get(topic)
+    if req is None:
+        return None
+    if not isinstance(msg, dict):
+        return f"a JSON {type(msg).__name__}, not an object"
+    for key, types, not_bool in req:
+        if key not in msg:
+            return f"no {key!r}"
+        v = msg[key]
+        if not isinstance(v, types) or (not_bool and isinstance(v, bool)):
+            return f"{key!r} is {type(v).__name__}"
+    return None
+
+
 def read_session(path: str | Path, topics: Iterable[str] | None = None) -> Session:
     path = Path(path)
     want = None if topics is None else set(topics)
@@ -93,6 +133,9 @@ def read_session(path: str | Path, topics: Iterable[str] | None = None) -> Sessi
             msg = orjson.loads(m.data)
         except orjson.JSONDecodeError as exc:
             report.problems.append(f"undecodable message on {ch.topic}: {exc}")
+            continue
+        if (why := _nonconforming(ch.topic, msg)) is not None:
+            report.problems.append(f"message on {ch.topic} left out: {why} (schema {S.STREAMS[ch.topic].schema_name})")
             continue
         messages.setdefault(ch.topic, []).append(msg)
         log_times.setdefault(ch.topic, []).append(m.log_time)

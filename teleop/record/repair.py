@@ -29,10 +29,30 @@ def recover(path: str | Path, output: str | Path) -> RecoverReport:
     path, output = Path(path), Path(output)
     if output.resolve() == path.resolve():
         raise WhirlError("recover writes a new file: give an --output other than the input")
+    if output.exists() or output.is_symlink():
+        raise WhirlError(f"{output} exists: recover writes a new file (give another --output, or delete it)")
+    if not path.is_file():
+        raise WhirlError(f"cannot open session file {path}: {'a directory' if path.is_dir() else 'no such file'}")
     rep = RecoverReport(output)
     scan_rep, rec = ScanReport(path), Records()
-    output.parent.mkdir(parents=True, exist_ok=True)
-    with open(output, "xb") as f:
+    try:
+        output.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        raise WhirlError(f"cannot write {output}: {output.parent} is not a directory") from exc
+    partial = output.with_name(output.name + ".partial")  # (renamed to `output` once whole: never a half file)
+    try:
+        _copy_records(path, partial, rep, scan_rep, rec)
+        if output.exists():
+            raise WhirlError(f"{output} appeared while recovering into it: left as it is")
+        partial.replace(output)
+    finally:
+        partial.unlink(missing_ok=True)
+    rep.scan = scan_rep
+    return rep
+
+
+def _copy_records(path: Path, output: Path, rep: RecoverReport, scan_rep: ScanReport, rec: Records) -> None:
+    with open(output, "wb") as f:
         w = Writer(f, compression=CompressionType.LZ4)
         w.start(profile=S.PROFILE, library="whirl sessions recover")
         schema_ids: dict[int, int] = {}
@@ -63,8 +83,6 @@ def recover(path: str | Path, output: str | Path) -> RecoverReport:
             w.add_metadata(md.name, dict(md.metadata))
         w.add_metadata("whirl.recovered", {"source": str(path), "problems": "; ".join(scan_rep.problems)[:4000]})
         w.finish()
-    rep.scan = scan_rep
-    return rep
 
 
 def info(path: str | Path) -> dict[str, Any]:
