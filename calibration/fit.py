@@ -32,6 +32,14 @@ DEG = math.pi / 180.0
 NOMINAL_GAIN: NDArray[np.float64] = np.array([-DEG, DEG, DEG, DEG] * 3 + [DEG] * 4)
 DEGENERATE_DEG = 5.0
 MAX_MOTION_DEG = 6.0
+MIN_FRAMES = 10  # per capture (~0.1 s at 120 Hz; the wizard holds each posture 1.5 s)
+#: Fingertip fit limits: the LEAP hand is ~1.6x a human hand (nominal fit: scale 1.6, rms 12 mm); a scale far
+#: outside (0.5, 4) is tips in other units, an rms above 50 mm postures that are not the ones asked for.
+PALM_SCALE_RANGE = (0.5, 4.0)
+MAX_PALM_RMS_MM = 50.0
+
+
+_FINGER_FLEX = frozenset(n for n in JOINT_NAMES if not n.startswith("thumb") and not n.endswith("side"))
 
 
 @dataclass(frozen=True)
@@ -118,10 +126,17 @@ def fit_calibration(
     hand: LeapHandModel | None = None,
     degenerate_deg: float = DEGENERATE_DEG,
     max_motion_deg: float = MAX_MOTION_DEG,
+    max_palm_rms_mm: float = MAX_PALM_RMS_MM,
 ) -> tuple[Calibration, FitReport]:
     missing = [p for p in CALIBRATION_POSTURES if p not in captures]
     if missing:
         raise CalibrationError(f"missing posture capture(s) {missing}; need {list(CALIBRATION_POSTURES)}")
+    short = {p: len(captures[p]) for p in CALIBRATION_POSTURES if len(captures[p]) < MIN_FRAMES}
+    if short:
+        raise CalibrationError(
+            f"capture(s) too short to tell a held posture: {', '.join(f'{p} {n} frames' for p, n in short.items())} "
+            f"(need >= {MIN_FRAMES}; the wizard holds each posture 1.5 s)"
+        )
     held = {p: held_posture(captures[p]) for p in CALIBRATION_POSTURES}
     moved = {p: h.motion_deg for p, h in held.items() if h.motion_deg > max_motion_deg}
     if moved:
@@ -142,6 +157,14 @@ def fit_calibration(
             f">= {degenerate_deg} deg); hold the three postures distinctly"
         )
     gain = np.where(degenerate, NOMINAL_GAIN, ((G - gm) * (Q - qm)).sum(1) / np.where(degenerate, 1.0, var))
+    reversed_ = [
+        n for n, g, d in zip(JOINT_NAMES, gain, degenerate, strict=True) if n in _FINGER_FLEX and not d and g < 0
+    ]
+    if reversed_:  # (the thumb's channels may map either way; a finger's flexion only closes with the glove's)
+        raise CalibrationError(
+            f"{', '.join(reversed_)} flex less in the closed capture than in the open one: the captures are in the "
+            "wrong order (open: flat hand, half: fingers half bent, closed: a fist) or the glove reads reversed"
+        )
     offset = qm[:, 0] - gain * gm[:, 0]
     residual = Q - (gain[:, None] * G + offset[:, None])
 
@@ -150,6 +173,18 @@ def fit_calibration(
     Y = np.concatenate([hand.fingertips(np.array(REFERENCE_Q[p])) for p in CALIBRATION_POSTURES])
     palm = umeyama(X, Y)
     palm_res = np.linalg.norm(palm.apply(X) - Y, axis=1).reshape(3, 4) * 1e3
+    lo, hi = PALM_SCALE_RANGE
+    if not lo < palm.scale < hi:
+        raise CalibrationError(
+            f"the glove's fingertips fit the LEAP hand's at scale {palm.scale:.3g}, outside ({lo}, {hi}) (a human "
+            "hand is ~0.6x the LEAP hand): are the tips in metres, from the wrist?"
+        )
+    rms = float(np.sqrt((palm_res**2).mean()))
+    if rms > max_palm_rms_mm:
+        raise CalibrationError(
+            f"the captured fingertips match the LEAP reference postures to {rms:.0f} mm rms (limit "
+            f"{max_palm_rms_mm:g} mm): were the postures the ones asked for (open, half, closed), in that order?"
+        )
 
     report = FitReport(
         residual,

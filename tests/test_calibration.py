@@ -11,6 +11,7 @@ from calibration.fit import NOMINAL_GAIN, fit_calibration, umeyama
 from calibration.reference import CALIBRATION_POSTURES, REFERENCE_Q
 from retarget.convention import ERGO_INDEX_OF_JOINT
 from retarget.errors import CalibrationError, CalibrationFileError
+from retarget.glove import GloveTrajectory
 from retarget.synthetic_glove import HumanHand, SyntheticGlove
 
 
@@ -115,6 +116,18 @@ def test_bad_captures() -> None:
     moving = SyntheticGlove(seed=1).script([("closed", 0.6, 0.0), ("open", 0.6, 0.0)])
     with pytest.raises(CalibrationError, match="not held still"):
         fit_calibration({**caps, "half": moving})
+    # open and closed swapped: every finger's flexion gain would come out negative (an open hand for a fist)
+    with pytest.raises(
+        CalibrationError, match=r"index_flex, .*ring_dip flex less in the closed capture .* wrong order"
+    ):
+        fit_calibration({**caps, "open": caps["closed"], "closed": caps["open"]})
+    with pytest.raises(CalibrationError, match="match the LEAP reference postures to 7[0-9] mm rms"):
+        fit_calibration({**caps, "half": replace(caps["half"], tips=0.0 * caps["half"].tips)})
+    with pytest.raises(CalibrationError, match=r"scale 0.0016[0-9], outside \(0.5, 4.0\).*metres"):
+        fit_calibration({p: replace(c, tips=1e3 * c.tips) for p, c in caps.items()})
+    one = {p: GloveTrajectory(c.t[:1], c.ergonomics[:1], c.tips[:1]) for p, c in caps.items()}
+    with pytest.raises(CalibrationError, match="too short .* open 1 frames, half 1 frames, closed 1 frames"):
+        fit_calibration(one)
 
 
 def test_shipped_nominal_equals_a_fresh_fit() -> None:
