@@ -100,6 +100,18 @@ class Calibration:
 
     @classmethod
     def from_json(cls, doc: Any, source: str = "<calibration>") -> Calibration:
+        """The calibration a parsed file holds; an invalid field -> `CalibrationFileError` naming `source` and it."""
+        try:
+            return cls._from_json(doc, source)
+        except CalibrationFileError as exc:
+            if exc.field is None:
+                raise
+            named = CalibrationFileError(f"{source}: {exc}")
+            named.field = exc.field
+            raise named from None
+
+    @classmethod
+    def _from_json(cls, doc: Any, source: str) -> Calibration:
         if not isinstance(doc, dict):
             raise CalibrationFileError(f"{source}: top level must be an object")
         if doc.get("format") != FORMAT:
@@ -119,7 +131,7 @@ class Calibration:
             raise CalibrationFileError("must be a proper rotation (orthonormal, det +1)", field="palm.rotation")
         t = _vector(doc, ("palm", "translation_m"), 3)
         scale = _get(doc, ("palm", "scale"))
-        if not isinstance(scale, int | float) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
+        if not _finite_number(scale) or scale <= 0:
             raise CalibrationFileError(f"must be a positive finite number, got {scale!r}", field="palm.scale")
         report = doc.get("report", {})
         if not isinstance(report, dict):
@@ -132,6 +144,16 @@ class Calibration:
         """The default calibration shipped with whirl (fit to the synthetic glove's default hand)."""
         path = Path(str(resources.files("calibration") / "data" / NOMINAL_FILE))
         return cls.load(path)
+
+
+def _finite_number(x: Any) -> bool:
+    """A JSON number that is a finite float (a 400-digit integer is not: float() overflows)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
 
 
 def _get(doc: dict[str, Any], keys: tuple[str, ...]) -> Any:
@@ -149,7 +171,7 @@ def _vector(doc: dict[str, Any], keys: tuple[str, ...], n: int) -> NDArray[np.fl
     if not isinstance(value, list) or len(value) != n:
         got = f"{len(value)} entries" if isinstance(value, list) else type(value).__name__
         raise CalibrationFileError(f"must be a list of {n} numbers, got {got}", field=name)
-    if not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in value):
+    if not all(_finite_number(x) for x in value):
         raise CalibrationFileError(f"must hold {n} finite numbers", field=name)
     return np.array(value, dtype=np.float64)
 
@@ -160,6 +182,6 @@ def _matrix(doc: dict[str, Any], keys: tuple[str, ...]) -> NDArray[np.float64]:
     if not (isinstance(value, list) and len(value) == 3 and all(isinstance(r, list) and len(r) == 3 for r in value)):
         raise CalibrationFileError("must be a 3x3 list of lists", field=name)
     flat = [x for r in value for x in r]
-    if not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in flat):
+    if not all(_finite_number(x) for x in flat):
         raise CalibrationFileError("must hold 9 finite numbers", field=name)
     return np.array(value, dtype=np.float64)

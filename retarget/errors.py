@@ -11,6 +11,10 @@ class InvalidInputError(WhirlError, ValueError):
     """An array, sample or argument has the wrong shape, type or a non-finite value."""
 
 
+class OutputPathError(WhirlError):
+    """An output path cannot be written as a file: it is a folder, or a folder on its way is a file."""
+
+
 class GloveFileError(WhirlError):
     """A glove trajectory file is missing, unreadable or does not follow the `.npz` layout."""
 

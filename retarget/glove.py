@@ -79,6 +79,10 @@ class GloveTrajectory:
     tips: NDArray[np.float64]  # (T, 5, 3) [m]
 
     def __post_init__(self) -> None:
+        for name in ("t", "ergonomics", "tips"):
+            kind = np.asarray(getattr(self, name)).dtype.kind
+            if kind not in "iuf":
+                raise InvalidInputError(f"{name} must hold real numbers, got dtype kind {kind!r}")
         t = np.asarray(self.t, dtype=np.float64)
         if t.ndim != 1 or t.shape[0] < 1:
             raise InvalidInputError(f"t must have shape (T,) with T >= 1, got {t.shape}")
@@ -124,7 +128,13 @@ class GloveTrajectory:
     def load(cls, path: str | Path) -> GloveTrajectory:
         path = Path(path)
         if not path.is_file():
-            raise GloveFileError(f"glove trajectory not found: {path}")
+            raise GloveFileError(f"glove trajectory {'is a folder' if path.is_dir() else 'not found'}: {path}")
+        with open(path, "rb") as f:
+            head = f.read(6)
+        if head == b"\x93NUMPY":
+            raise GloveFileError(f"{path}: a single .npy array; a glove file is an .npz of t, ergonomics and tips")
+        if head[:4] != b"PK\x03\x04":  # (np.load would take anything else for a pickle and say so)
+            raise GloveFileError(f"{path}: not an .npz file (no zip header); a glove file holds t, ergonomics, tips")
         try:
             with np.load(path, allow_pickle=False) as z:
                 missing = [k for k in ("t", "ergonomics", "tips") if k not in z.files]

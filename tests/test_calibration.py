@@ -82,6 +82,8 @@ def test_file_round_trip(fitted, tmp_path) -> None:
         (lambda d: d["palm"].update(scale=-1.0), "palm.scale"),
         (lambda d: d["palm"].update(rotation=[[1, 0, 0], [0, 1, 0], [0, 0, 2]]), "palm.rotation"),
         (lambda d: d["palm"].update(translation_m=[0, 0, "x"]), "palm.translation_m"),
+        (lambda d: d["palm"].update(scale=10**400), "palm.scale"),
+        (lambda d: d["joints"]["gain_rad_per_deg"].__setitem__(3, -(10**400)), "joints.gain_rad_per_deg"),
     ],
 )
 def test_edited_file_names_the_field(fitted, tmp_path, edit, field) -> None:
@@ -92,7 +94,7 @@ def test_edited_file_names_the_field(fitted, tmp_path, edit, field) -> None:
     p.write_text(json.dumps(doc))
     with pytest.raises(CalibrationFileError) as info:
         Calibration.load(p)
-    assert info.value.field == field and field in str(info.value)
+    assert info.value.field == field and str(info.value).startswith(f"{p}: {field}: ")
 
 
 def test_truncated_file(fitted, tmp_path) -> None:

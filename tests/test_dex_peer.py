@@ -44,7 +44,24 @@ def test_missing_urdf_is_a_model_error(tmp_path) -> None:
         dex_peer.DexVectorRetargeter(tmp_path / "missing.urdf")
 
 
-def test_bench_reports_a_skipped_peer(tmp_path) -> None:
-    out = B.run(methods=("direct",), dex_urdf=tmp_path / "missing.urdf")
+def test_bench_reports_a_skipped_peer(tmp_path, monkeypatch) -> None:
+    """Where the default URDF is absent the peer is skipped and says why; one asked for by name is an error."""
+    monkeypatch.setattr(dex_peer, "default_urdf", lambda: tmp_path / "missing.urdf")
+    out = B.run(methods=("direct",))
     assert "dex_retargeting" not in out["methods"]
     assert "dex_retargeting" in out["peers_skipped"]
+    with pytest.raises(ModelError, match="--dex-urdf .*missing.urdf: (no LEAP URDF|dex-retargeting is not installed)"):
+        B.run(methods=("direct",), dex_urdf=tmp_path / "missing.urdf")
+
+
+def test_a_urdf_that_is_not_the_leap_hand_is_a_model_error(tmp_path) -> None:
+    pytest.importorskip("dex_retargeting", reason="dex-retargeting not installed (the `bench` extra)")
+    from pathlib import Path
+
+    ours = Path(__file__).resolve().parents[1] / "retarget" / "models" / "leap_hand_right.urdf"  # (other link names)
+    with pytest.raises(ModelError, match="cannot build the LEAP vector retargeter from it"):
+        dex_peer.DexVectorRetargeter(ours)
+    junk = tmp_path / "junk.urdf"
+    junk.write_text("not xml")
+    with pytest.raises(ModelError, match="cannot build"):
+        dex_peer.DexVectorRetargeter(junk)

@@ -123,6 +123,43 @@ def test_a_rebase_on_a_sample_without_a_finite_anchor_is_refused_and_the_next_on
     assert np.isfinite(rebase.command(traj.sample(8)).q).all()
 
 
+def test_cli_file_errors_are_named_before_anything_is_written(tmp_path, capsys) -> None:
+    """Wrong kinds of input file and output paths that cannot be written: a typed error each (exit 2), and the
+    inputs are never overwritten."""
+    from tools.cli import main
+
+    g = tmp_path / "g.npz"
+    assert main(["glove", "synth", "--seconds", "0.2", "--output", str(g)]) == 0
+    before = g.read_bytes()
+    np.save(tmp_path / "a.npy", np.zeros((3, 20)))
+    (tmp_path / "text.npz").write_text("hello")
+    with np.load(g) as z:
+        d = dict(z)
+    np.savez(tmp_path / "strt.npz", **(d | {"t": np.array(["x"] * len(d["t"]))}))
+    (tmp_path / "folder.npz").mkdir()
+    cases = {
+        ("retarget", "--input", str(tmp_path / "a.npy"), "--output", str(tmp_path / "q.npz")): "a single .npy array",
+        ("retarget", "--input", str(tmp_path / "text.npz"), "--output", str(tmp_path / "q.npz")): "no zip header",
+        ("retarget", "--input", str(tmp_path / "strt.npz"), "--output", str(tmp_path / "q.npz")): "real numbers",
+        ("retarget", "--input", str(tmp_path), "--output", str(tmp_path / "q.npz")): "is a folder",
+        ("retarget", "--input", str(g), "--output", str(g)): "is the input",
+        ("retarget", "--input", str(g), "--output", str(tmp_path / "q")): "is an .npz file (e.g.",
+        ("retarget", "--input", str(g), "--output", str(tmp_path / "folder.npz")): "is a folder: give a file",
+        ("retarget", "--input", str(g), "--output", str(g / "q.npz")): "is a file, not a folder",
+        ("glove", "synth", "--output", str(tmp_path / "folder.npz")): "is a folder: give a file",
+        ("glove", "synth", "--seconds", "nan", "--output", str(tmp_path / "s.npz")): "--seconds must be from 1/120",
+        ("glove", "synth", "--seed", "-1", "--output", str(tmp_path / "s.npz")): "--seed must be >= 0",
+        ("calibrate", "fit", "--open", str(g), "--half", str(g), "--closed", str(g), "--output", str(g)): "captures",
+        ("bench", "retarget", "--no-peer", "--json", str(tmp_path / "folder.npz")): "is a folder: give a file",
+    }
+    for argv, words in cases.items():
+        assert main(list(argv)) == 2, argv
+        err = capsys.readouterr().err
+        assert words in err, (argv, err)
+    assert g.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "folder.npz", "g.npz", "strt.npz", "text.npz"]
+
+
 def test_rebase(cal, hand) -> None:
     r = HybridRetargeter(cal, hand)
     rebase = DeltaRebase(r)

@@ -29,9 +29,12 @@ def read_baseline(arg: str | None, bench: str, keys: Iterable[str]) -> dict[str,
     if arg is None:
         return None
     path = baseline_path(arg, bench)
-    again = f"run `whirl bench {bench} --save{' ' + arg if arg else ''}` first"
     if not path.is_file():
-        raise WhirlError(f"no baseline to compare with at {path}; {again}")
+        what = "a folder" if path.is_dir() else "no baseline"
+        raise WhirlError(
+            f"{what} to compare with at {path}; run `whirl bench {bench} --save{' ' + arg if arg else ''}` first"
+        )
+    again = f"give a file that `whirl bench {bench} --save` wrote"  # (not --save there: it would overwrite this one)
     try:
         raw = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -52,10 +55,10 @@ def stamp(result: dict[str, Any]) -> dict[str, Any]:
 
 def write_json(result: dict[str, Any], path: str | Path) -> Path:
     """A bench result as JSON at `path` (its folder made as needed) -> the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
-    return path
+    from retarget.atomic import atomic_write
+
+    data = (json.dumps(result, indent=2) + "\n").encode()
+    return atomic_write(Path(path), lambda f: f.write(data))
 
 
 def save_baseline(result: dict[str, Any], arg: str, bench: str) -> Path:

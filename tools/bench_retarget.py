@@ -24,7 +24,7 @@ from calibration.calibration import Calibration
 from retarget import METHODS, kernels, make_retargeter
 from retarget.base import Retargeter
 from retarget.convention import ERGO_INDEX_OF_JOINT, Q_MAX, Q_MIN
-from retarget.errors import InvalidInputError
+from retarget.errors import InvalidInputError, ModelError
 from retarget.glove import GloveTrajectory
 from retarget.hybrid import HybridRetargeter
 from retarget.leap_model import LeapHandModel
@@ -115,6 +115,11 @@ def run(
 
     `unit_ablation` adds `hybrid_m`: the hybrid with its thumb residual in metres instead of centimetres
     (the same paper weights read in the other unit), to show what the unit choice does."""
+    if peer and dex_urdf is not None:  # (a peer asked for by name is not skipped quietly: checked before the run)
+        from tools import dex_peer
+
+        if (reason := dex_peer.unavailable_reason(Path(dex_urdf))) is not None:
+            raise ModelError(f"--dex-urdf {dex_urdf}: {reason}")
     hand = LeapHandModel()
     calibration = Calibration.nominal()
     out: dict[str, Any] = {}

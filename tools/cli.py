@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from retarget import METHODS
+from retarget.atomic import atomic_write, check_output_file
 from retarget.errors import WhirlError
 from tools.baseline import read_baseline
 from tools.worker_pool import Terminated
@@ -27,9 +29,16 @@ def _cmd_retarget(a: argparse.Namespace) -> int:
     from retarget import make_retargeter
     from retarget.glove import GloveTrajectory
 
+    out = Path(a.output)
+    if out.suffix != ".npz":
+        raise WhirlError(f"--output {out}: a retargeted trajectory is an .npz file (e.g. {out.with_suffix('.npz')})")
+    if out.resolve() == Path(a.input).resolve():
+        raise WhirlError(f"--output {out} is the input: give another file (the glove recording would be replaced)")
+    check_output_file(out)
     traj = GloveTrajectory.load(a.input)
     cal = Calibration.load(a.calibration) if a.calibration else Calibration.nominal()
     r = make_retargeter(a.method, cal)
+    r.warm_up()  # (the kernels' first-call compile is not the retargeter's rate)
     n = len(traj)
     q = np.zeros((n, 16))
     ok = np.zeros(n, dtype=bool)
@@ -38,9 +47,7 @@ def _cmd_retarget(a: argparse.Namespace) -> int:
         res = r.retarget(s)
         q[i], ok[i] = res.q, res.ok
     dt = time.perf_counter() - t0
-    out = Path(a.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, q=q, ok=ok, t=traj.t)
+    atomic_write(out, lambda f: np.savez(f, q=q, ok=ok, t=traj.t))
     print(f"{a.method}: {n} frames in {dt:.2f} s ({n / dt:,.0f} frames/s), {int((~ok).sum())} refused -> {out}")
     return 0
 
@@ -49,6 +56,10 @@ def _cmd_calibrate_fit(a: argparse.Namespace) -> int:
     from calibration.fit import fit_calibration
     from retarget.glove import GloveTrajectory
 
+    out = Path(a.output)
+    if any(out.resolve() == Path(getattr(a, p)).resolve() for p in ("open", "half", "closed")):
+        raise WhirlError(f"--output {out} is one of the captures: give another file (the capture would be replaced)")
+    check_output_file(out)
     captures = {p: GloveTrajectory.load(getattr(a, p)) for p in ("open", "half", "closed")}
     cal, report = fit_calibration(captures, operator=a.operator)
     print(report.format())
@@ -334,6 +345,10 @@ def _cmd_bench_learner(a: argparse.Namespace) -> int:
 def _cmd_glove_synth(a: argparse.Namespace) -> int:
     from retarget.synthetic_glove import HumanHand, SyntheticGlove
 
+    if not (math.isfinite(a.seconds) and a.seconds >= 1.0 / 120.0 and a.seconds <= 3600.0):
+        raise WhirlError(f"--seconds must be from 1/120 (one frame at 120 Hz) to 3600, got {a.seconds}")
+    if a.seed < 0:
+        raise WhirlError(f"--seed must be >= 0, got {a.seed}")
     glove = SyntheticGlove(HumanHand().scaled(a.hand_scale), seed=a.seed)
     traj = glove.demo(a.seconds) if a.motion == "demo" else glove.hold(a.motion, a.seconds)
     print(f"{a.motion}: {len(traj)} frames -> {traj.save(a.output)}")
@@ -836,11 +851,16 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("glove", help="glove utilities")
     gsub = g.add_subparsers(dest="glove_command", required=True)
     gs = gsub.add_parser("synth", help="write a synthetic glove trajectory")
-    gs.add_argument("--motion", default="demo", choices=["demo", "open", "half", "closed", "power", "pinch"])
-    gs.add_argument("--seconds", type=float, default=20.0)
-    gs.add_argument("--seed", type=int, default=0)
-    gs.add_argument("--hand-scale", type=float, default=1.0)
-    gs.add_argument("--output", required=True)
+    gs.add_argument(
+        "--motion",
+        default="demo",
+        choices=["demo", "open", "half", "closed", "power", "pinch"],
+        help="demo: a scripted sequence of postures with tremor; the others hold that posture (calibration captures)",
+    )
+    gs.add_argument("--seconds", type=float, default=20.0, help="length at 120 Hz (1/120 to 3600)")
+    gs.add_argument("--seed", type=int, default=0, help="the tremor and sensor noise (>= 0)")
+    gs.add_argument("--hand-scale", type=float, default=1.0, help="the synthetic operator's hand size (1: nominal)")
+    gs.add_argument("--output", required=True, help="the .npz file to write")
     gs.set_defaults(func=_cmd_glove_synth)
     return p
 
@@ -854,9 +874,18 @@ def _baseline_args(p: argparse.ArgumentParser, bench: str) -> None:
     )
 
 
+def _check_result_paths(a: argparse.Namespace) -> None:
+    """A bench's --json and --save files, checked before it runs (not after minutes of it)."""
+    if isinstance(getattr(a, "json", None), str):
+        check_output_file(Path(a.json))
+    if getattr(a, "save", None):
+        check_output_file(Path(a.save))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        _check_result_paths(args)
         return int(args.func(args))
     except WhirlError as exc:
         print(f"whirl: error: {exc}", file=sys.stderr)

@@ -74,7 +74,13 @@ class DexVectorRetargeter(Retargeter):
             "huber_delta": huber_delta,
             "low_pass_alpha": -1.0,  # outside [0, 1]: no filter
         }
-        self._dex = RetargetingConfig.from_dict(cfg).build()
+        try:
+            self._dex = RetargetingConfig.from_dict(cfg).build()
+        except Exception as exc:  # (the URDF parser and the optimiser's set-up raise what they raise)
+            raise ModelError(
+                f"{urdf}: dex-retargeting cannot build the LEAP vector retargeter from it ({type(exc).__name__}: "
+                f"{exc}); it needs the right LEAP hand URDF, links palm_lower and {', '.join(TASK_LINKS)}"
+            ) from exc
         names = list(self._dex.joint_names)
         try:
             self._to_ours = np.array([names.index(str(k)) for k in range(16)])
