@@ -87,7 +87,7 @@ class Calibration:
     def load(cls, path: str | Path) -> Calibration:
         path = Path(path)
         if not path.is_file():
-            raise CalibrationFileError(f"calibration file not found: {path}")
+            raise CalibrationFileError(f"calibration file {'is a folder' if path.is_dir() else 'not found'}: {path}")
         try:
             doc = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError) as exc:

@@ -890,6 +890,9 @@ def main(argv: list[str] | None = None) -> int:
     except WhirlError as exc:
         print(f"whirl: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # (Ctrl-C outside a loop that handles it, e.g. while a command starts up)
+        print("whirl: interrupted", file=sys.stderr)
+        return 128 + int(signal.SIGINT)
     except Terminated:  # (an experiment's SIGTERM: already cleaned up and logged)
         print("whirl: terminated (SIGTERM)", file=sys.stderr)
         return 128 + int(signal.SIGTERM)
