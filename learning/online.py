@@ -79,6 +79,11 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     for name in ("config.json", "synergy.npz", "prior.pt"):
         if not (run / name).is_file():
             raise ConfigError(f"{run} is not a whirl run folder: no {name} (make one with `whirl train`)")
+    if not (run / "agent.pt").is_file():  # (an untrained residual would act, looking like the run)
+        raise ConfigError(
+            f"{run} has no agent.pt: its training stopped before the first checkpoint; continue it with "
+            "`whirl train ... --resume` (or restore the file)"
+        )
     try:
         meta = json.loads((run / "config.json").read_text())
         method = meta["method"]
@@ -94,8 +99,7 @@ def load_run(run_dir: str | Path) -> tuple[WhirlAgent, dict[str, Any]]:
     images = run_images(meta, run) or ImageConfig()
     config = dataclasses.replace(method_config(method), bf16=native_bf16(), images=images)
     agent = WhirlAgent(config, obs_dim, synergy, prior)
-    if (run / "agent.pt").is_file():
-        agent.load(run / "agent.pt")
+    agent.load(run / "agent.pt")
     return agent, meta
 
 
@@ -213,8 +217,8 @@ class OnlineLearner(LoopSink):
         if seed_replay:  # the run's demonstrations seed the demo buffer, as offline (paper app:protocol)
             demos = meta.get("demos") or meta.get("sessions") or []
             files = session_files(demos) if demos else []
-            if files:
-                batch = load_transitions(files)
+            if files:  # (the episodes `whirl train` kept: of sessions recorded as demonstrations, the successes)
+                batch = load_transitions(files, meta.get("demo_outcomes"))
                 self.replay.add_transitions(
                     batch, demo=True, prior=self.agent.prior,
                     carry=arm_carry(cfg.residual, cfg.method.learn_residual),

@@ -442,6 +442,22 @@ def test_ladder_cli_observations_and_horizon(tmp_path: Path, monkeypatch: pytest
         assert re.search(message, capsys.readouterr().err), bad
 
 
+def test_quick_fills_only_the_budget_flags_not_given(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from tools.cli import main
+
+    seen = _captured_ladder_configs(monkeypatch)
+    argv = ["experiment", "ladder", "--quick", "--output", str(tmp_path)]
+    main(argv)
+    c = seen[-1]
+    assert (c.seeds, c.demos, c.prior_steps, c.steps, c.eval_episodes, c.horizon) == (1, 2, 64, 60, 2, 100)
+    main([*argv, "--horizon", "50", "--eval-episodes", "1", "--seeds", "2", "--steps", "30"])
+    c = seen[-1]
+    assert (c.seeds, c.demos, c.prior_steps, c.steps, c.eval_episodes, c.horizon) == (2, 2, 64, 30, 1, 50)
+    main(argv[:2] + argv[3:])  # (no --quick: the config's defaults)
+    c = seen[-1]
+    assert (c.seeds, c.prior_steps, c.steps, c.horizon) == (3, 2000, 8000, None)
+
+
 def test_progress_reads_the_session_episode_log(capsys) -> None:  # type: ignore[no-untyped-def]
     from types import SimpleNamespace
 

@@ -72,6 +72,62 @@ def test_prior_measures_the_sessions_task_positions(sessions, tmp_path, monkeypa
     # teleop --policy without --task drives the run's own task (pick_cube's observations would be refused: 43 != 47)
     assert main(["teleop", "--policy", str(run), "--duration", "0.3"]) == 0
     assert len(reads) == len(set(reads)) == len(list(lh.glob("*.mcap")))  # each session's metadata read once
+    # sessions of two tasks: one basis of their hand postures (shared across tasks), but no prior or run
+    assert main(["synergies", "fit", "--sessions", str(sessions), str(lh), "--output", str(tmp_path / "W.npz")]) == 0
+    from retarget.errors import ConfigError
+    from teleop.record.reader import load_transitions
+
+    with pytest.raises(ConfigError, match=r"recorded on several tasks \(pick_cube: .*; long_horizon: .*one task"):
+        train([str(sessions), str(lh)], None, "bc", 1, str(tmp_path / "mixed"))
+    assert not (tmp_path / "mixed").exists()
+    with pytest.raises(InvalidInputError, match=r"observations differ in size \(.* 43 entries, .* 47 entries\)"):
+        load_transitions([sessions, lh])
+
+
+def test_a_resume_keeps_the_runs_settings_and_refuses_others(sessions, tmp_path, capsys) -> None:
+    """A resume with another prior setting or seed is refused before anything is written; one with nothing left
+    to train says so and leaves the run as it was; a checkpoint without its prior is not trained on another."""
+    from retarget.errors import ConfigError
+
+    run = tmp_path / "run"
+    train([str(sessions)], None, "residual_rl", 4, str(run), prior_steps=5, log_every=2)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["learner"]["prior"]["steps"] == 5  # (the prior as fitted)
+    assert all(p.startswith("/") for p in cfg["sessions"])  # (absolute: read again from other folders)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(ConfigError, match=r"other settings .*learner.prior.chunk 10 -> 5"):
+        train([str(sessions)], None, "residual_rl", 8, str(run), resume=True, prior_chunk=5)
+    with pytest.raises(ConfigError, match=r"other settings .*learner.seed 0 -> 3"):
+        train([str(sessions)], None, "residual_rl", 8, str(run), resume=True, seed=3)
+    out = train([str(sessions)], None, "residual_rl", 4, str(run), resume=True)
+    assert out["trained"] == 0 and out["steps"] == 4 and "nothing to train" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # (nothing rewritten)
+    out = train([str(sessions)], None, "residual_rl", 6, str(run), resume=True, prior_steps=50, log_every=2)
+    assert out["trained"] == 2 and json.loads((run / "config.json").read_text())["learner"]["prior"]["steps"] == 5
+    (run / "prior.pt").unlink()
+    with pytest.raises(ConfigError, match="has agent.pt but no prior.pt"):
+        train([str(sessions)], None, "residual_rl", 8, str(run), resume=True)
+    with pytest.raises(ConfigError, match="is a file: a run is a folder"):
+        train([str(sessions)], None, "bc", 1, str(run / "config.json"))
+
+
+def test_a_start_that_fails_leaves_nothing_that_blocks_the_next(sessions, tmp_path) -> None:
+    from learning.online import load_run
+    from retarget.errors import ConfigError
+
+    run = tmp_path / "run"
+    with pytest.raises(ConfigError, match="chunk"):
+        train([str(sessions)], None, "whirl", 2, str(run), prior_chunk=0)
+    with pytest.raises(ConfigError, match="--prior-steps must be >= 1"):
+        train([str(sessions)], None, "whirl", 2, str(run), prior_steps=0)
+    assert not run.exists()
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"method": "whirl"}))  # (a start that died before its prior)
+    train([str(sessions)], None, "whirl", 2, str(run), prior_steps=3)
+    assert load_run(run)[0].updates == 2
+    (run / "agent.pt").unlink()
+    with pytest.raises(ConfigError, match="has no agent.pt: its training stopped before the first checkpoint"):
+        load_run(run)
 
 
 def test_prior_hide_from_the_command_line(sessions, tmp_path) -> None:

@@ -377,19 +377,21 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
     from learning.precision import resolve_bf16
     from tools.experiment import LadderConfig, quick, run_ladder
 
+    budget = {  # the flags given (None: not given; --quick fills those, the config's defaults the rest)
+        k: v for k, v in (("seeds", a.seeds), ("steps", a.steps), ("demos", a.demos), ("prior_steps", a.prior_steps),
+                          ("eval_episodes", a.eval_episodes), ("horizon", a.horizon)) if v is not None
+    }  # fmt: skip
     cfg = LadderConfig(
-        task=a.task, seeds=a.seeds, steps=a.steps, demos=a.demos, prior_steps=a.prior_steps,
-        eval_episodes=a.eval_episodes, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
+        task=a.task, **budget, ablations=a.ablations, jobs=a.jobs, first_seed=a.first_seed,
         methods=tuple(a.methods) if a.methods else None, bf16=resolve_bf16("fp32" if a.fp32 else a.precision),
         alpha_arm=a.alpha_arm, alpha_hand=a.alpha_hand, penalty_anneal=a.penalty_anneal,
         penalty_anneal_start=a.penalty_anneal_start, arm_scale=a.arm_scale,
         arm_mode=a.arm_mode, carry_keep=a.carry_keep, prior_relative=a.prior_targets == "flange",
         prior_objects=a.prior_objects, object_mass_scale=a.object_mass, updates_per_step=a.updates_per_step,
         cameras=_cameras_arg(a.cameras), task_state=not a.no_task_state, prior_hide=_cameras_arg(a.prior_hide),
-        horizon=a.horizon,
     )  # fmt: skip
     if a.quick:
-        cfg = quick(cfg)
+        cfg = quick(cfg, keep=frozenset(budget))
     report = run_ladder(cfg, a.output, command=["whirl", *sys.argv[1:]])
     print((Path(a.output) / "report.md").read_text())
     return 0 if report["success"] else 1
@@ -700,12 +702,14 @@ def build_parser() -> argparse.ArgumentParser:
     exsub = ex.add_subparsers(dest="experiment_command", required=True)
     la = exsub.add_parser("ladder", help="bc -> resfit -> residual_rl -> whirl on several seeds, then the report")
     la.add_argument("--task", choices=list(SIMULATED_TASKS), default="pick_cube")
-    la.add_argument("--seeds", type=int, default=3)
+    la.add_argument("--seeds", type=int, help="default 3 (--quick: 1)")
     la.add_argument("--first-seed", type=int, default=0)
-    la.add_argument("--steps", type=int, default=8000, help="online transitions per (seed, method)")
-    la.add_argument("--demos", type=int, help="per seed (default: 20; drawer 15: with 20 its prior is perfect)")
-    la.add_argument("--prior-steps", type=int, default=2000)
-    la.add_argument("--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (drawer)")
+    la.add_argument("--steps", type=int, help="online transitions per (seed, method); default 8000 (--quick: 60)")
+    la.add_argument(
+        "--demos", type=int, help="per seed (default: 20; drawer 15: with 20 its prior is perfect; --quick: 2)"
+    )
+    la.add_argument("--prior-steps", type=int, help="default 2000 (--quick: 64)")
+    la.add_argument("--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (drawer); --quick: 2")
     la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")
     la.add_argument(
         "--updates-per-step", type=int, default=1, metavar="U",
@@ -768,7 +772,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--horizon", type=int, metavar="STEPS",
         help="training and evaluation episodes' length in 20 Hz steps (default: the task's, e.g. pick_cube 300)",
     )  # fmt: skip
-    la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test)")
+    la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test) for the budget flags not given")
     la.add_argument("--output", required=True)
     la.set_defaults(func=_cmd_experiment_ladder)
     dg = exsub.add_parser("diagnose", help="a ladder's critics: which way do they push each residual? (diagnose.json)")

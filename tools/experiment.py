@@ -252,12 +252,22 @@ class LadderConfig:
         return tuple(range(self.first_seed, self.first_seed + self.seeds))
 
 
-def quick(config: LadderConfig) -> LadderConfig:
+QUICK: dict[str, Any] = {
+    "seeds": 1,
+    "demos": 2,
+    "prior_steps": 64,
+    "steps": 60,
+    "eval_episodes": 2,
+    "min_rows": 32,
+    "horizon": 100,
+}
+
+
+def quick(config: LadderConfig, keep: frozenset[str] = frozenset()) -> LadderConfig:
     """A tiny budget for CI smoke tests: one seed, 2 demos, 64 prior steps, 60 online steps (one training episode),
-    2 evaluations, training and evaluation episodes of 100 steps (the cells still run in `config.jobs` workers)."""
-    return dataclasses.replace(
-        config, seeds=1, demos=2, prior_steps=64, steps=60, eval_episodes=2, min_rows=32, horizon=100
-    )
+    2 evaluations, training and evaluation episodes of 100 steps (the cells still run in `config.jobs` workers);
+    the fields in `keep` (the flags a user gave) stay as they are."""
+    return dataclasses.replace(config, **{k: v for k, v in QUICK.items() if k not in keep})
 
 
 # -- the work of one seed / one cell (run in worker processes) ---------------------------------------------

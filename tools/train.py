@@ -16,7 +16,9 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
@@ -27,9 +29,11 @@ from learning.online import run_images
 from learning.precision import resolve_bf16
 from learning.prior import BehaviourPrior, fit_prior
 from learning.replay import Replay
-from learning.synergy import SynergyBasis, fit_synergies
+from learning.synergy import SynergyBasis, fit_synergies, fit_synergies_from_postures
 from learning.tensorboard import ScalarWriter
+from retarget.atomic import check_output_file
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
+from teleop.action import HAND
 from teleop.observation import TASK_STATE_POSITIONS
 from teleop.record.reader import TransitionBatch, load_transitions, session_files, session_metadata
 
@@ -49,11 +53,22 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> Transiti
     return batch
 
 
-def _sessions_task(metadata: Iterable[dict[str, Any]]) -> str | None:
-    """The one known task the sessions (their `session_metadata`) were recorded on; None for none or several."""
-    tasks = {m.get("task") for m in metadata}
-    task = tasks.pop() if len(tasks) == 1 else None
+def _sessions_task(metadata: dict[Path, dict[str, Any]]) -> str | None:
+    """The one task the sessions (file -> `session_metadata`) were recorded on, None where none is known; sessions of
+    several tasks -> ConfigError naming them (their observations mean different things)."""
+    by_task: dict[str, list[str]] = {}
+    for f, m in metadata.items():
+        if isinstance(m.get("task"), str):
+            by_task.setdefault(m["task"], []).append(f.name)
+    if len(by_task) > 1:
+        listed = "; ".join(f"{t}: {', '.join(fs[:3])}{' ...' if len(fs) > 3 else ''}" for t, fs in by_task.items())
+        raise ConfigError(f"the sessions were recorded on several tasks ({listed}): train on one task's sessions")
+    task = next(iter(by_task), None)
     return task if task in TASK_STATE_POSITIONS else None
+
+
+def _metadata(paths: Iterable[str | Path]) -> dict[Path, dict[str, Any]]:
+    return {Path(f): session_metadata(f) for f in session_files(list(paths))}
 
 
 def _task_objects(task: str | None, prior: PriorConfig) -> PriorConfig:
@@ -62,9 +77,28 @@ def _task_objects(task: str | None, prior: PriorConfig) -> PriorConfig:
 
 
 def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
-    basis = fit_synergies(_load(sessions), k)
+    """The basis of the hand postures of every session, of any task (the basis is shared across tasks: each file
+    is read on its own, so sessions whose observations differ still pool their postures)."""
+    check_output_file(Path(output))
+    files = session_files(sessions)
+    if not files:
+        raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
+    batches = [load_transitions(f) for f in files]
+    batch = _report_incomplete(batches)
+    basis = fit_synergies_from_postures(batch[:, HAND], k)
     basis.save(output)
     return basis
+
+
+def _report_incomplete(batches: list[TransitionBatch]) -> NDArray[np.float64]:
+    """The batches' executed actions (N, 22), warning about the files read in part; none -> InvalidInputError."""
+    for b in batches:
+        for f in b.incomplete:
+            print(f"warning: {f} is truncated or damaged; its readable part is used", file=sys.stderr)
+    actions = [b.action for b in batches if len(b)]
+    if not actions:
+        raise InvalidInputError(f"no transitions in {len(batches)} session file(s)")
+    return np.concatenate(actions)
 
 
 def train_prior(
@@ -78,7 +112,8 @@ def train_prior(
 ) -> tuple[BehaviourPrior, list[float]]:
     """`cameras`: the prior also sees these recorded camera streams (`learning.images`); `hide`: observation groups
     it does not see (`PriorConfig.hide`); `chunk`: its chunk length H (None: 10)."""
-    cfg = _task_objects(_sessions_task(map(session_metadata, session_files(sessions))), LearnerConfig().prior)
+    check_output_file(Path(output))
+    cfg = _task_objects(_sessions_task(_metadata(sessions)), LearnerConfig().prior)
     cfg = dataclasses.replace(cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide))
     if steps is not None:
         cfg = dataclasses.replace(cfg, steps=steps)
@@ -90,22 +125,64 @@ def train_prior(
     return prior, losses
 
 
-def _check_run_folder(run: Path, method: str, resume: bool) -> None:
-    """A folder that holds a run is continued (`resume`, the same method) and never overwritten."""
+def _held_run(run: Path, method: str, resume: bool) -> dict[str, Any] | None:
+    """The config.json of the run `run` holds (None: none, or a start that failed before its prior was fitted). A run
+    is continued (`resume`, the same method) and never overwritten."""
+    if run.exists() and not run.is_dir():
+        raise ConfigError(f"--output {run} is a file: a run is a folder; give another --output")
     path = run / "config.json"
     if not path.is_file():
-        return
+        if resume:
+            print(f"note: {run} holds no run to resume: a new one starts there", file=sys.stderr)
+        return None
     try:
-        held = json.loads(path.read_text())["method"]
+        held = json.loads(path.read_text())
+        held_method = held["method"]
     except (OSError, ValueError, KeyError, TypeError):
         raise ConfigError(f"{path} is unreadable: not a `whirl train` run to continue; give another --output") from None
+    if not (run / "prior.pt").is_file() and not (run / "agent.pt").is_file():
+        return None  # (nothing was trained: config.json of a start that failed; started again from nothing)
     if not resume:
         raise ConfigError(
-            f"{run} already holds a {held} run: --resume continues it, another --output starts a new one "
+            f"{run} already holds a {held_method} run: --resume continues it, another --output starts a new one "
             "(a run is never overwritten)"
         )
-    if held != method:
-        raise ConfigError(f"{run} holds a {held} run: --resume continues it as --method {held}, not {method}")
+    if held_method != method:
+        raise ConfigError(
+            f"{run} holds a {held_method} run: --resume continues it as --method {held_method}, not {method}"
+        )
+    for name in ("prior.pt", "synergy.npz"):
+        if (run / "agent.pt").is_file() and not (run / name).is_file():
+            raise ConfigError(
+                f"{run} has agent.pt but no {name}: the checkpoint's residual was trained on the run's own; restore "
+                "it, or train a new run in another --output"
+            )
+    return held
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out |= _flat(v, f"{prefix}.{k}" if prefix else str(k))
+    return out
+
+
+def _check_resumed_settings(run: Path, held: dict[str, Any], resolved: dict[str, Any]) -> None:
+    """A resumed run keeps what it was trained with: the task and every learner setting but the precision (which
+    changes the arithmetic, not the model; "auto" resolves per CPU) and the prior's fitting steps (it is loaded);
+    the sessions may be others (more data)."""
+    was = _flat({"task": held.get("task"), "learner": held.get("learner")})
+    now = _flat(json.loads(json.dumps({"task": resolved["task"], "learner": resolved["learner"]})))  # (as stored)
+    ignored = ("learner.bf16", "learner.prior.steps")  # (the prior is loaded, not fitted again, on a resume)
+    diff = [k for k in sorted(set(was) | set(now)) if k not in ignored and was.get(k) != now.get(k)]
+    if diff:
+        shown = ", ".join(f"{k} {was.get(k)!r} -> {now.get(k)!r}" for k in diff[:6]) + (" ..." if len(diff) > 6 else "")
+        raise ConfigError(
+            f"{run} was trained with other settings than this resume gives ({shown}): resume it with the same "
+            "sessions' task and flags, or train a new run in another --output"
+        )
 
 
 def train(
@@ -133,59 +210,75 @@ def train(
     observation groups the prior does not see (`PriorConfig.hide`); `prior_chunk`: its chunk length H (None: 10)."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
+    if prior_steps is not None and prior_steps < 1:
+        raise ConfigError(f"--prior-steps must be >= 1, got {prior_steps}")
     run = Path(output)
-    _check_run_folder(run, method, resume)
+    held = _held_run(run, method, resume)
     torch.manual_seed(seed)
-    run.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(
         method_config(method), seed=seed, bf16=resolve_bf16(precision),
         images=ImageConfig(cameras=tuple(cameras), pool=image_pool),
     )  # fmt: skip
-    if resume:
+    if held is not None:
         config = dataclasses.replace(config, images=_run_images(run, config.images))
     only_successes: tuple[str, ...] | None = None
-    meta: dict[Path, dict[str, Any]] = {}  # (each file's metadata read once)
+    meta = {f.resolve(): m for f, m in _metadata(sessions).items()}  # (each file's metadata read once)
+    if not meta:
+        raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
+    session_list = [str(f) for f in meta]  # (absolute: the run is read from other folders, `whirl teleop --learn`)
+    demo_list = [str(Path(f).resolve()) for f in session_files(demos)] if demos else None
     if not demos:
-        files = session_files(sessions)
-        meta = {Path(f): session_metadata(f) for f in files}
-        marked = [f for f in files if meta[Path(f)].get("kind") == "demonstration"]
+        marked = [f for f in session_list if meta[Path(f)].get("kind") == "demonstration"]
         if marked:
-            demos = [str(f) for f in marked]
-            rest = [str(f) for f in files if f not in marked]
-            sessions = rest or demos
+            demo_list = marked
+            session_list = [f for f in session_list if f not in marked] or marked
             only_successes = ("success",)
-    data = _load(sessions)
-    demo_batch = _load(demos, only_successes) if demos else data
-    task_meta = (meta[Path(f)] if Path(f) in meta else session_metadata(f) for f in session_files(demos or sessions))
-    task = _sessions_task(task_meta)
+    task = _sessions_task(meta | (_metadata(demo_list) if demo_list else {}))
     prior_cfg = dataclasses.replace(_task_objects(task, config.prior), images=config.images, hide=tuple(prior_hide))
     if prior_chunk is not None:
         prior_cfg = dataclasses.replace(prior_cfg, chunk=prior_chunk)
+    if prior_steps is not None:
+        prior_cfg = dataclasses.replace(prior_cfg, steps=prior_steps)
     config = dataclasses.replace(config, prior=prior_cfg)
+    data = _load(session_list)
+    demo_batch = _load(demo_list, only_successes) if demo_list else data
     img = config.images
     data_images = transition_images(data, img) if img.enabled else None  # (the prior's and the encoder's)
     demo_images = data_images if demo_batch is data or not img.enabled else transition_images(demo_batch, img)
+    learner = dataclasses.asdict(config)
     resolved = {
-        "method": method, "task": task, "sessions": sessions, "demos": demos, "learner": dataclasses.asdict(config)
+        "method": method, "task": task, "sessions": session_list, "demos": demo_list,
+        "demo_outcomes": list(only_successes) if only_successes else None, "learner": learner,
     }  # fmt: skip
-    write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"
-    if resume and syn_path.is_file() and prior_path.is_file():
+    if held is not None:
+        _check_resumed_settings(run, held, resolved)
+        learner["prior"]["steps"] = (held.get("learner") or {}).get("prior", {}).get("steps")  # (the loaded prior's)
+    if held is not None and syn_path.is_file() and prior_path.is_file():
         synergy, prior = SynergyBasis.load(syn_path), BehaviourPrior.load(prior_path)
+        if prior.obs_dim != data.obs.shape[1]:
+            raise ConfigError(
+                f"{run}'s prior sees {prior.obs_dim} observation entries, these sessions give {data.obs.shape[1]}: "
+                "resume it with sessions like the ones it was trained on"
+            )
     else:
+        run.mkdir(parents=True, exist_ok=True)
         synergy = fit_synergies(demo_batch, config.residual.synergies)
-        synergy.save(syn_path)
-        pcfg = config.prior if prior_steps is None else dataclasses.replace(config.prior, steps=prior_steps)
-        prior = fit_prior(demo_batch, pcfg, seed, demo_images)[0]
+        prior = fit_prior(demo_batch, config.prior, seed, demo_images)[0]
+        synergy.save(syn_path)  # (the prior last: a run is a folder with one, `_held_run`)
         prior.save(prior_path)
     agent = WhirlAgent(config, data.obs.shape[1], synergy, prior)
     start = 0
-    if resume and ckpt.is_file():
+    if held is not None and ckpt.is_file():
         try:
             agent.load(ckpt)  # (saves are atomic: only outside hands truncate one)
         except CheckpointError as e:
             raise e.with_hint("delete it to train the run afresh, or resume from a copy of it") from e
         start = agent.updates  # the checkpoint is the one record of progress (progress.json is for people)
+        if start >= steps:
+            print(f"note: {run} has {start} updates already (--steps {steps}): nothing to train", file=sys.stderr)
+            return {"run": str(run), "steps": start, "trained": 0, "transitions": len(data)}
+    write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
     _trim_metrics(run / "metrics.jsonl", start)
     replay = Replay(
         config.replay, data.obs.shape[1], config.method.use_interventions, img.shape if img.enabled else None
@@ -226,7 +319,8 @@ def train(
     if demo_batch is not data:
         dropped["demonstrations"] = demo_batch.non_finite
     out: dict[str, Any] = {
-        "run": str(run), "steps": steps, "transitions": len(data), "last": last, "dropped_non_finite": dropped,
+        "run": str(run), "steps": steps, "trained": steps - start, "transitions": len(data), "last": last,
+        "dropped_non_finite": dropped,
         "incomplete_sessions": sorted(set(data.incomplete) | set(demo_batch.incomplete)),
     }  # fmt: skip
     if img.enabled:

@@ -19,7 +19,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
-from retarget.errors import WhirlError
+from retarget.errors import InvalidInputError, WhirlError
 from teleop.record import schema as S
 from teleop.record.scan import Records, ScanReport, scan
 
@@ -216,6 +216,7 @@ def load_transitions(
     incomplete: list[str] = []
     episodes: list[tuple[str, int]] = []
     nan22 = np.full(22, np.nan)
+    dims: dict[int, str] = {}  # observation size -> the first file that has it (one batch needs one size)
     for path in session_files(paths):
         s = read_session(path, topics=[S.TRANSITION.topic, S.EPISODE.topic, S.EVENT.topic])
         if not s.report.ok:
@@ -227,6 +228,14 @@ def load_transitions(
             if keep is not None and tr["episode"] not in keep:
                 continue
             by_ep.setdefault(tr["episode"], []).append(tr)
+        for n in {len(tr["obs"]) for recs in by_ep.values() for tr in recs}:
+            dims.setdefault(n, str(path))
+        if len(dims) > 1:
+            listed = ", ".join(f"{f} {n} entries" for n, f in dims.items())
+            raise InvalidInputError(
+                f"the sessions' observations differ in size ({listed}): one batch needs sessions of one task, "
+                "all with or all without the task state (`whirl demos --no-task-state`)"
+            )
         for ep, recs in sorted(by_ep.items()):
             recs.sort(key=lambda r: r["step"])
             eid = len(episodes)
