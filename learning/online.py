@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
+from learning.checkpoint import write_text_atomic
 from learning.config import METHODS, ImageConfig, method_config
 from learning.images import FrameBuffer, transition_images
 from learning.precision import native_bf16
@@ -276,6 +277,7 @@ class OnlineLearner(LoopSink):
     def save(self) -> Path:
         path = self.policy.run_dir / "agent.pt"
         self.agent.save(path)
+        write_text_atomic(self.policy.run_dir / "progress.json", json.dumps({"step": self.agent.updates}))
         return path
 
     def _drain(self) -> None:

@@ -216,6 +216,18 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     assert "## Placebo" in (tmp_path / "report.md").read_text()
     with pytest.raises(ConfigError, match="no report.json to rewrite"):
         rewrite_report(tmp_path / "seed0")
+    # A damaged or missing cell is named and the report left as it was (it held 4 rows; it would hold fewer).
+    report_md = (tmp_path / "report.md").read_text()
+    bc_cell = tmp_path / "cells" / "bc_seed0.json"
+    kept_cell = bc_cell.read_text()
+    bc_cell.write_text('{"method": "bc"')
+    with pytest.raises(ConfigError, match="bc_seed0.json is unreadable .*redo that cell"):
+        rewrite_report(tmp_path)
+    bc_cell.unlink()
+    with pytest.raises(ConfigError, match=r"cells lacks cells the report holds \(bc_seed0\)"):
+        rewrite_report(tmp_path)
+    assert (tmp_path / "report.md").read_text() == report_md
+    bc_cell.write_text(kept_cell)
     # The prior's fit-to-fit spread: fit seed 0 is the ladder's own prior (seed 0), so it reproduces the bc cell.
     from tools.prior_spread import prior_spread
 

@@ -148,7 +148,6 @@ def test_cli_file_errors_are_named_before_anything_is_written(tmp_path, capsys) 
         ("retarget", "--input", str(g), "--output", str(g / "q.npz")): "is a file, not a folder",
         ("glove", "synth", "--output", str(tmp_path / "folder.npz")): "is a folder: give a file",
         ("glove", "synth", "--seconds", "nan", "--output", str(tmp_path / "s.npz")): "--seconds must be from 1/120",
-        ("glove", "synth", "--seed", "-1", "--output", str(tmp_path / "s.npz")): "--seed must be >= 0",
         ("calibrate", "fit", "--open", str(g), "--half", str(g), "--closed", str(g), "--output", str(g)): "captures",
         ("bench", "retarget", "--no-peer", "--json", str(tmp_path / "folder.npz")): "is a folder: give a file",
     }
@@ -156,6 +155,9 @@ def test_cli_file_errors_are_named_before_anything_is_written(tmp_path, capsys) 
         assert main(list(argv)) == 2, argv
         err = capsys.readouterr().err
         assert words in err, (argv, err)
+    with pytest.raises(SystemExit):  # (argparse: exit 2)
+        main(["glove", "synth", "--seed", "-1", "--output", str(tmp_path / "s.npz")])
+    assert "a seed is an integer >= 0, got -1" in capsys.readouterr().err
     assert g.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "folder.npz", "g.npz", "strt.npz", "text.npz"]
 

@@ -246,6 +246,10 @@ def test_whirl_demos_records_sessions_that_train_finds(tmp_path) -> None:  # typ
     assert len(files) == 1 and session_metadata(files[0])["kind"] == "demonstration"
     batch = load_transitions(files, outcomes=("success",))
     assert len(batch.episodes) >= 2 and batch.label.mean() > 0.95  # the expert drove (pedal down)
+    from teleop.record.repair import info
+
+    span = float(batch.next_t.max() - batch.t.min())  # [s] simulated
+    assert abs(info(files[0])["duration_s"] - span) < 1.0  # (the recorder's own stats on the loop's clock too)
     out = tmp_path / "run"
     rc = main(["train", "--sessions", str(tmp_path / "demos"), "--method", "bc", "--steps", "2", "--prior-steps", "5",
                "--output", str(out)])  # fmt: skip

@@ -111,6 +111,16 @@ def test_a_resume_keeps_the_runs_settings_and_refuses_others(sessions, tmp_path,
         train([str(sessions)], None, "bc", 1, str(run / "config.json"))
 
 
+def test_a_run_evaluated_on_a_task_of_other_observations_is_refused(sessions, tmp_path) -> None:
+    from retarget.errors import ConfigError
+    from tools.evaluate import evaluate_run
+
+    run = tmp_path / "run"
+    train([str(sessions)], None, "bc", 1, str(run), prior_steps=2)
+    with pytest.raises(ConfigError, match="trained on 43-entry observations; pull_drawer with its task state gives 40"):
+        evaluate_run(run, episodes=1, task="pull_drawer")
+
+
 def test_a_start_that_fails_leaves_nothing_that_blocks_the_next(sessions, tmp_path) -> None:
     from learning.online import load_run
     from retarget.errors import ConfigError
@@ -193,6 +203,11 @@ def test_train_needs_sessions(tmp_path) -> None:
         (["train", "prior", "--sessions", "S", "--output", "P", "--steps", "0"], "the prior's steps, chunk and batch"),
         (["train", "prior", "--sessions", "S", "--output", "P", "--chunk", "0"], "the prior's steps, chunk and batch"),
         (["train", "--sessions", "S", "--method", "whirl", "--steps", "-2", "--output", "R"], "steps must be >= 1"),
+        (["train", "--sessions", "S", "--method", "whirl", "--prior-steps", "0", "--output", "R"], "prior-steps must"),
+        (["demos", "--n", "-1", "--output", "R"], r"--n \(successful demonstrations\) must be >= 1, got -1"),
+        (["demos", "--n", "2", "--max-episodes", "0", "--output", "R"], "--max-episodes must be >= --n"),
+        (["train", "prior", "--sessions", "S", "--output", "S"], "is a folder: give a file path"),
+        (["synergies", "fit", "--sessions", "S", "--output", "S"], "is a folder: give a file path"),
     ],
 )
 def test_bad_counts_are_refused_before_any_work(argv, message, sessions, tmp_path, capsys) -> None:

@@ -347,8 +347,6 @@ def _cmd_glove_synth(a: argparse.Namespace) -> int:
 
     if not (math.isfinite(a.seconds) and a.seconds >= 1.0 / 120.0 and a.seconds <= 3600.0):
         raise WhirlError(f"--seconds must be from 1/120 (one frame at 120 Hz) to 3600, got {a.seconds}")
-    if a.seed < 0:
-        raise WhirlError(f"--seed must be >= 0, got {a.seed}")
     glove = SyntheticGlove(HumanHand().scaled(a.hand_scale), seed=a.seed)
     traj = glove.demo(a.seconds) if a.motion == "demo" else glove.hold(a.motion, a.seconds)
     print(f"{a.motion}: {len(traj)} frames -> {traj.save(a.output)}")
@@ -364,6 +362,17 @@ def _cmd_demos(a: argparse.Namespace) -> int:
     )  # fmt: skip
     print(json.dumps(rep.summary(), indent=2))
     return 0 if rep.successes >= a.n else 1
+
+
+def _seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators take no negative one)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, got {value}")
+    return value
 
 
 def _int_tuple(text: str) -> tuple[int, ...]:
@@ -648,7 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--steps", type=int, default=1000)
     tr.add_argument("--prior-steps", type=int, help="behaviour-prior fitting steps (default: the config's)")
     tr.add_argument("--prior-chunk", type=int, help="actions per prior prediction, H (default 10: 0.5 s at 20 Hz)")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--resume", action="store_true", help="continue the run in --output")
     tr.add_argument(
         "--precision", choices=["auto", "bf16", "fp32"], default="auto",
@@ -675,7 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     trp.add_argument("--sessions", nargs="+", required=True)
     trp.add_argument("--output", required=True)
     trp.add_argument("--steps", type=int)
-    trp.add_argument("--seed", type=int, default=0)
+    trp.add_argument("--seed", type=_seed, default=0)
     trp.add_argument("--cameras", metavar="NAMES", help="the prior also sees these recorded camera streams")
     trp.add_argument("--hide", metavar="GROUPS", help="observation groups the prior does not see, e.g. arm_dq")
     trp.add_argument("--chunk", type=int, help="actions per prior prediction, H (default 10: 0.5 s at 20 Hz)")
@@ -687,7 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--task", choices=list(SIMULATED_TASKS), default="pick_cube")
     dm.add_argument("--n", type=int, default=20, help="successful demonstrations to record")
     dm.add_argument("--max-episodes", type=int, help="give up after this many episodes (default 2n)")
-    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--seed", type=_seed, default=0)
     dm.add_argument("--output", required=True, help="folder for the session file (MCAP)")
     dm.add_argument(
         "--cameras", metavar="NAMES", help="also render and record these simulator cameras, e.g. wrist,front"
@@ -703,7 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
     la = exsub.add_parser("ladder", help="bc -> resfit -> residual_rl -> whirl on several seeds, then the report")
     la.add_argument("--task", choices=list(SIMULATED_TASKS), default="pick_cube")
     la.add_argument("--seeds", type=int, help="default 3 (--quick: 1)")
-    la.add_argument("--first-seed", type=int, default=0)
+    la.add_argument("--first-seed", type=_seed, default=0)
     la.add_argument("--steps", type=int, help="online transitions per (seed, method); default 8000 (--quick: 60)")
     la.add_argument(
         "--demos", type=int, help="per seed (default: 20; drawer 15: with 20 its prior is perfect; --quick: 2)"
@@ -833,7 +842,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = exsub.add_parser("evaluate", help="a trained run alone in the simulator: N autonomous rollouts, pedal off")
     ev.add_argument("--policy", required=True, metavar="RUN", help="a `whirl train` run folder")
     ev.add_argument("--episodes", type=int, help="rollouts (default 30; 20 for pull_drawer and long_horizon)")
-    ev.add_argument("--seed", type=int, default=0, help="the rollouts' placements")
+    ev.add_argument("--seed", type=_seed, default=0, help="the rollouts' placements")
     ev.add_argument("--task", choices=list(SIMULATED_TASKS), help="default: the task the run was trained on")
     ev.add_argument("--horizon", type=int, help="episode length in 20 Hz steps (default: the task's)")
     ev.add_argument("--json", help="write the result JSON here")
@@ -862,7 +871,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="demo: a scripted sequence of postures with tremor; the others hold that posture (calibration captures)",
     )
     gs.add_argument("--seconds", type=float, default=20.0, help="length at 120 Hz (1/120 to 3600)")
-    gs.add_argument("--seed", type=int, default=0, help="the tremor and sensor noise (>= 0)")
+    gs.add_argument("--seed", type=_seed, default=0, help="the tremor and sensor noise (>= 0)")
     gs.add_argument("--hand-scale", type=float, default=1.0, help="the synthetic operator's hand size (1: nominal)")
     gs.add_argument("--output", required=True, help="the .npz file to write")
     gs.set_defaults(func=_cmd_glove_synth)

@@ -667,7 +667,10 @@ def run_ladder(cfg: LadderConfig, output: str | Path, command: list[str] | None 
     from tools.ladder_report import _versions, write_report
 
     out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ConfigError(f"--output {out}: a file is in the way (a ladder's output is a folder)") from None
     _check_resume(cfg, out)
     _write_json(out / "config.json", dataclasses.asdict(cfg))
     t0 = time.perf_counter()

@@ -77,8 +77,14 @@ def _versions() -> dict[str, str]:
 def load_cells(out: Path) -> dict[str, dict[int, dict[str, Any]]]:
     cells: dict[str, dict[int, dict[str, Any]]] = {}
     for p in sorted((out / "cells").glob("*_seed*.json")):
-        r = json.loads(p.read_text())
-        cells.setdefault(r["method"], {})[int(r["seed"])] = r
+        try:
+            r = json.loads(p.read_text())
+            cells.setdefault(r["method"], {})[int(r["seed"])] = r
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(
+                f"{p} is unreadable ({type(exc).__name__}): run `whirl experiment ladder` on {out} again with its "
+                "flags to redo that cell (it resumes), or restore the file"
+            ) from None
     return cells
 
 
@@ -202,7 +208,22 @@ def rewrite_report(out: Path) -> dict[str, Any]:
     old_file = out / "report.json"
     if not old_file.is_file():
         raise ConfigError(f"{out} has no report.json to rewrite: run `whirl experiment ladder --output {out}`")
-    old = json.loads(old_file.read_text())
+    try:
+        old = json.loads(old_file.read_text())
+        before = {(r["method"], int(s)) for r in old.get("success", []) for s in r.get("per_seed", {})}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ConfigError(
+            f"{old_file} is unreadable ({type(exc).__name__}): the ladder's run record (command, wall time, versions) "
+            "is lost; restore it, or run the ladder again into a new folder"
+        ) from None
+    have = {(m, sd) for m, by_seed in load_cells(out).items() for sd in by_seed}
+    lost = sorted(before - have)
+    if lost:  # (the rewritten report would have less in it than the one it replaces)
+        named = ", ".join(f"{m}_seed{sd}" for m, sd in lost[:8]) + (" ..." if len(lost) > 8 else "")
+        raise ConfigError(
+            f"{out}/cells lacks cells the report holds ({named}): restore them, or run the ladder again to train "
+            "them; the report is left as it is"
+        )
     return write_report(
         out, load_ladder_config(out), old.get("wall_s"), old.get("command"),
         versions=old.get("versions"), rewritten=_versions(),

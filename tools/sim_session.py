@@ -29,7 +29,7 @@ from teleop.devices import DevicesConfig, open_devices
 from teleop.episode import Outcome
 from teleop.loop import LoopConfig, TeleopLoop
 from teleop.mux import Policy, PolicyOutput, Transition
-from teleop.observation import FLANGE_POS, FLANGE_ROT, HAND_Q
+from teleop.observation import FLANGE_POS, FLANGE_ROT, HAND_Q, ROBOT_OBS_DIM
 from teleop.record.recorder import SessionMetadata, SessionRecorder, session_path
 from teleop.sim.fault import FaultGuard
 from teleop.sim.operator import OperatorConfig, Role, SimulatedOperator
@@ -212,6 +212,14 @@ def run_sim_session(
         assert task is not None
         reset = EpisodeReset(rig, spec, task)
         reset()
+        trained = getattr(policy, "obs_dim", None)  # (a trained run's observation size)
+        given = ROBOT_OBS_DIM + (len(task.state()) if config.task_state else 0)
+        if trained is not None and trained != given:
+            raise ConfigError(
+                f"the policy was trained on {trained}-entry observations; {config.task} "
+                f"{'with' if config.task_state else 'without'} its task state gives {given}: evaluate it on the task "
+                "it was trained on"
+            )
         expert = sim_expert(spec, seed=config.seed + 1000, noisy=config.expert_noise)
         hooks = operator_hooks(rig, spec, task)
         guard = FaultGuard(rig, task)
@@ -283,8 +291,13 @@ def record_demos(
     (at most `max_episodes`, default 2n); every episode is recorded, failures included (their outcome says so).
     `cameras`: the simulator's cameras rendered and recorded too (at 30 Hz of simulated time); `task_state` False:
     observations without the task state (`SimSessionConfig.task_state`)."""
+    if n < 1:
+        raise ConfigError(f"--n (successful demonstrations) must be >= 1, got {n}")
+    if max_episodes is not None and max_episodes < n:
+        raise ConfigError(f"--max-episodes must be >= --n ({n}) or not given (2n), got {max_episodes}")
+    episodes = 2 * n if max_episodes is None else max_episodes
     cfg = SimSessionConfig(
-        task=task, episodes=max_episodes or 2 * n, successes=n, role="demonstrate", seed=seed, record=str(output),
+        task=task, episodes=episodes, successes=n, role="demonstrate", seed=seed, record=str(output),
         method="scripted expert", kind="demonstration", cameras=tuple(cameras), task_state=task_state,
     )  # fmt: skip
     return run_sim_session(cfg)

@@ -44,7 +44,8 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> Transiti
         raise InvalidInputError(f"no session files (*.mcap) in {paths}")
     batch = load_transitions(files, outcomes)
     if len(batch) == 0:
-        raise InvalidInputError(f"no transitions in {len(files)} session file(s) under {paths}")
+        kept = "" if outcomes is None else f" of episodes that ended in {'/'.join(outcomes)} (demonstrations)"
+        raise InvalidInputError(f"no transitions{kept} in {len(files)} session file(s) under {paths}")
     for f in batch.incomplete:  # (what they hold is used: a recording cut short is still a recording)
         print(
             f"warning: {f} is truncated or damaged; its readable part is used (see: whirl sessions verify)",

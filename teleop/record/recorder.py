@@ -183,6 +183,7 @@ class SessionRecorder(LoopSink):
         self.dropped: dict[str, int] = {}
         self.written: dict[str, int] = {}
         self.high_water = 0
+        self._last_t: float | None = None  # the t of the latest loop message written (`_stats_t`)
         self._stop = threading.Event()
         self._wake = threading.Event()  # set by the loop after each tick: write while it sleeps
         self._thread: threading.Thread | None = None
@@ -315,6 +316,8 @@ class SessionRecorder(LoopSink):
         return cid
 
     def _write(self, topic: str, t: float, obj: Any) -> None:
+        if topic != S.RECORDER.topic:
+            self._last_t = t
         ns = self._log_ns(t)
         if topic.startswith(S.CAMERA_PREFIX):
             import base64
@@ -335,9 +338,13 @@ class SessionRecorder(LoopSink):
         self._writer.add_message(cid, ns, orjson.dumps(msg, default=_default, option=_OPT), ns, seq)
         self.written[topic] = seq + 1
 
+    def _stats_t(self) -> float:
+        """The recorder's own messages are stamped on the loop's clock (simulated or not): its latest message's t."""
+        return time.monotonic() if self._last_t is None else self._last_t
+
     def _stats_message(self) -> dict[str, Any]:
         return {
-            "t": time.monotonic(),
+            "t": self._stats_t(),
             "written": dict(self.written),
             "dropped": dict(self.dropped),
             "queue_high_water": self.high_water,
@@ -358,7 +365,7 @@ class SessionRecorder(LoopSink):
                         time.sleep(0)  # hand the interpreter lock to the loop thread if it is waiting
                 now = time.monotonic()
                 if now - last_stats >= c.stats_interval_s:
-                    self._write(S.RECORDER.topic, now, self._stats_message())
+                    self._write(S.RECORDER.topic, self._stats_t(), self._stats_message())
                     last_stats = now
                 if now - last_flush >= c.flush_interval_s:
                     w.flush()
@@ -371,7 +378,7 @@ class SessionRecorder(LoopSink):
                 if not q:
                     self._wake.wait(0.02)  # woken when the loop goes to sleep (or every 20 ms)
                     self._wake.clear()
-            self._write(S.RECORDER.topic, time.monotonic(), self._stats_message())
+            self._write(S.RECORDER.topic, self._stats_t(), self._stats_message())
             w.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
