@@ -242,8 +242,16 @@ class PriorConfig:
                 f"the prior's steps, chunk and batch_size must be >= 1, "
                 f"got {self.steps}, {self.chunk}, {self.batch_size}"
             )
+        if self.chunk > MAX_CHUNK:
+            raise ConfigError(
+                f"the prior's chunk is at most {MAX_CHUNK} steps ({MAX_CHUNK / 20:g} s at 20 Hz; episodes are 300-450 "
+                f"steps), got {self.chunk}"
+            )
         if any(i < 0 for i in self.objects) or len(set(self.objects)) != len(self.objects):
             raise ConfigError(f"objects must be distinct task-state indices >= 0, got {self.objects}")
+
+
+MAX_CHUNK = 200  # the prior's longest chunk [20 Hz steps]
 
 
 @dataclass(frozen=True)

@@ -227,7 +227,18 @@ def test_quick_ladder_runs_reports_and_resumes(tmp_path: Path, monkeypatch: pyte
     with pytest.raises(ConfigError, match=r"cells lacks cells the report holds \(bc_seed0\)"):
         rewrite_report(tmp_path)
     assert (tmp_path / "report.md").read_text() == report_md
+    bc_cell.write_text('{"method": "bc", "seed": 0}')  # (readable, but not a cell: no evaluation)
+    with pytest.raises(ConfigError, match="bc_seed0.json is unreadable \\(KeyError\\)"):
+        rewrite_report(tmp_path)
     bc_cell.write_text(kept_cell)
+    for name in ("placebo.json", "config.json"):  # a control's record, the ladder's config: named, not skipped
+        f = tmp_path / name
+        kept = f.read_text()
+        f.write_text(kept[: len(kept) // 2])
+        with pytest.raises(ConfigError, match=f"{name} (is unreadable|is not a readable ladder config)"):
+            rewrite_report(tmp_path)
+        f.write_text(kept)
+    assert (tmp_path / "report.md").read_text() == report_md
     # The prior's fit-to-fit spread: fit seed 0 is the ladder's own prior (seed 0), so it reproduces the bc cell.
     from tools.prior_spread import prior_spread
 

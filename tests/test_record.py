@@ -299,6 +299,24 @@ def test_sessions_info_counts_the_loops_bad_robot_readings(tmp_path) -> None:
     assert read_session(p).messages[S.EVENT.topic][0]["detail"] == "arm: dq, T_base_ee"
 
 
+def test_the_recorders_stats_are_on_the_loops_clock(tmp_path) -> None:
+    """A simulated clock starts at 0 while the wall clock reads hours: the recorder's own stats messages, written
+    while the loop starts up too, carry the loop's time, so the file's duration is the session's."""
+    import time
+
+    p = tmp_path / "sim.mcap"
+    rec = SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), RecorderConfig(stats_interval_s=0.05))
+    rec.start()
+    time.sleep(0.3)  # (a loop that takes a while to start: several stats intervals before its first message)
+    for k in range(20):
+        rec.hand_command(0.05 * k, np.zeros(16))
+    time.sleep(0.2)
+    rec.stop()
+    s = read_session(p)
+    assert [m["t"] for m in s.messages[S.RECORDER.topic]][-1] == pytest.approx(0.95)
+    assert info(p)["duration_s"] == pytest.approx(0.95, abs=1e-6)
+
+
 def test_queue_overflow_drops_and_counts(tmp_path) -> None:
     p = tmp_path / "overflow.mcap"
     rec = SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), RecorderConfig(queue_capacity=100))

@@ -285,6 +285,14 @@ def test_demonstrations_without_the_task_state_train_a_robot_only_run(tmp_path) 
     assert r["session"]["transitions"] <= 30  # (the horizon given)
     with pytest.raises(ConfigError, match="episodes must be >= 1, got 0"):
         evaluate_run(out, episodes=0)
+    # demonstrations without the task state for sessions with it: refused before any file is written
+    from retarget.errors import InvalidInputError
+    from tools.train import train
+
+    run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, record=str(tmp_path / "with_state")))
+    with pytest.raises(InvalidInputError, match="demonstrations' observations have 36 entries, the sessions' 43"):
+        train([str(tmp_path / "with_state")], [str(tmp_path / "demos")], "bc", 1, str(tmp_path / "mixed"))
+    assert not (tmp_path / "mixed").exists()
 
 
 def test_a_demonstrator_pressing_with_an_open_hand_still_grasps() -> None:
@@ -296,3 +304,23 @@ def test_a_demonstrator_pressing_with_an_open_hand_still_grasps() -> None:
     cfg = SimSessionConfig(task="pick_cube", episodes=2, successes=2, role="demonstrate", seed=3)
     rep = run_sim_session(cfg)
     assert [e.outcome for e in rep.episodes] == ["success", "success"]
+
+
+def test_ctrl_c_in_a_simulated_session_aborts_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """An experiment's session interrupted (Ctrl-C) raises instead of returning its part as the whole (a ladder
+    cell or an evaluation would be stored from it); its recording is closed and readable."""
+    from teleop.record.repair import verify
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    calls = [0]
+
+    def policy(obs):  # type: ignore[no-untyped-def]
+        calls[0] += 1
+        if calls[0] == 30:
+            raise KeyboardInterrupt
+        return None
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sim_session(SimSessionConfig(task="pick_cube", episodes=3, operator=False, record=str(tmp_path)), policy)
+    (f,) = tmp_path.glob("*.mcap")
+    assert verify(f) == []

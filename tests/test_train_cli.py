@@ -31,6 +31,11 @@ def test_synergies_prior_train_resume(sessions, tmp_path, capsys) -> None:
         main(["train", "prior", "--sessions", str(sessions), "--output", str(tmp_path / "p.pt"), "--steps", "30"]) == 0
     )
     assert "prior: 30 steps" in capsys.readouterr().out
+    victim = sorted(sessions.glob("*.mcap"))[0]
+    before = victim.read_bytes()
+    for cmd in (["train", "prior"], ["synergies", "fit"]):  # (an output that is a session read would replace it)
+        assert main([*cmd, "--sessions", str(sessions), "--output", str(victim)]) == 2
+        assert "is one of the sessions read" in capsys.readouterr().err and victim.read_bytes() == before
     run = tmp_path / "run"
     args = ["train", "--sessions", str(sessions), "--method", "whirl", "--prior-steps", "20", "--output", str(run)]
     assert main([*args, "--steps", "20"]) == 0
@@ -104,11 +109,25 @@ def test_a_resume_keeps_the_runs_settings_and_refuses_others(sessions, tmp_path,
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # (nothing rewritten)
     out = train([str(sessions)], None, "residual_rl", 6, str(run), resume=True, prior_steps=50, log_every=2)
     assert out["trained"] == 2 and json.loads((run / "config.json").read_text())["learner"]["prior"]["steps"] == 5
+    # a run from an older whirl, whose config lacks settings added since, resumes with their defaults
+    cfg = json.loads((run / "config.json").read_text())
+    del cfg["learner"]["prior"]["hide"], cfg["learner"]["images"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert train([str(sessions)], None, "residual_rl", 7, str(run), resume=True)["trained"] == 1
     (run / "prior.pt").unlink()
     with pytest.raises(ConfigError, match="has agent.pt but no prior.pt"):
         train([str(sessions)], None, "residual_rl", 8, str(run), resume=True)
     with pytest.raises(ConfigError, match="is a file: a run is a folder"):
         train([str(sessions)], None, "bc", 1, str(run / "config.json"))
+    with pytest.raises(ConfigError, match="a file is in the way of the folder"):
+        train([str(sessions)], None, "bc", 1, str(run / "config.json" / "x"))
+    (run / "agent.pt").unlink()
+    train([str(sessions)], None, "residual_rl", 2, str(run), resume=True, prior_steps=3)  # (nothing trained: afresh)
+    # the files of a run without its config.json are never overwritten
+    (run / "config.json").unlink()
+    for resume in (False, True):
+        with pytest.raises(ConfigError, match="holds a run's agent.pt and prior.pt but no config.json"):
+            train([str(sessions)], None, "residual_rl", 2, str(run), resume=resume)
 
 
 def test_a_run_evaluated_on_a_task_of_other_observations_is_refused(sessions, tmp_path) -> None:
@@ -119,6 +138,10 @@ def test_a_run_evaluated_on_a_task_of_other_observations_is_refused(sessions, tm
     train([str(sessions)], None, "bc", 1, str(run), prior_steps=2)
     with pytest.raises(ConfigError, match="trained on 43-entry observations; pull_drawer with its task state gives 40"):
         evaluate_run(run, episodes=1, task="pull_drawer")
+    from tools.placebo import placebo
+
+    with pytest.raises(ConfigError, match="config.json is not a readable ladder config .*TypeError"):
+        placebo(run, draws=1)  # (a `whirl train` run folder is no ladder)
 
 
 def test_a_start_that_fails_leaves_nothing_that_blocks_the_next(sessions, tmp_path) -> None:

@@ -904,7 +904,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"whirl: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # (Ctrl-C outside a loop that handles it, e.g. while a command starts up)
-        print("whirl: interrupted", file=sys.stderr)
+        print("\nwhirl: interrupted", file=sys.stderr)  # (a new line: a progress bar may hold this one)
         return 128 + int(signal.SIGINT)
     except Terminated:  # (an experiment's SIGTERM: already cleaned up and logged)
         print("whirl: terminated (SIGTERM)", file=sys.stderr)

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
+from tools.result_files import CELL_KEYS
 from tools.worker_pool import init_worker, sigterm_raises, worker_pool
 
 if TYPE_CHECKING:
@@ -412,7 +413,7 @@ def run_cell(cfg: LadderConfig, seed: int, method: str, out: str) -> dict[str, A
     from tools.sim_session import run_sim_session
 
     path = Path(out) / "cells" / f"{method}_seed{seed}.json"
-    done = _read_json(path)
+    done = _read_json(path, CELL_KEYS)
     if done is not None and ("residual_usage" in done or (method != "bc" and not path.with_suffix(".pt").is_file())):
         return done
     if done is not None:
@@ -552,9 +553,9 @@ def _write_json(path: Path, obj: dict[str, Any]) -> None:
     write_text_atomic(path, json.dumps(obj, indent=1))
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    """A finished step's record, or None when there is none or it is unreadable (that step is then redone:
-    the ladder writes atomically, so a damaged file was damaged after the fact, and is logged)."""
+def _read_json(path: Path, required: tuple[str, ...] = ()) -> dict[str, Any] | None:
+    """A finished step's record, or None when there is none or it is unreadable or lacks a `required` entry (that
+    step is then redone: the ladder writes atomically, so a damaged file was damaged after the fact, and is logged)."""
     if not path.is_file():
         return None
     try:
@@ -564,6 +565,9 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
     if not isinstance(obj, dict):
         _log(f"{path}: not a JSON object; redoing that step")
+        return None
+    if missing := [k for k in required if k not in obj]:
+        _log(f"{path}: no {', '.join(missing)}; redoing that step")
         return None
     return obj
 
@@ -641,18 +645,30 @@ def load_ladder_config(out: str | Path) -> LadderConfig:
     """The config a ladder run in `out` recorded (config.json; JSON lists back to tuples); a ConfigError where
     `out` holds none."""
     require_ladder_folder(Path(out))
-    raw: dict[str, Any] = _with_old_defaults(json.loads((Path(out) / "config.json").read_text()))
-    if raw.get("methods"):
-        raw["methods"] = tuple(raw["methods"])
-    return LadderConfig(**raw)
+    path = Path(out) / "config.json"
+    try:
+        raw: dict[str, Any] = _with_old_defaults(json.loads(path.read_text()))
+        if raw.get("methods"):
+            raw["methods"] = tuple(raw["methods"])
+        return LadderConfig(**raw)
+    except (OSError, ValueError, TypeError, AttributeError) as exc:  # (a `whirl train` run's config: TypeError)
+        raise ConfigError(
+            f"{path} is not a readable ladder config ({type(exc).__name__}: {str(exc)[:120]}): give a folder "
+            "`whirl experiment ladder` wrote (restore the file if it was one)"
+        ) from None
 
 
 def _check_resume(cfg: LadderConfig, out: Path) -> None:
     """A folder holding another ladder's cells is not resumed with settings that would mix their results."""
-    old = _read_json(out / "config.json")
-    if old is None or not (any((out / "cells").glob("*.json")) or any(out.glob("seed*/prepared.json"))):
+    if not (any((out / "cells").glob("*.json")) or any(out.glob("seed*/prepared.json"))):
         return
-    old = _with_old_defaults(old)
+    if not (out / "config.json").is_file():
+        raise ConfigError(
+            f"{out} holds a ladder's cells but no config.json: its settings cannot be checked against these; restore "
+            "it, or choose another --output"
+        )
+    old = dataclasses.asdict(load_ladder_config(out))  # (an unreadable one: a ConfigError naming it)
+    old = json.loads(json.dumps(old))
     new = json.loads(json.dumps(dataclasses.asdict(cfg)))  # (tuples as the JSON lists `old` holds)
     changed = {k: (old.get(k), v) for k, v in new.items() if k not in RESUME_FREE and k in old and old[k] != v}
     if changed:
@@ -741,6 +757,11 @@ def record_invocation(
     """Append this call to the folder's invocation log (`error`: what ended a call that failed). A folder from
     before the log (its report.json holds only the last call's wall time and command) starts it with that call,
     marked `from_report`."""
+    path = out / INVOCATIONS
+    if path.is_file() and _read_json(path) is None:  # (damaged: kept aside, not overwritten: it is the run's record)
+        kept = path.with_name(f"{INVOCATIONS}.damaged-{time.strftime('%Y%m%dT%H%M%S')}")
+        path.replace(kept)
+        _log(f"{path}: unreadable; kept as {kept.name}, a new log starts")
     log = read_invocations(out)
     if not log:
         old = _read_json(out / "report.json")

@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from learning.online import AgentActs
 from retarget.errors import ConfigError
+from tools.result_files import malformed, read_record
 from tools.worker_pool import init_worker, worker_pool
 
 #: Methods whose agents hold a trained world model.
@@ -341,10 +342,12 @@ def _p(x: float | None) -> str:
 
 
 def _read_done(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
+    redo = "delete it to measure the intervention head afresh (`whirl experiment intervention-head`), or restore it"
+    raw = read_record(path, redo)
     try:
-        return {(r["method"], int(r["seed"])): r for r in json.loads(path.read_text())["cells"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
+        return {} if raw is None else {(r["method"], int(r["seed"])): r for r in raw["cells"]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise malformed(path, exc, redo) from None
 
 
 def intervention_head(

@@ -38,6 +38,7 @@ import numpy as np
 
 from learning.networks import ARM_DIM
 from retarget.errors import ConfigError
+from tools.result_files import malformed, read_record
 
 if TYPE_CHECKING:
     from tools.demo_states import DemoStates
@@ -121,8 +122,13 @@ def diagnose_table(out: Path) -> list[dict[str, Any]]:
         return []
     keys = ("method", "seed", "balance_fraction", "cos_mean", "hand_balance_fraction", "hand_cos_close",
             "use_init", "use_trained")  # fmt: skip
-    rows = [{k: r.get(k) for k in keys} for r in json.loads(path.read_text())]
-    return sorted(rows, key=lambda r: (str(r["method"]), int(r["seed"])))
+    redo = "delete it to diagnose afresh (`whirl experiment diagnose`), or restore it"
+    raw = read_record(path, redo, list)
+    try:
+        rows = [{k: r.get(k) for k in keys} for r in raw or []]
+        return sorted(rows, key=lambda r: (str(r["method"]), int(r["seed"])))
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise malformed(path, exc, redo) from None
 
 
 def _residual_units(agent: Any, demos: DemoStates, a_bc: Any) -> np.ndarray:

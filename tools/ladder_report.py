@@ -35,6 +35,7 @@ from tools.intervention_head import head_lines, head_table
 from tools.ladder_diagnose import diagnose_table
 from tools.placebo import placebo_table
 from tools.residual_parts import parts_table
+from tools.result_files import CELL_KEYS, read_record
 from tools.squeeze import squeeze_table
 
 COLORS = {"whirl": "#1f5fbf", "residual_rl": "#c0392b", "whirl_ai0": "#7d3c98", "resfit": "#7f8c8d", "bc": "#2c3e50"}
@@ -79,6 +80,9 @@ def load_cells(out: Path) -> dict[str, dict[int, dict[str, Any]]]:
     for p in sorted((out / "cells").glob("*_seed*.json")):
         try:
             r = json.loads(p.read_text())
+            missing = [k for k in CELL_KEYS if k not in r]
+            if missing:
+                raise KeyError(", ".join(missing))
             cells.setdefault(r["method"], {})[int(r["seed"])] = r
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ConfigError(
@@ -166,7 +170,8 @@ def _figures(out: Path, cells: dict[str, dict[int, dict[str, Any]]], task: str) 
         ax.set_title(f"{task}: {title}", fontsize=9)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # (a bc-only ladder draws no trace)
+            ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / name)
         plt.close(fig)
@@ -183,7 +188,8 @@ def _figures(out: Path, cells: dict[str, dict[int, dict[str, Any]]], task: str) 
     ax.set_ylabel("u_i / T_i")
     ax.set_title(f"{task}: raw per-episode intervention fraction, every seed", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "raw_traces.png")
     plt.close(fig)
@@ -257,9 +263,9 @@ def write_report(
         fisher["per_seed"] = per
     seeds_info = []
     for p in sorted(out.glob("seed*/prepared.json")):
-        seeds_info.append(json.loads(p.read_text()))
+        seeds_info.append(read_record(p, "run the ladder again with its flags to prepare that seed anew (it resumes)"))
     spread_file = out / "prior_spread.json"  # (`whirl experiment prior-spread`, if it was run)
-    spread: dict[str, Any] = json.loads(spread_file.read_text()) if spread_file.is_file() else {}
+    spread: dict[str, Any] = read_record(spread_file, "delete it to fit the priors afresh, or restore it") or {}
     figures = _figures(out, cells, cfg.task) if cells else []
     targets = {}
     ablation = ablation_on_common_seeds(cells)

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from retarget.errors import ConfigError
+from tools.result_files import malformed, read_record
 from tools.worker_pool import init_worker, worker_pool
 
 
@@ -105,12 +106,12 @@ def evaluate_placebo(out: str, seed: int, draw: int, arm_use: float, synergy_use
 
 
 def _read_done(path: Path) -> dict[tuple[int, int], dict[str, Any]]:
-    if not path.is_file():
-        return {}
+    redo = "delete it to measure the placebo draws afresh (`whirl experiment placebo`), or restore it"
+    raw = read_record(path, redo)
     try:
-        return {(int(r["seed"]), int(r["draw"])): r for r in json.loads(path.read_text())["draws"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
+        return {} if raw is None else {(int(r["seed"]), int(r["draw"])): r for r in raw["draws"]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise malformed(path, exc, redo) from None
 
 
 def placebo(

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
+from tools.result_files import malformed, read_record
 from tools.worker_pool import init_worker, worker_pool
 
 
@@ -52,12 +53,13 @@ def fit_and_evaluate(out: str, seed: int, fit_seed: int) -> dict[str, Any]:
 
 
 def _read_done(path: Path) -> dict[tuple[int, int], dict[str, Any]]:
-    """The fits an earlier run measured: {(seed, fit_seed): row}; none if the file is missing or unreadable."""
+    """The fits an earlier run measured: {(seed, fit_seed): row}; none if the file is missing."""
+    redo = "delete it to fit the priors afresh (`whirl experiment prior-spread`), or restore it"
+    raw = read_record(path, redo)
     try:
-        raw = json.loads(path.read_text())
-        return {(int(s), int(r["fit_seed"])): r for s, rows in raw.items() for r in rows}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return {}
+        return {} if raw is None else {(int(s), int(r["fit_seed"])): r for s, rows in raw.items() for r in rows}
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise malformed(path, exc, redo) from None
 
 
 def prior_spread(output: str | Path, fits: int = 6, jobs: int = 2) -> dict[str, list[dict[str, Any]]]:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from retarget.errors import ConfigError
+from tools.result_files import malformed, read_record
 from tools.worker_pool import init_worker, worker_pool
 
 #: The single parts evaluated: (name, the residual parts kept).
@@ -39,13 +40,12 @@ def evaluate_parts(out: str, method: str, seed: int, variant: str) -> dict[str, 
 
 
 def _read_done(path: Path) -> dict[tuple[str, int, str], dict[str, Any]]:
-    if not path.is_file():
-        return {}
+    redo = "delete it to evaluate the residual's parts afresh (`whirl experiment residual-parts`), or restore it"
+    raw = read_record(path, redo)
     try:
-        rows = json.loads(path.read_text())["cells"]
-        return {(r["method"], int(r["seed"]), r["variant"]): r for r in rows}
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
+        return {} if raw is None else {(r["method"], int(r["seed"]), r["variant"]): r for r in raw["cells"]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise malformed(path, exc, redo) from None
 
 
 def residual_parts(output: str | Path, methods: tuple[str, ...] = (), jobs: int = 2) -> dict[str, Any]:

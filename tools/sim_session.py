@@ -265,6 +265,8 @@ def run_sim_session(
         wall = time.perf_counter() - t0
     if report.stopped_by.startswith("error"):
         raise RuntimeError(f"simulated session stopped: {report.stopped_by}")
+    if report.stopped_by == "interrupt":  # (the loop ends a teleop session on Ctrl-C; an experiment's is aborted:
+        raise KeyboardInterrupt  # its part-run result must not be stored as the whole; the recording is closed)
     return SimSessionReport(
         episodes=log.records,
         transitions=log.transitions,

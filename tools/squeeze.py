@@ -29,6 +29,7 @@ from teleop.action import HAND
 from teleop.mux import PolicyOutput, Transition
 from teleop.observation import FLANGE_POS, HAND_Q, ROBOT_OBS_DIM
 from teleop.sink import LoopSink
+from tools.result_files import malformed, read_record
 from tools.worker_pool import init_worker, worker_pool
 
 OBJECT_POS = slice(ROBOT_OBS_DIM, ROBOT_OBS_DIM + 3)  # a pick task's object position [m] (base frame)
@@ -115,6 +116,19 @@ def evaluate_squeeze(out: str, seed: int, level: float, hidden: bool = False) ->
     }  # fmt: skip
 
 
+def _rows(path: Path) -> list[dict[str, Any]]:
+    """squeeze.json's rows ([] without the file); a damaged one -> ConfigError naming it."""
+    redo = "delete it to measure the squeeze afresh (`whirl experiment squeeze`), or restore it"
+    raw = read_record(path, redo)
+    try:
+        rows = [] if raw is None else list(raw["rows"])
+        for r in rows:
+            _key(r)
+        return rows
+    except (KeyError, TypeError, ValueError) as exc:
+        raise malformed(path, exc, redo) from None
+
+
 def _key(r: dict[str, Any]) -> tuple[int, float, bool]:
     return int(r["seed"]), float(r["level"]), bool(r.get("hidden", False))
 
@@ -138,7 +152,7 @@ def squeeze(
     if not seeds:
         raise ConfigError(f"{out} has no prepared seeds with a prior (seed*/prior.pt): run `whirl experiment ladder`")
     path = out / "squeeze.json"
-    done = {_key(r): r for r in json.loads(path.read_text())["rows"]} if path.is_file() else {}
+    done = {_key(r): r for r in _rows(path)}
     todo = [(s, float(v)) for s in seeds for v in levels if (s, float(v), hidden) not in done]
     if jobs == 1 or len(todo) <= 1:
         rows = [evaluate_squeeze(str(out), s, v, hidden) for s, v in todo]
@@ -157,10 +171,8 @@ def squeeze(
 def squeeze_table(out: Path) -> list[dict[str, Any]]:
     """Per seed: {level: successes} and the episodes per level; [] when squeeze.json is absent."""
     path = Path(out) / "squeeze.json"
-    if not path.is_file():
-        return []
     rows: dict[int, dict[str, Any]] = {}
-    for r in json.loads(path.read_text())["rows"]:
+    for r in _rows(path):
         row = rows.setdefault(int(r["seed"]), {"seed": int(r["seed"]), "episodes": r["episodes"], "levels": {}})
         row["levels"][f"{float(r['level'])}{' hidden' if r.get('hidden') else ''}"] = r["successes"]
     return [rows[s] for s in sorted(rows)]

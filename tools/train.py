@@ -38,20 +38,32 @@ from teleop.observation import TASK_STATE_POSITIONS
 from teleop.record.reader import TransitionBatch, load_transitions, session_files, session_metadata
 
 
-def _load(paths: list[str], outcomes: tuple[str, ...] | None = None) -> TransitionBatch:
+def _load(paths: list[str], outcomes: tuple[str, ...] | None = None, warned: set[str] | None = None) -> TransitionBatch:
+    """The transitions of the sessions under `paths`; a file read in part is warned about (once: `warned`)."""
     files = session_files(paths)
     if not files:
         raise InvalidInputError(f"no session files (*.mcap) in {paths}")
     batch = load_transitions(files, outcomes)
+    warned = set() if warned is None else warned
+    for f in batch.incomplete:  # (what they hold is used: a recording cut short is still a recording)
+        if f not in warned:
+            print(
+                f"warning: {f} is truncated or damaged; its readable part is used (see: whirl sessions verify)",
+                file=sys.stderr,
+            )
+            warned.add(f)
     if len(batch) == 0:
         kept = "" if outcomes is None else f" of episodes that ended in {'/'.join(outcomes)} (demonstrations)"
         raise InvalidInputError(f"no transitions{kept} in {len(files)} session file(s) under {paths}")
-    for f in batch.incomplete:  # (what they hold is used: a recording cut short is still a recording)
-        print(
-            f"warning: {f} is truncated or damaged; its readable part is used (see: whirl sessions verify)",
-            file=sys.stderr,
-        )
     return batch
+
+
+def _not_an_input(output: str | Path, sessions: Iterable[str | Path]) -> Path:
+    """`output` as a file to write that is none of the session files read (it would replace a recording)."""
+    out = check_output_file(Path(output))
+    if any(out.resolve() == Path(f).resolve() for f in session_files(list(sessions))):
+        raise InvalidInputError(f"--output {out} is one of the sessions read: give another file (it would be replaced)")
+    return out
 
 
 def _sessions_task(metadata: dict[Path, dict[str, Any]]) -> str | None:
@@ -80,7 +92,7 @@ def _task_objects(task: str | None, prior: PriorConfig) -> PriorConfig:
 def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
     """The basis of the hand postures of every session, of any task (the basis is shared across tasks: each file
     is read on its own, so sessions whose observations differ still pool their postures)."""
-    check_output_file(Path(output))
+    _not_an_input(output, sessions)
     files = session_files(sessions)
     if not files:
         raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
@@ -113,13 +125,12 @@ def train_prior(
 ) -> tuple[BehaviourPrior, list[float]]:
     """`cameras`: the prior also sees these recorded camera streams (`learning.images`); `hide`: observation groups
     it does not see (`PriorConfig.hide`); `chunk`: its chunk length H (None: 10)."""
-    check_output_file(Path(output))
+    _not_an_input(output, sessions)
     cfg = _task_objects(_sessions_task(_metadata(sessions)), LearnerConfig().prior)
-    cfg = dataclasses.replace(cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide))
-    if steps is not None:
-        cfg = dataclasses.replace(cfg, steps=steps)
-    if chunk is not None:
-        cfg = dataclasses.replace(cfg, chunk=chunk)
+    cfg = dataclasses.replace(
+        cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide),
+        steps=cfg.steps if steps is None else steps, chunk=cfg.chunk if chunk is None else chunk,
+    )  # fmt: skip
     batch = _load(sessions)
     prior, losses = fit_prior(batch, cfg, seed, transition_images(batch, cfg.images) if cameras else None)
     prior.save(output)
@@ -131,7 +142,15 @@ def _held_run(run: Path, method: str, resume: bool) -> dict[str, Any] | None:
     is continued (`resume`, the same method) and never overwritten."""
     if run.exists() and not run.is_dir():
         raise ConfigError(f"--output {run} is a file: a run is a folder; give another --output")
+    if any(p.exists() and not p.is_dir() for p in run.parents):
+        raise ConfigError(f"--output {run}: a file is in the way of the folder (a run is a folder)")
     path = run / "config.json"
+    trained = [n for n in ("agent.pt", "prior.pt") if (run / n).is_file()]
+    if not path.is_file() and trained:
+        raise ConfigError(
+            f"{run} holds a run's {' and '.join(trained)} but no config.json: it cannot be continued or overwritten; "
+            "restore config.json, or give another --output"
+        )
     if not path.is_file():
         if resume:
             print(f"note: {run} holds no run to resume: a new one starts there", file=sys.stderr)
@@ -177,7 +196,8 @@ def _check_resumed_settings(run: Path, held: dict[str, Any], resolved: dict[str,
     was = _flat({"task": held.get("task"), "learner": held.get("learner")})
     now = _flat(json.loads(json.dumps({"task": resolved["task"], "learner": resolved["learner"]})))  # (as stored)
     ignored = ("learner.bf16", "learner.prior.steps")  # (the prior is loaded, not fitted again, on a resume)
-    diff = [k for k in sorted(set(was) | set(now)) if k not in ignored and was.get(k) != now.get(k)]
+    # (a key the run's config lacks is a setting added since it was trained: it had that setting's default then)
+    diff = [k for k in sorted(was) if k not in ignored and k in now and was[k] != now[k]]
     if diff:
         shown = ", ".join(f"{k} {was.get(k)!r} -> {now.get(k)!r}" for k in diff[:6]) + (" ..." if len(diff) > 6 else "")
         raise ConfigError(
@@ -204,7 +224,8 @@ def train(
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
-    kind "demonstration"; their successful episodes); else the sessions themselves. `precision`: the
+    kind "demonstration"); else the sessions themselves. Of sessions recorded as demonstrations only the successful
+    episodes are used, whichever way they are given. `precision`: the
     learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`). `cameras`: the
     prior and the critic encoder also see these recorded camera streams (`learning.images`; every session,
     demonstrations included, must hold them); a resumed run keeps the cameras it was started with. `prior_hide`:
@@ -228,6 +249,8 @@ def train(
         raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
     session_list = [str(f) for f in meta]  # (absolute: the run is read from other folders, `whirl teleop --learn`)
     demo_list = [str(Path(f).resolve()) for f in session_files(demos)] if demos else None
+    if demo_list and all(session_metadata(f).get("kind") == "demonstration" for f in demo_list):
+        only_successes = ("success",)  # (`whirl demos` recordings keep their successes, however they are given)
     if not demos:
         marked = [f for f in session_list if meta[Path(f)].get("kind") == "demonstration"]
         if marked:
@@ -235,14 +258,21 @@ def train(
             session_list = [f for f in session_list if f not in marked] or marked
             only_successes = ("success",)
     task = _sessions_task(meta | (_metadata(demo_list) if demo_list else {}))
-    prior_cfg = dataclasses.replace(_task_objects(task, config.prior), images=config.images, hide=tuple(prior_hide))
-    if prior_chunk is not None:
-        prior_cfg = dataclasses.replace(prior_cfg, chunk=prior_chunk)
-    if prior_steps is not None:
-        prior_cfg = dataclasses.replace(prior_cfg, steps=prior_steps)
+    prior_cfg = _task_objects(task, config.prior)
+    prior_cfg = dataclasses.replace(
+        prior_cfg, images=config.images, hide=tuple(prior_hide),
+        chunk=prior_cfg.chunk if prior_chunk is None else prior_chunk,
+        steps=prior_cfg.steps if prior_steps is None else prior_steps,
+    )  # fmt: skip
     config = dataclasses.replace(config, prior=prior_cfg)
-    data = _load(session_list)
-    demo_batch = _load(demo_list, only_successes) if demo_list else data
+    warned: set[str] = set()
+    data = _load(session_list, warned=warned)
+    demo_batch = _load(demo_list, only_successes, warned) if demo_list else data
+    if demo_batch.obs.shape[1] != data.obs.shape[1]:
+        raise InvalidInputError(
+            f"the demonstrations' observations have {demo_batch.obs.shape[1]} entries, the sessions' "
+            f"{data.obs.shape[1]}: give demonstrations of the same task, alike with or without the task state"
+        )
     img = config.images
     data_images = transition_images(data, img) if img.enabled else None  # (the prior's and the encoder's)
     demo_images = data_images if demo_batch is data or not img.enabled else transition_images(demo_batch, img)
@@ -254,16 +284,18 @@ def train(
     syn_path, prior_path, ckpt = run / "synergy.npz", run / "prior.pt", run / "agent.pt"
     if held is not None:
         _check_resumed_settings(run, held, resolved)
-        learner["prior"]["steps"] = (held.get("learner") or {}).get("prior", {}).get("steps")  # (the loaded prior's)
     if held is not None and syn_path.is_file() and prior_path.is_file():
         synergy, prior = SynergyBasis.load(syn_path), BehaviourPrior.load(prior_path)
+        held_steps = ((held.get("learner") or {}).get("prior") or {}).get("steps")
+        if held_steps is not None:
+            learner["prior"]["steps"] = held_steps  # (the loaded prior's, not this call's --prior-steps)
         if prior.obs_dim != data.obs.shape[1]:
             raise ConfigError(
                 f"{run}'s prior sees {prior.obs_dim} observation entries, these sessions give {data.obs.shape[1]}: "
                 "resume it with sessions like the ones it was trained on"
             )
     else:
-        run.mkdir(parents=True, exist_ok=True)
+        run.mkdir(parents=True, exist_ok=True)  # (`_held_run` checked that nothing is in its way)
         synergy = fit_synergies(demo_batch, config.residual.synergies)
         prior = fit_prior(demo_batch, config.prior, seed, demo_images)[0]
         synergy.save(syn_path)  # (the prior last: a run is a folder with one, `_held_run`)

@@ -339,7 +339,8 @@ class SessionRecorder(LoopSink):
         self.written[topic] = seq + 1
 
     def _stats_t(self) -> float:
-        """The recorder's own messages are stamped on the loop's clock (simulated or not): its latest message's t."""
+        """The recorder's own messages are stamped on the loop's clock (simulated or not): its latest message's t
+        (the periodic ones wait for the first; a file with no loop message at all is stamped on the wall clock)."""
         return time.monotonic() if self._last_t is None else self._last_t
 
     def _stats_message(self) -> dict[str, Any]:
@@ -364,7 +365,7 @@ class SessionRecorder(LoopSink):
                     if n % 32 == 0:
                         time.sleep(0)  # hand the interpreter lock to the loop thread if it is waiting
                 now = time.monotonic()
-                if now - last_stats >= c.stats_interval_s:
+                if now - last_stats >= c.stats_interval_s and self._last_t is not None:  # (stamped on the loop's t)
                     self._write(S.RECORDER.topic, self._stats_t(), self._stats_message())
                     last_stats = now
                 if now - last_flush >= c.flush_interval_s:
