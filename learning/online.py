@@ -209,6 +209,8 @@ class OnlineLearner(LoopSink):
         self.cpus = cpus  # CPUs for the learner thread (keep it off the loop's), None: any
         self.agent, meta = load_run(policy.run_dir)  # the learner's own copy
         cfg = self.agent.config
+        if not cfg.method.learn_residual:
+            raise ConfigError(f"{policy.run_dir} is a {meta.get('method')} run: no residual to learn (drop --learn)")
         img = cfg.images
         self.replay = Replay(
             cfg.replay, self.agent.obs_dim, cfg.method.use_interventions, img.shape if img.enabled else None

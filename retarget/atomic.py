@@ -11,6 +11,12 @@ from typing import IO
 from retarget.errors import OutputPathError
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def check_output_file(path: Path) -> Path:
     """Make `path`'s folder; raise `OutputPathError` where `path` is a folder or a folder on its way a file."""
     if path.is_dir():
@@ -19,6 +25,13 @@ def check_output_file(path: Path) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError) as exc:
         raise OutputPathError(f"cannot write {path}: a part of {path.parent} is a file, not a folder") from exc
+    except OSError as exc:
+        raise OutputPathError(f"cannot make the folder of {path}: {exc.strerror}") from exc
+    try:  # (a file made and removed: permissions alone do not tell, e.g. root in /proc)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        raise OutputPathError(f"cannot write {path}: {path.parent} takes no new file ({exc.strerror})") from None
     return path
 
 
@@ -31,6 +44,7 @@ def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> Path:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            os.chmod(f.fileno(), 0o666 & ~_umask())  # (mkstemp makes it 0600: the mode a plain open would give)
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

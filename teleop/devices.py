@@ -16,6 +16,7 @@ Real devices cannot run on a simulated clock.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -77,6 +78,13 @@ class DevicesConfig:
             raise ConfigError(f"camera_device must be one of {CAMERA_CHOICES}, got {self.camera_device!r}")
         if self.robot == "real" and self.camera_device == "sim":
             raise ConfigError("camera_device 'sim' renders the simulator: it needs robot 'sim' (real robot: realsense)")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ConfigError(f"cameras must be distinct (each is one stream), got {list(self.cameras)}")
+        bad = [c for c in self.cameras if not c or not all(ch.isalnum() or ch in "_-" for ch in c)]
+        if bad:
+            raise ConfigError(f"camera names are letters, digits, '_' or '-' (a stream's topic), got {bad}")
+        if not (math.isfinite(self.camera_fps) and 1 <= self.camera_fps <= 120):
+            raise ConfigError(f"camera_fps must be 1 to 120 Hz, got {self.camera_fps}")
         named = [n for n, _ in self.camera_serials]
         unknown = sorted(set(named) - set(self.cameras))
         if unknown:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import struct
 import sys
 import threading
@@ -264,6 +265,9 @@ def _restart(
 def main(argv: list[str]) -> int:
     """``python -m teleop.realsense_worker CONFIG_JSON SDK``: stream to stdout until stdin closes."""
     config_json, sdk = argv
+    # Ctrl-C in the terminal reaches this process too: the driver that started it stops it (stdin's EOF), so it
+    # must not end on its own first (the driver would take that for a crash and start it again)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # stray prints (the SDK's, a library's) go to stderr, never into the protocol
     stop = threading.Event()

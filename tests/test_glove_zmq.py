@@ -190,6 +190,9 @@ def test_bad_axis_map_is_a_config_error(spec):
         ({"glove_id": "xyz"}, "hexadecimal"),
         ({"axis_map": ("+x", "+x", "+z")}, "repeats"),
         ({"tip_nodes": (4, 9, 14, 19, 25)}, "tip_nodes"),
+        ({"address": "tcp://127.0.0.1:99999"}, r"a TCP port is 1 to 65535, got '99999'"),
+        ({"address": "tcp://127.0.0.1:0"}, r"a TCP port is 1 to 65535, got '0'"),  # (connect: port 0 is no port)
+        ({"address": "tcp://127.0.0.1:99999", "bind": True}, r"a TCP port is 0 to 65535"),
     ],
 )
 def test_config_validation(kw, words):
@@ -201,12 +204,14 @@ def test_not_connected_and_bad_address():
     glove = ManusZmqGlove(ManusZmqConfig())
     with pytest.raises(NotConnectedError):
         glove.poll()
-    with pytest.raises(DeviceConnectionError, match="connect"):
-        ManusZmqGlove(ManusZmqConfig(address="tcp://no-such-transport:")).connect()
+    with pytest.raises(ConfigError, match="a TCP port is 1 to 65535, got ''"):
+        ManusZmqConfig(address="tcp://no-such-transport:")
+    with pytest.raises(DeviceConnectionError, match="connect .*check the endpoint"):
+        ManusZmqGlove(ManusZmqConfig(address="nosuch://127.0.0.1:8000")).connect()
     with pytest.raises(DeviceConnectionError, match="bind"):
         ManusZmqGlove(ManusZmqConfig(address="tcp://256.1.1.1:9", bind=True)).connect()
     with GlovePublisher(fmt="msgpack") as pub:  # a port already bound by someone else
-        with pytest.raises(DeviceConnectionError, match="bind"):
+        with pytest.raises(DeviceConnectionError, match="bind .*another process .* is bound there"):
             ManusZmqGlove(ManusZmqConfig(address=pub.endpoint, bind=True)).connect()
     assert not glove.connected
     glove.disconnect()  # safe when never connected

@@ -346,6 +346,19 @@ def test_sigkill_mid_recording_loses_under_half_a_second(tmp_path) -> None:
     assert len(load_transitions(fixed)) > 0
 
 
+def test_sigterm_stops_teleop_as_ctrl_c_does(tmp_path) -> None:
+    """SIGTERM (a service manager, `timeout`): the loop ends, its report is written and the file is closed whole."""
+    import signal
+
+    from tools.bench_record import record_and_signal
+
+    out = tmp_path / "timing.json"
+    _, rc = record_and_signal(tmp_path, 0.3, signal.SIGTERM, extra=("--json", str(out)))
+    assert rc == 0 and json.loads(out.read_text())["ticks"] > 0
+    (f,) = tmp_path.glob("*.mcap")
+    assert verify(f) == [] and len(load_transitions(f)) > 0
+
+
 def test_replay_starts_at_the_loops_first_read_not_at_connect(recorded) -> None:
     """What runs between connecting the replay devices and the loop's first tick (the simulator loading, a
     second on a loaded machine) must not shift the operator's timeline: the first read serves the first
@@ -380,6 +393,8 @@ def test_replay_reproduces_the_operator(recorded, tmp_path) -> None:
     lost = sum(r.timing["skipped_control_deadlines"] for r in (report, again))
     assert abs(again.human_transitions - report.human_transitions) <= 2 + lost
     assert again.recording is not None and not verify(again.recording)
+    devices = json.loads(read_session(again.recording, topics=()).metadata["devices"])
+    assert (devices["glove"], devices["pedal"], devices["replay"]) == ("replay", "replay", str(path))
     with pytest.raises(Exception, match="choose one"):
         TeleopRunConfig(devices=DevicesConfig(replay=str(path)), scripted=True)
 

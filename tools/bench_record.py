@@ -25,14 +25,14 @@ import numpy as np
 from retarget.errors import ConfigError
 from teleop.record.reader import load_transitions, read_session
 from teleop.record.repair import recover
-from tools.teleop_run import TeleopRunConfig, run_teleop
+from tools.teleop_run import TeleopRunConfig, measured_run
 
 REPO = Path(__file__).resolve().parents[1]
 BUDGET_MS = 1000.0 / 120.0
 
 
 def _loop_figures(seconds: float, record: str | None) -> dict[str, Any]:
-    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=seconds, record=record))
+    report = measured_run(TeleopRunConfig(scripted=True, duration_s=seconds, record=record))
     t = report.timing
     keys = ("tick_work_ms_p50", "tick_work_ms_p99", "period_error_ms_p50", "period_error_ms_p99", "overruns")
     out: dict[str, Any] = {k: t[k] for k in keys}
@@ -43,8 +43,17 @@ def _loop_figures(seconds: float, record: str | None) -> dict[str, Any]:
 def record_and_kill(directory: Path, after_s: float, min_bytes: int = 50_000, duration_s: float = 120.0) -> float:
     """Start `whirl teleop --scripted --record directory` in a subprocess, wait until its file has `min_bytes`,
     let it record `after_s` more seconds, SIGKILL it; -> the kill's wall time [s since the epoch]."""
+    return record_and_signal(directory, after_s, signal.SIGKILL, min_bytes, duration_s)[0]
+
+
+def record_and_signal(
+    directory: Path, after_s: float, sig: int, min_bytes: int = 50_000, duration_s: float = 120.0,
+    extra: tuple[str, ...] = (),
+) -> tuple[float, int]:  # fmt: skip
+    """`record_and_kill` with another signal `sig` (and `extra` teleop arguments); -> (the signal's wall time [s
+    since the epoch], the process's exit status)."""
     cmd = [sys.executable, "-m", "tools.cli", "teleop", "--scripted", "--duration", str(duration_s),
-           "--record", str(directory)]  # fmt: skip
+           "--record", str(directory), *extra]  # fmt: skip
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
     directory.mkdir(parents=True, exist_ok=True)
     log = directory / "teleop.stderr"  # (a file, not a pipe: an unread pipe that fills would stall the recorder)
@@ -64,13 +73,13 @@ def record_and_kill(directory: Path, after_s: float, min_bytes: int = 50_000, du
                 raise RuntimeError("the recording did not start within 120 s")
             time.sleep(after_s)
             t_kill = time.time()
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(10)
+            proc.send_signal(sig)
+            proc.wait(30)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(10)
-    return t_kill
+    return t_kill, int(proc.returncode)
 
 
 def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
@@ -87,6 +96,8 @@ def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
 def run(seconds: float = 30.0, kills: int = 20, seed: int = 0) -> dict[str, Any]:
     if kills < 1:
         raise ConfigError(f"kills must be >= 1 (the SIGKILL recoveries to measure), got {kills}")
+    if not 1 <= seconds <= 3600:
+        raise ConfigError(f"seconds must be 1 to 3600 per loop, got {seconds}")
     with tempfile.TemporaryDirectory(prefix="whirl-bench-record-") as tmp:
         without = _loop_figures(seconds, None)
         with_rec = _loop_figures(seconds, tmp)

@@ -49,8 +49,10 @@ def _fifo_allowed() -> bool:
 
 
 def run(seconds: float = 10.0, tabs: int = 2, pinned: bool = True) -> dict[str, Any]:
-    if not seconds >= 1.0 or tabs < 0:  # (a window of 120 ticks at least, for its p99)
-        raise ConfigError(f"seconds must be >= 1 and tabs >= 0 (0: the server without a page), got {seconds}, {tabs}")
+    if not 1.0 <= seconds <= 3600 or tabs < 0:  # (a window of 120 ticks at least, for its p99)
+        raise ConfigError(
+            f"seconds must be >= 1 (at most 3600) and tabs >= 0 (0: the server without a page), got {seconds}, {tabs}"
+        )
     try:
         from playwright.sync_api import sync_playwright
     except ImportError as exc:

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -178,10 +181,18 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
         from learning.online import run_task
 
         task = run_task(a.policy) or task
+    horizon = a.horizon
     if a.replay:
         from teleop.record.reader import session_metadata
 
-        recorded = session_metadata(a.replay).get("task")
+        meta = session_metadata(a.replay)
+        recorded = meta.get("task")
+        try:
+            held = json.loads(meta.get("devices") or "{}").get("horizon")
+        except (ValueError, AttributeError):
+            held = None
+        if horizon is None and isinstance(held, str) and held.isdigit():  # (the episodes' ends as recorded)
+            horizon = int(held)
         if recorded and a.task is None:
             task = recorded
         elif recorded and a.task != recorded:
@@ -189,7 +200,7 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
     if a.replay and duration is None:
         from teleop.replay import open_replay
 
-        duration = open_replay(a.replay)[3] + 0.5
+        duration = open_replay(a.replay)[3]  # (the recording's span: its 20 Hz steps, no more)
     cfg = TeleopRunConfig(
         devices=_devices_config(a),
         task=task,
@@ -197,7 +208,7 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
         calibration=a.calibration,
         scripted=a.scripted,
         duration_s=duration,
-        horizon=a.horizon,
+        horizon=horizon,
         realtime_priority=a.rt_priority,
         cpu_affinity=None if a.cpu is None else (a.cpu,),
         record=a.record,
@@ -596,7 +607,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--learn", action="store_true", help="with --policy: keep training online, save into RUN")
     t.add_argument("--ui", action="store_true", help="live mirror + virtual devices in the browser (viser)")
     t.add_argument("--ui-host", default="127.0.0.1", help="address the UI binds (default loopback only)")
-    t.add_argument("--ui-port", type=int, default=8080, help="UI port (0: any free port)")
+    t.add_argument(
+        "--ui-port",
+        type=int,
+        default=8080,
+        help="UI port (0: any free port; a busy one: the next free one, the printed URL says which)",
+    )
     t.add_argument("--record-on-start", action="store_true", help="with --ui --record: record from the start")
     t.add_argument("--replay", metavar="FILE", help="feed a recorded session's glove, SpaceMouse and pedal back")
     t.add_argument(
@@ -895,17 +911,41 @@ def _check_result_paths(a: argparse.Namespace) -> None:
         check_output_file(Path(a.save))
 
 
+class SigtermInterrupt(KeyboardInterrupt):
+    """SIGTERM to a command that is no experiment: it stops as Ctrl-C stops it (a teleop loop ends cleanly with its
+    report and a closed recording; devices are disconnected on the way out). Experiments raise `Terminated`."""
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        raise SigtermInterrupt("SIGTERM")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         _check_result_paths(args)
-        return int(args.func(args))
+        with _sigterm_interrupts():
+            return int(args.func(args))
     except WhirlError as exc:
         print(f"whirl: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # (Ctrl-C outside a loop that handles it, e.g. while a command starts up)
-        print("\nwhirl: interrupted", file=sys.stderr)  # (a new line: a progress bar may hold this one)
-        return 128 + int(signal.SIGINT)
+    except KeyboardInterrupt as exc:  # (Ctrl-C or SIGTERM outside a loop that handles it, e.g. while starting up)
+        term = isinstance(exc, SigtermInterrupt)
+        word = "terminated (SIGTERM)" if term else "interrupted"
+        print(f"\nwhirl: {word}", file=sys.stderr)  # (a new line first: a progress bar may hold this one)
+        return 128 + int(signal.SIGTERM if term else signal.SIGINT)
     except Terminated:  # (an experiment's SIGTERM: already cleaned up and logged)
         print("whirl: terminated (SIGTERM)", file=sys.stderr)
         return 128 + int(signal.SIGTERM)

@@ -61,9 +61,11 @@ def _metadata(config: TeleopRunConfig, cal: Calibration, cameras: Sequence[Camer
         task=config.task,
         robot=dev.robot,
         devices={
-            "glove": dev.glove,
-            "spacemouse": dev.spacemouse,
-            "pedal": dev.pedal,
+            "glove": dev.glove if dev.replay is None else "replay",
+            "spacemouse": dev.spacemouse if dev.replay is None else "replay",
+            "pedal": dev.pedal if dev.replay is None else "replay",
+            "replay": dev.replay or "",
+            "horizon": str(config.horizon or ""),  # ("": the task's; a replay keeps the recording's)
             "scripted": str(config.scripted),
             "cameras": _camera_note(dev.camera_kind, cameras),
         },
@@ -142,13 +144,6 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
     retargeter = make_retargeter(config.method, cal)
     with ExitStack() as stack:
         d = open_devices(config.devices, stack, task=config.task)
-        if config.record is not None:
-            rec = SessionRecorder(
-                session_path(config.record, config.task), _metadata(config, cal, d.cameras), config.recorder
-            )
-            stack.enter_context(rec)
-            sink = rec if sink is None else TeeSink(sink, rec)
-            recorder_path = rec.path
         from teleop.sim.fault import guarded
         from teleop.sim.registry import sim_task
 
@@ -158,6 +153,13 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         robot_only = getattr(policy, "obs_dim", None) == ROBOT_OBS_DIM
         task_state = None if pick is None or robot_only else pick.state
         _check_policy_observations(policy, config, 0 if task_state is None else len(task_state()))
+        if config.record is not None:  # (after the checks: a refused run leaves no empty session file)
+            rec = SessionRecorder(
+                session_path(config.record, config.task), _metadata(config, cal, d.cameras), config.recorder
+            )
+            stack.enter_context(rec)
+            sink = rec if sink is None else TeeSink(sink, rec)
+            recorder_path = rec.path
         on_tick = None
         if config.scripted:
             assert d.pedal_standin is not None and d.spacemouse_standin is not None
@@ -209,6 +211,17 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
     return report
 
 
+def measured_run(config: TeleopRunConfig) -> LoopReport:
+    """`run_teleop` for a benchmark: a run that did not go its whole duration is no measurement of it (Ctrl-C: a
+    KeyboardInterrupt, nothing written; a device error: RuntimeError)."""
+    report = run_teleop(config)
+    if report.stopped_by == "interrupt":
+        raise KeyboardInterrupt
+    if report.stopped_by.startswith("error"):
+        raise RuntimeError(f"the measured loop stopped: {report.stopped_by}")
+    return report
+
+
 def bench_loop(
     duration_s: float = 60.0,
     bare_s: float = 15.0,
@@ -219,10 +232,12 @@ def bench_loop(
     """60 s at 120 Hz: simulated robot, stand-in devices, scripted operator (takeovers every 5 s); then,
     for comparison, `bare_s` seconds of the same pacing with no work (the machine's own jitter). `cameras`: these
     streams too, from `camera_device` (the simulator's, or the RealSense driver on its stand-in: "emulated")."""
-    if bare_s < 0:
-        raise ConfigError(f"bare_s (--bare) must be >= 0 s (0: no bare pacing), got {bare_s}")
+    if not (bare_s == 0 or 1 <= bare_s <= 3600):
+        raise ConfigError(f"bare_s (--bare) must be 0 (no bare pacing) or 1 to 3600 s, got {bare_s}")
+    if not 1 <= duration_s <= 24 * 3600:
+        raise ConfigError(f"--duration must be 1 s to 24 h for a measurement, got {duration_s}")
     devices = DevicesConfig(cameras=tuple(cameras), camera_device=camera_device)  # type: ignore[arg-type]
-    report = run_teleop(
+    report = measured_run(
         TeleopRunConfig(devices=devices, scripted=True, duration_s=duration_s, realtime_priority=realtime_priority)
     )
     bare = bare_pacing(bare_s) if bare_s > 0 else None

@@ -500,6 +500,9 @@ class CalibrationApp:
             # JIT-compile the retargeter's kernels here, not in the worker's first tick: on a fresh install
             # (no numba cache yet) that takes seconds, during which the page would show a frozen hand.
             self._retargeter.warm_up()
+            from teleop.ui.host import check_host
+
+            check_host(self.config.host)  # (viser would retry a bad one for ever)
             try:
                 with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner; the CLI prints the URL
                     self._server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)

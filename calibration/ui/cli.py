@@ -32,7 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--glove-bind", action="store_true", help="bind instead of connect (when the bridge connects)")
     parser.add_argument("--glove-format", default="auto", choices=["auto", "ergonomics_csv", "skeleton_csv", "msgpack"])
     parser.add_argument("--host", default="127.0.0.1", help="address to serve the page on (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=8080, help="port of the page (0: any free port; default 8080)")
+    parser.add_argument(
+        "--port",
+        type=int,
+        default=8080,
+        help="port of the page (0: any free port; a busy one: the next free one, as printed; default 8080)",
+    )
     parser.add_argument("--output-dir", type=Path, default=Path("~/.whirl/calibrations"),
                         help="folder of named operator calibrations (default ~/.whirl/calibrations)")  # fmt: skip
     parser.add_argument("--load", type=Path, metavar="CAL.json", help="a calibration to load and test at start")
@@ -66,8 +71,8 @@ def config_from_args(a: argparse.Namespace):  # -> CalibrationAppConfig (viser i
     from calibration.ui.app import CalibrationAppConfig
     from teleop.glove.manus_zmq import ManusZmqConfig
 
-    if a.duration is not None and not a.duration > 0:
-        raise ConfigError(f"--duration must be > 0 seconds, got {a.duration}")
+    if a.duration is not None and not 0 < a.duration < 1e7:
+        raise ConfigError(f"--duration must be > 0 seconds (and finite), got {a.duration}")
     glove_config = None
     if a.glove == "real":
         glove_config = ManusZmqConfig(address=a.glove_address, bind=a.glove_bind, format=a.glove_format)

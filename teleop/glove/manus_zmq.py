@@ -33,6 +33,7 @@ in the same `poll()` are not dropped: they are received and replaced.
 
 from __future__ import annotations
 
+import errno
 import math
 import time
 from collections.abc import Callable
@@ -86,6 +87,11 @@ class ManusZmqConfig:
         for value in self.endpoints:
             if not isinstance(value, str) or "://" not in value:
                 raise ConfigError(f"addresses must be ZeroMQ endpoints like 'tcp://127.0.0.1:8000', got {value!r}")
+            if value.startswith("tcp://"):  # (libzmq takes a port above 65535 modulo 65536, silently)
+                port = value.rsplit(":", 1)[-1]
+                lowest = 0 if self.bind else 1  # (binding port 0: any free one, `endpoint` tells which)
+                if not (port.isdigit() and lowest <= int(port) <= 65535) and not (self.bind and port == "*"):
+                    raise ConfigError(f"{value!r}: a TCP port is {lowest} to 65535, got {port!r}")
         if self.hand not in wire.HANDS:
             raise ConfigError(f"hand must be one of {wire.HANDS}, got {self.hand!r}")
         if self.format not in FORMATS:
@@ -178,11 +184,12 @@ class ManusZmqGlove(Glove):
             sock.close(linger=0)
             ctx.term()
             verb = "bind" if cfg.bind else "connect"
-            hint = (
-                "is another process (or a second driver) bound there? use another port or bind=False"
-                if cfg.bind
-                else "check the endpoint syntax, e.g. 'tcp://127.0.0.1:8000'"
-            )
+            if exc.errno == errno.EADDRINUSE:
+                hint = "another process (or a second driver) is bound there: use another port, or bind=False"
+            elif exc.errno == errno.EADDRNOTAVAIL:
+                hint = "that address is not this machine's (bind on one of its own, e.g. 127.0.0.1)"
+            else:
+                hint = "check the endpoint, e.g. 'tcp://127.0.0.1:8000'"
             raise DeviceConnectionError(f"{self.name}: cannot {verb} PULL socket to {ep!r}: {exc}; {hint}") from exc
         self._ctx, self._sock = ctx, sock
         self._reset_stream_state()

@@ -34,6 +34,7 @@ from retarget.errors import ConfigError
 from teleop.glove.live_standin import GlovePostureState
 from teleop.mux import Mode
 from teleop.sim.scene import Scene
+from teleop.ui.host import check_host
 from teleop.ui.scene import MirrorScene, MirrorSceneConfig
 from teleop.ui.state import EpisodeCommand, LoopControl, UISnapshot, UIState
 from teleop.ui.virtual_devices import PRESETS, finger_curl_posture
@@ -125,6 +126,7 @@ class MirrorApp:
         if self.server is not None:
             return self
         c = self.config
+        check_host(c.host)  # (viser would retry a bad one for ever)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner regardless of verbose
             server = viser.ViserServer(host=c.host, port=c.port, label=c.title, verbose=False)
         self.server = server

@@ -74,6 +74,12 @@ def _check(config: TeleopRunConfig) -> None:
         raise ConfigError("--ui drives the loop from the browser: it cannot be combined with --scripted")
     if config.devices.replay is not None:
         raise ConfigError("--ui drives the loop from the browser: it cannot be combined with --replay")
+    if config.policy is not None or config.learn:  # (its autonomous mode is the scripted Lissajous motion)
+        raise ConfigError("--ui drives a scripted autonomous motion: it cannot be combined with --policy or --learn")
+    if config.devices.cameras and config.devices.camera_kind not in ("auto", "sim"):
+        raise ConfigError(
+            f"--ui shows the simulator's cameras: --camera-device {config.devices.camera_kind} is not supported with it"
+        )
 
 
 def _robot(config: TeleopRunConfig) -> tuple[Robot, Scene, bool]:
@@ -95,7 +101,7 @@ def _cameras(config: TeleopRunConfig, robot: Robot, stack: ExitStack) -> list[Ca
     if not dev.cameras:
         return []
     if dev.robot != "sim":
-        raise ConfigError("cameras: only the simulator's cameras are supported (no RealSense driver yet)")
+        raise ConfigError("--ui with cameras: only the simulator's (the real robot's RealSense cameras: without --ui)")
     from teleop.sim.camera import SimCamera, SimCameraConfig
     from teleop.sim.rig import SimRig
 
