@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from retarget.atomic import atomic_write
-from retarget.errors import CalibrationFileError
+from retarget.errors import CalibrationError, CalibrationFileError
 
 FORMAT = "whirl.calibration"
 VERSION = 1
@@ -41,6 +41,15 @@ class PalmTransform:
     rotation: NDArray[np.float64]  # (3, 3) R_GL
     translation_m: NDArray[np.float64]  # (3,) [m]
     scale: float
+
+    def __post_init__(self) -> None:
+        R, t = np.asarray(self.rotation, dtype=np.float64), np.asarray(self.translation_m, dtype=np.float64)
+        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
+            raise CalibrationError(f"palm: rotation (3, 3) and translation_m (3,), finite; got {R.shape}, {t.shape}")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise CalibrationError("palm.rotation must be a proper rotation (orthonormal, det +1)")
+        if not (_finite_number(self.scale) and self.scale > 0):
+            raise CalibrationError(f"palm.scale must be a positive finite number, got {self.scale!r}")
 
     def apply(self, x_glove: NDArray[np.float64]) -> NDArray[np.float64]:
         """Points `(..., 3)` glove frame -> LEAP palm frame."""
@@ -58,6 +67,12 @@ class Calibration:
     operator: str = "nominal"
     created: str = ""
     report: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("gain_rad_per_deg", "offset_rad"):
+            a = np.asarray(getattr(self, name), dtype=np.float64)
+            if a.shape != (16,) or not np.isfinite(a).all():
+                raise CalibrationError(f"{name} must hold 16 finite numbers, got shape {a.shape}")
 
     def to_json(self) -> dict[str, Any]:
         return {

@@ -47,7 +47,7 @@ from learning.networks import (
     action_features,
     low_precision,
 )
-from learning.prior import BehaviourPrior
+from learning.prior import BehaviourPrior, check_vector
 from learning.replay import Batch
 from learning.synergy import SynergyBasis
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
@@ -508,6 +508,8 @@ class WhirlAgent:
     ) -> NDArray[np.float64]:
         """a = a_bc + Delta_theta(o) for one observation (22,) given the prior's action; `images` (C, 3, H, W)
         uint8 where the encoder sees cameras."""
+        check_vector("obs", obs, self.obs_dim)
+        check_vector("a_bc", a_bc, ACTION_DIM)
         if not self.config.method.learn_residual:
             return np.asarray(a_bc, dtype=np.float64)
         with torch.no_grad():
@@ -564,6 +566,14 @@ class WhirlAgent:
             "updates": self.updates,
         }
 
+    def _checked_tensors(self) -> list[tuple[str, Tensor]]:
+        """The weights and statistics a loaded checkpoint must hold finite."""
+        out: list[tuple[str, Tensor]] = [("log_alpha", self.log_alpha)]
+        for name in ("encoder", "critic", "target_encoder", "target_critic", "actor", "world_model", "obs_norm",
+                     "bc_norm"):  # fmt: skip
+            out += [(f"{name}.{k}", t) for k, t in getattr(self, name).state_dict().items()]
+        return out
+
     def load_state_dict(self, state: dict) -> None:
         for name in ("encoder", "critic", "target_encoder", "target_critic", "actor", "world_model"):
             getattr(self, name).load_state_dict(state[name])
@@ -601,12 +611,19 @@ class WhirlAgent:
     def load(self, path: str | Path) -> None:
         """Restore `save`'s state; a missing, truncated or mismatched file -> `CheckpointError`."""
         state = load_torch(path, "agent checkpoint")
+        backup = copy.deepcopy(self.state_dict())  # (a file that fails halfway must not leave a mixed agent)
         try:
+            if not isinstance(state, dict):
+                raise TypeError(f"a {type(state).__name__}, not the dict of an agent's state")
             self.load_state_dict(state)
-        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            bad = [n for n, t in self._checked_tensors() if not bool(torch.isfinite(t).all())]
+            if bad or self.updates < 0:
+                raise ValueError(f"non-finite {', '.join(bad[:4])}" if bad else f"updates {self.updates}")
+        except (KeyError, RuntimeError, TypeError, ValueError, IndexError, AttributeError) as e:
+            self.load_state_dict(backup)
             raise CheckpointError(
                 f"not a checkpoint of this agent (obs_dim {self.obs_dim}, "
                 f"world model {self.config.method.use_world_model}): "
-                f"{type(e).__name__}: {str(e).splitlines()[0]}",
+                f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}",
                 str(path),
             ) from e

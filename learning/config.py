@@ -43,6 +43,23 @@ from retarget.errors import ConfigError
 from teleop.observation import OBS_GROUPS
 
 
+def _require(config: object, positive_ints: tuple[str, ...] = (), positive: tuple[str, ...] = (),
+             finite: tuple[str, ...] = ()) -> None:  # fmt: skip
+    """ConfigError naming the first field of `config` that is not: an int >= 1 (`positive_ints`), a finite number
+    > 0 (`positive`), a finite number (`finite`)."""
+    name = type(config).__name__
+    for f in positive_ints:
+        v = getattr(config, f)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"{name}.{f} must be an integer >= 1, got {v!r}")
+    for f in positive + finite:
+        v = getattr(config, f)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"{name}.{f} must be a finite number, got {v!r}")
+        if f in positive and not v > 0:
+            raise ConfigError(f"{name}.{f} must be > 0, got {v!r}")
+
+
 @dataclass(frozen=True)
 class WorldModelConfig:
     latent_dim: int = 256  # d_z [paper]
@@ -52,6 +69,9 @@ class WorldModelConfig:
     lr: float = 1e-4  # Adam [paper]
     r_succ: float = 10.0  # calibrated reward R_succ [paper]
     r_step: float = -0.01  # calibrated reward R_step [paper]
+
+    def __post_init__(self) -> None:
+        _require(self, ("latent_dim", "hidden", "depth", "ensemble"), ("lr",), ("r_succ", "r_step"))
 
 
 @dataclass(frozen=True)
@@ -76,6 +96,20 @@ class ActorCriticConfig:
     calibrate_td_reward: bool = True  # y_TD uses R_succ 1[r > 0] + R_step 1[r <= 0], the scale of r_hat [ours]
     log_std_min: float = -5.0  # [ours]
     log_std_max: float = 2.0  # [ours]
+
+    def __post_init__(self) -> None:
+        _require(
+            self, ("encoder_hidden", "critic_hidden", "actor_hidden"),
+            ("gamma", "gate_beta", "critic_lr", "actor_lr", "alpha_lr", "init_alpha", "target_tau"),
+            ("lambda_c", "lambda_a", "gate_tau", "alpha_d", "alpha_i", "alpha_u", "log_std_min", "log_std_max"),
+        )  # fmt: skip
+        if not (self.gamma <= 1.0 and self.target_tau <= 1.0 and self.log_std_min < self.log_std_max):
+            raise ConfigError(
+                f"gamma and target_tau must be in (0, 1] and log_std_min < log_std_max, got {self.gamma}, "
+                f"{self.target_tau}, {self.log_std_min}, {self.log_std_max}"
+            )
+        if self.target_entropy is not None:
+            _require(self, finite=("target_entropy",))
 
 
 ARM_MODES = ("offset", "increment")
@@ -145,6 +179,14 @@ class ReplayConfig:
     # Sampling mix (demo, autonomous, intervention) [ours]: RLPD-style half offline+intervention, half online;
     # the share of an empty buffer goes to the others in proportion.
     mix: tuple[float, float, float] = (0.25, 0.5, 0.25)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mix", tuple(self.mix))  # (a JSON list back to a tuple)
+        _require(self, ("demo_capacity", "auto_capacity", "intervention_capacity", "batch_size"))
+        if len(self.mix) != 3 or not all(isinstance(m, int | float) and math.isfinite(m) and m >= 0 for m in self.mix):
+            raise ConfigError(f"mix is 3 shares >= 0 (demo, autonomous, intervention), got {self.mix!r}")
+        if not sum(self.mix) > 0:
+            raise ConfigError(f"mix must give some buffer a share, got {self.mix!r}")
 
 
 IMAGE_POOLS = ("flatten", "keypoints")

@@ -159,6 +159,8 @@ class BehaviourPrior:
         return self.config.images.cameras
 
     def predict_chunk(self, obs: NDArray[np.float64], images: NDArray[np.uint8] | None = None) -> NDArray[np.float64]:
+        """The chunk (H, 22) predicted from one observation (obs_dim,); a wrong size or a NaN -> InvalidInputError."""
+        check_vector("obs", obs, self.obs_dim)
         with torch.no_grad():
             x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, -1)
             img = None if images is None else torch.from_numpy(np.asarray(images, dtype=np.uint8)).unsqueeze(0)
@@ -185,6 +187,8 @@ class BehaviourPrior:
     def load(cls, path: str | Path) -> BehaviourPrior:
         """A saved prior; a missing, truncated or foreign file -> `CheckpointError`."""
         blob = load_torch(path, "behaviour prior")
+        if not isinstance(blob, dict):
+            raise CheckpointError(f"not a behaviour prior file: a {type(blob).__name__}, not a prior's dict", str(path))
         try:
             config = PriorConfig(**{"relative": False, **blob["config"]})  # (files from before `relative`)
             policy = ChunkPolicy(int(blob["obs_dim"]), config)
@@ -193,9 +197,21 @@ class BehaviourPrior:
                 state.setdefault(f"target_norm.{k}", state[f"act_norm.{k}"])
                 state.setdefault(f"object_norm.{k}", getattr(policy.object_norm, k))
             policy.load_state_dict(state)
-        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            bad = [k for k, t in policy.state_dict().items() if t.is_floating_point() and not bool(t.isfinite().all())]
+            if bad:
+                raise ValueError(f"non-finite {', '.join(bad[:4])}")
+        except (KeyError, RuntimeError, TypeError, ValueError, IndexError, AttributeError) as e:
             raise CheckpointError(f"not a behaviour prior file: {type(e).__name__}: {e}", str(path)) from e
         return cls(policy, config)
+
+
+def check_vector(name: str, x: NDArray[np.float64], n: int) -> None:
+    """InvalidInputError unless `x` is a finite vector of `n` numbers (what a network's input row must be)."""
+    a = np.asarray(x)
+    if a.shape != (n,) or a.dtype.kind not in "iuf":
+        raise InvalidInputError(f"{name} must be a ({n},) vector of numbers, got shape {a.shape} dtype {a.dtype}")
+    if not np.isfinite(a).all():
+        raise InvalidInputError(f"{name} has a NaN or inf (at {np.flatnonzero(~np.isfinite(a)).tolist()[:5]})")
 
 
 def fit_prior(
@@ -210,6 +226,9 @@ def fit_prior(
     config = config or PriorConfig()
     if len(batch) == 0:
         raise InvalidInputError("fit_prior: no demonstration transitions")
+    bad = ~(np.isfinite(batch.obs).all(axis=1) & np.isfinite(batch.action).all(axis=1))
+    if bad.any():  # (one NaN makes every loss and weight NaN; `load_transitions` leaves such pairs out)
+        raise InvalidInputError(f"fit_prior: {int(bad.sum())} of {len(batch)} transitions hold a NaN or inf")
     if (images is None) == config.images.enabled:
         raise InvalidInputError(
             f"fit_prior: images are required by a prior that sees cameras and refused by a state one "

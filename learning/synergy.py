@@ -62,16 +62,30 @@ class SynergyBasis:
         if not Path(path).is_file():
             raise CheckpointError("no synergy basis file here", str(path))
         try:
-            with np.load(path, allow_pickle=False) as f:
-                W = np.asarray(f["components"], dtype=np.float64)
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:  # (fh: closed on a failed load too)
+                W = np.asarray(f["components"])
                 arrays = [np.asarray(f[k]) for k in ("mean", "explained_variance", "explained_ratio")]
-        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as e:
+        except (OSError, EOFError, ValueError, KeyError, TypeError, AttributeError, zipfile.BadZipFile) as e:
             raise CheckpointError(
                 f"not a synergy basis .npz (truncated or foreign): {type(e).__name__}: {e}", str(path)
             ) from e
-        if W.ndim != 2 or W.shape[1] != HAND_DOF:
-            raise InvalidInputError(f"{path}: synergy components must be (K, {HAND_DOF}), got {W.shape}")
-        return cls(W, *arrays)
+        if W.ndim != 2 or W.shape[1] != HAND_DOF or not 1 <= W.shape[0] <= HAND_DOF:
+            raise CheckpointError(f"synergy components must be (K, {HAND_DOF}), K 1-16, got {W.shape}", str(path))
+        k = W.shape[0]
+        mean, var, ratio = arrays
+        if mean.shape != (HAND_DOF,) or var.shape != (k,) or ratio.shape != (k,):
+            raise CheckpointError(
+                f"mean (16,), explained_variance and explained_ratio ({k},) expected, got {mean.shape}, "
+                f"{var.shape}, {ratio.shape}",
+                str(path),
+            )
+        if any(a.dtype.kind not in "iuf" for a in (W, mean, var, ratio)) or not all(
+            np.isfinite(a).all() for a in (W, mean, var, ratio)
+        ):
+            raise CheckpointError("the basis holds non-numbers or a NaN/inf", str(path))
+        if np.abs(W @ W.T - np.eye(k)).max() > 1e-6:
+            raise CheckpointError("the synergy components are not orthonormal rows (W W^T != I)", str(path))
+        return cls(W.astype(np.float64), *(a.astype(np.float64) for a in arrays))
 
 
 def fit_synergies_from_postures(q: NDArray[np.float64], k: int = 3) -> SynergyBasis:

@@ -24,6 +24,7 @@ report is still returned.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import os
@@ -212,6 +213,10 @@ class TeleopLoop:
         except DeviceError as exc:
             stopped_by = f"error: {type(exc).__name__}: {exc}"
             self._emergency_hold(str(exc))
+        except BaseException as exc:  # (a bug anywhere in a tick: the robot is held before the error goes up)
+            with contextlib.suppress(Exception):  # (the error raised is the first one)
+                self._emergency_hold(f"{type(exc).__name__}: {exc}")
+            raise
         finally:
             sys.setswitchinterval(old_switch)
             if self.config.freeze_gc:
@@ -405,11 +410,12 @@ class TeleopLoop:
     def _emergency_hold(self, reason: str) -> None:
         """Hold the arm and the hand at its last good pose (with no good reading of the present state: the arm alone,
         the hand keeps its last command)."""
+        with contextlib.suppress(DeviceError):  # (first, whatever else fails after it)
+            self.robot.arm.hold()
         try:
             reading = self._read_robot()
             hand, arm = (None, None) if reading is None else reading
             self.mux.estop(self.clock.now(), hand, arm, reason)
-            self.robot.arm.hold()
             if reading is not None:
                 self.robot.hand.command(reading[0].q)
         except DeviceError:

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from retarget.base import Retargeter
 from retarget.convention import Q_MAX, Q_MIN
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, WhirlError
 from retarget.glove import GloveSample
 from retarget.rebase import DeltaRebase
 from teleop.action import HAND, action_to_pose, check_action, pose_to_action, rotvec_to_matrix
@@ -102,9 +102,14 @@ class Transition:
 @dataclass(frozen=True)
 class MuxEvent:
     t: float
-    kind: str  # takeover | rebase | release | estop | glove_stale | glove_fresh | bad_policy_action | bad_reading
+    kind: str  # takeover | rebase | release | estop | glove_stale | glove_fresh | bad_policy_action | policy_error
+    #            | bad_reading (the loop's)
     q_hand: NDArray[np.float64] | None = None  # (16,) the measured hand pose at a takeover/rebase
     detail: str = ""
+
+
+class MuxNotInitialisedError(WhirlError):
+    """A tick before `TakeoverMux.initialise`: the mux has no measured state to start its targets from."""
 
 
 class TakeoverMux:
@@ -123,6 +128,8 @@ class TakeoverMux:
         self._hand_target = np.zeros(16)  # what the hand tracks (through the rate limiter)
         self._T_target = task.T_reset.copy()
         self._rebase_pending = False
+        self._policy_failing = False  # the last query raised (`policy_error`)
+        self.last_policy_error = ""  # its exception, e.g. for an experiment that must not go on without a policy
         self._rebase_refused: GloveSample | None = None  # the sample a pending rebase was last refused on
         self._glove_stale = False
         self._last_sample: GloveSample | None = None
@@ -168,6 +175,8 @@ class TakeoverMux:
     def hand_tick(self, now: float, sample: GloveSample | None, hand: HandState) -> NDArray[np.float64]:
         """The hand command for this 120 Hz tick (16,) [rad]. `sample` is this tick's new glove sample,
         None when none arrived."""
+        if not self._initialised:  # (its targets and the rate limiter would start from zeros, not the robot)
+            raise MuxNotInitialisedError("call initialise(arm, hand) with the robot's measured state first")
         if sample is not None:
             self._last_sample = sample
         if self.mode is Mode.HUMAN:
@@ -214,6 +223,8 @@ class TakeoverMux:
         policy: Policy | None,
     ) -> Transition:
         """Decide the arm target for this 20 Hz tick and return the transition record."""
+        if not self._initialised:
+            raise MuxNotInitialisedError("call initialise(arm, hand) with the robot's measured state first")
         c = self.config
         policy_action: NDArray[np.float64] | None = None
         prior: NDArray[np.float64] | None = None
@@ -221,10 +232,22 @@ class TakeoverMux:
         if asked and not math.isfinite(float(obs.sum())):
             self._count("non_finite_observation")  # (not asked: a policy's history would keep the NaN)
         elif policy is not None and asked:
-            out = policy(obs)
+            try:
+                out = policy(obs)
+            except Exception as exc:  # (a policy's bug or a bad input to it: the arm holds, the loop goes on)
+                out = None
+                self._count("policy_error")
+                if not self._policy_failing:  # (one event per run of errors, not one per 20 Hz tick)
+                    self.events.append(MuxEvent(now, "policy_error", detail=f"{type(exc).__name__}: {exc}"[:500]))
+                self.last_policy_error = f"{type(exc).__name__}: {exc}"
+                self._policy_failing = True
+            else:
+                self._policy_failing = False
             raw = out.action if isinstance(out, PolicyOutput) else out
             checked = "no action" if raw is None else check_action(raw)
-            if raw is None:
+            if self._policy_failing:
+                pass
+            elif raw is None:
                 self._count("policy_no_action")
             elif isinstance(checked, str):
                 self._count("bad_policy_action")
@@ -238,7 +261,10 @@ class TakeoverMux:
         if self.mode is Mode.HUMAN:
             twist = np.zeros(6)
             if spacemouse is not None and now - spacemouse.t <= c.spacemouse_stale_s:
-                twist = spacemouse.twist
+                if math.isfinite(float(spacemouse.twist.sum())):
+                    twist = spacemouse.twist
+                else:  # (a device's or a virtual gizmo's bad sample: no motion this tick)
+                    self._count("non_finite_spacemouse")
             else:
                 self._count("spacemouse_stale_ticks")
             T = self._T_target.copy()
@@ -254,6 +280,9 @@ class TakeoverMux:
         T[:3, 3] = p
         if self.mode is Mode.ESTOP:
             T = arm.T_base_ee.copy()
+        if not math.isfinite(float(T.sum())):  # (the filters above pass a NaN through: hold the last target)
+            self._count("non_finite_target")
+            T = self._T_target.copy()
         self._T_target = T
         if clamped_box or clamped_lead:
             self._count("arm_target_clamped")

@@ -32,6 +32,7 @@ The SDK is named by `sdk`: ``"pyrealsense2"`` (the real one) or ``"emulated:" + 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -273,7 +274,11 @@ def main(argv: list[str]) -> int:
     stop = threading.Event()
 
     def watch_stdin() -> None:
-        sys.stdin.buffer.read()  # returns at EOF: the driver closed it, or its process ended
+        # until EOF (the driver closed it, or its process ended); os.read, not sys.stdin's buffer: a daemon thread
+        # blocked holding the buffer's lock makes an interpreter that ends first abort ("Fatal Python error")
+        with contextlib.suppress(OSError):
+            while os.read(0, 4096):
+                pass
         stop.set()
 
     threading.Thread(target=watch_stdin, daemon=True).start()

@@ -3,6 +3,7 @@ joint limits and the hand's velocity limit."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,10 +45,15 @@ class HandRateLimiter:
         self._step = np.zeros(16)
 
     def reset(self, q_leap: NDArray[np.float64]) -> None:
-        np.clip(q_leap, Q_MIN, Q_MAX, out=self._prev)
+        """Restart from `q_leap`; a pose with a NaN or inf keeps the previous one (a clip keeps NaN)."""
+        if math.isfinite(float(q_leap.sum())):
+            np.clip(q_leap, Q_MIN, Q_MAX, out=self._prev)
 
     def __call__(self, q_target: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The next command (a copy); limits the step from the previous command."""
+        """The next command (a copy); limits the step from the previous command. A target with a NaN or inf holds
+        the previous command (the limiter never takes one in: it would stay there)."""
+        if not math.isfinite(float(q_target.sum())):
+            return self._prev.copy()
         np.clip(q_target, Q_MIN, Q_MAX, out=self._step)
         self._step -= self._prev
         np.clip(self._step, -self.max_step, self.max_step, out=self._step)

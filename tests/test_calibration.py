@@ -141,3 +141,17 @@ def test_shipped_nominal_equals_a_fresh_fit() -> None:
     np.testing.assert_allclose(shipped.offset_rad, cal.offset_rad, atol=1e-12)
     np.testing.assert_allclose(shipped.palm.rotation, cal.palm.rotation, atol=1e-12)
     assert replace(shipped, report={}).operator == "nominal"
+
+
+def test_a_calibration_is_checked_when_made_not_only_when_loaded() -> None:
+    from calibration.calibration import PalmTransform
+
+    nominal = Calibration.nominal()
+    with pytest.raises(CalibrationError, match="gain_rad_per_deg must hold 16 finite numbers"):
+        Calibration(np.full(16, np.nan), nominal.offset_rad, nominal.palm)
+    with pytest.raises(CalibrationError, match="offset_rad must hold 16 finite numbers, got shape \\(5,\\)"):
+        Calibration(nominal.gain_rad_per_deg, np.zeros(5), nominal.palm)
+    with pytest.raises(CalibrationError, match="proper rotation"):
+        PalmTransform(2 * np.eye(3), np.zeros(3), 1.0)
+    with pytest.raises(CalibrationError, match="palm.scale must be a positive finite number"):
+        PalmTransform(np.eye(3), np.zeros(3), -1.0)

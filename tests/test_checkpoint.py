@@ -16,7 +16,7 @@ from learning.config import ActorCriticConfig, LearnerConfig, PriorConfig, World
 from learning.prior import BehaviourPrior, fit_prior
 from learning.synergy import SynergyBasis, fit_synergies
 from learning.synthetic import OBS_DIM, synthetic_batch
-from retarget.errors import CheckpointError, InvalidInputError
+from retarget.errors import CheckpointError
 
 
 class _Code:
@@ -97,6 +97,21 @@ def test_agent_checkpoint_truncated_or_foreign(data, tmp_path: Path) -> None:
     WhirlAgent(_config(), OBS_DIM + 1, synergy).save(path)
     with pytest.raises(CheckpointError, match=f"not a checkpoint of this agent .*obs_dim {OBS_DIM}"):
         other.load(path)
+    # a file that fails halfway (its world model of another size) or holds a NaN leaves the agent as it was
+    before = {k: v.clone() for k, v in other.encoder.state_dict().items()}
+    state = agent.state_dict()
+    bad = dict(state, encoder={k: v + 1.0 for k, v in state["encoder"].items()})  # (loaded first)
+    bad["world_model"] = {k: v[..., :1] for k, v in state["world_model"].items()}
+    save_torch(bad, path)
+    with pytest.raises(CheckpointError, match="not a checkpoint of this agent"):
+        other.load(path)
+    assert all(torch.equal(before[k], v) for k, v in other.encoder.state_dict().items())
+    save_torch(dict(state, log_alpha=torch.tensor(float("nan"))), path)
+    with pytest.raises(CheckpointError, match="non-finite log_alpha"):
+        other.load(path)
+    save_torch(torch.zeros(3), path)
+    with pytest.raises(CheckpointError, match="not the dict of an agent's state"):
+        other.load(path)
 
 
 def test_prior_and_synergy_truncated(data, tmp_path: Path) -> None:
@@ -120,5 +135,24 @@ def test_prior_and_synergy_truncated(data, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="no synergy basis"):
         SynergyBasis.load(tmp_path / "none.npz")
     np.savez(tmp_path / "bad.npz", components=np.zeros((3, 15)), mean=0, explained_variance=0, explained_ratio=0)
-    with pytest.raises(InvalidInputError, match=r"\(K, 16\)"):
+    with pytest.raises(CheckpointError, match=r"\(K, 16\)"):
         SynergyBasis.load(tmp_path / "bad.npz")
+    good = fit_synergies(data, 3)
+    arrays = {"components": good.components, "mean": good.mean, "explained_variance": good.explained_variance,
+              "explained_ratio": good.explained_ratio}  # fmt: skip
+    for change, words in (
+        ({"mean": np.zeros(5)}, r"mean \(16,\)"),
+        ({"explained_variance": np.zeros(7)}, "explained_variance"),
+        ({"components": np.ones((3, 16))}, "not orthonormal"),
+        ({"components": np.full((3, 16), np.nan)}, "NaN/inf"),
+        ({"components": good.components + 0j}, "non-numbers"),
+    ):
+        np.savez(tmp_path / "bad.npz", **(arrays | change))
+        with pytest.raises(CheckpointError, match=words):
+            SynergyBasis.load(tmp_path / "bad.npz")
+    np.save(tmp_path / "W.npy", good.components)
+    with pytest.raises(CheckpointError, match="not a synergy basis"):
+        SynergyBasis.load(tmp_path / "W.npy")
+    save_torch(torch.zeros(3), p)  # (a bare tensor, not a prior's dict)
+    with pytest.raises(CheckpointError, match="not a behaviour prior"):
+        BehaviourPrior.load(p)

@@ -296,6 +296,25 @@ def test_missing_servos_are_named() -> None:
         assert bus.read_registers(ct.TORQUE_ENABLE) == [0] * 14  # nothing was switched on
 
 
+def test_a_connect_that_fails_halfway_leaves_no_servo_stiff(bus: EmulatedDynamixelBus) -> None:
+    """Servo 9 refuses Torque Enable = 1: the connect fails (ProtocolError), and servos 0-8, switched on before it,
+    are switched off again (a failed connect is never `connected`, so `disconnect` would not do it)."""
+    s9 = bus.servo(9)
+    check = s9.check_write
+
+    def refuse_torque(address: int, data: bytes) -> int:
+        if address == ct.TORQUE_ENABLE.address and data[:1] == b"\x01":
+            return StatusError.RESULT_FAIL
+        return check(address, data)
+
+    s9.check_write = refuse_torque  # type: ignore[method-assign]
+    hand = LeapHandDriver(config(bus.port))
+    with pytest.raises(ProtocolError):
+        hand.connect()
+    assert not hand.connected
+    assert wait_for(lambda: bus.read_registers(ct.TORQUE_ENABLE) == [0] * 16)
+
+
 def test_wrong_baud_rate_finds_nobody() -> None:
     with EmulatedDynamixelBus(baudrate=1_000_000) as bus:
         hand = LeapHandDriver(config(bus.port, retries=0, latency_timer_ms=3.0))  # 16 silent pings: keep short

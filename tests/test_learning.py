@@ -395,6 +395,29 @@ def test_residual_bounds(data, synergy):
     assert torch.allclose(s.action[:, :6], s.delta_arm)
 
 
+def test_acting_checks_its_inputs(data, synergy):
+    """A wrong size or a NaN is named (not a torch size error, not a NaN action); a NaN demonstration is no fit."""
+    import dataclasses
+
+    from learning.prior import fit_prior
+    from retarget.errors import InvalidInputError
+
+    agent, _ = make_agent(data, synergy)
+    obs, a_bc = data.obs[0], np.zeros(22)
+    assert np.isfinite(agent.residual_action(obs, a_bc)).all()
+    for o, a, words in (
+        (obs[:30], a_bc, rf"obs must be a \({agent.obs_dim},\) vector"),
+        (obs, a_bc[:20], r"a_bc must be a \(22,\) vector"),
+        (np.full_like(obs, np.nan), a_bc, "obs has a NaN or inf"),
+    ):
+        with pytest.raises(InvalidInputError, match=words):
+            agent.residual_action(o, a)
+    nan_obs = data.obs.copy()
+    nan_obs[3, 2] = np.nan
+    with pytest.raises(InvalidInputError, match="1 of .* transitions hold a NaN or inf"):
+        fit_prior(dataclasses.replace(data, obs=nan_obs))
+
+
 # --- replay ---------------------------------------------------------------------------------------------------
 def test_replay_routing_and_next_step_alignment(data, synergy):
     cfg = small_config()

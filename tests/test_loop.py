@@ -472,3 +472,27 @@ def test_a_robot_that_keeps_reading_non_finite_is_emergency_stopped_on_its_last_
 
     with pytest.raises(ConfigError, match="max_bad_readings must be >= 0"):
         LoopConfig(max_bad_readings=-1)
+
+
+def test_an_unexpected_error_in_a_tick_holds_the_robot_before_it_is_raised() -> None:
+    """Not a device error (a bug): the loop does not swallow it, but the arm is held and the mux e-stopped first."""
+    from teleop.clock import SimulatedClock
+
+    clock = SimulatedClock()
+    loop, robot, pedal, sink = make_loop(duration=1.0, clock=clock)
+    holds = []
+    robot.arm.hold = lambda: holds.append(clock.now())  # type: ignore[method-assign]
+    command = robot.hand.command
+    n = [0]
+
+    def buggy(q):  # type: ignore[no-untyped-def]
+        n[0] += 1
+        if n[0] == 10:
+            raise ValueError("a bug in a driver")
+        command(q)
+
+    robot.hand.command = buggy  # type: ignore[method-assign]
+    with pytest.raises(ValueError, match="a bug in a driver"):
+        loop.run()
+    assert len(holds) == 1 and loop.mux.mode is Mode.ESTOP
+    assert loop.mux.events[-1].kind == "estop" and "ValueError" in loop.mux.events[-1].detail

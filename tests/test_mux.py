@@ -196,6 +196,50 @@ def test_spacemouse_stale_gives_zero_twist(mux: TakeoverMux) -> None:
     assert mux.counters["spacemouse_stale_ticks"] == 1
 
 
+def test_a_non_finite_spacemouse_twist_moves_nothing(mux: TakeoverMux) -> None:
+    arm = arm_state(0.0)
+    mux.initialise(arm, hand_state(0.0))
+    mux.set_pedal(0.0, True, arm, hand_state(0.0))
+    for k, bad in enumerate((np.nan, np.inf)):
+        twist = np.array([0.1, 0.0, 0.0, 0.0, 0.0, bad])
+        tr = mux.control_tick(0.05 * k, np.zeros(36), arm, SpaceMouseState(0.05 * k, twist, ()), None)
+        np.testing.assert_allclose(tr.action[:3], arm.T_base_ee[:3, 3])  # held, finite
+        assert np.isfinite(mux.arm_target).all()
+    assert mux.counters["non_finite_spacemouse"] == 2
+
+
+def test_a_policy_that_raises_is_counted_and_the_arm_held(mux: TakeoverMux) -> None:
+    """A policy's exception (a bug, an input it cannot take) holds the last target; one event per run of errors."""
+    calls = [0]
+
+    def flaky(obs: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] in (2, 3):
+            raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
+        return policy_action(p=(0.45, 0.0, 0.3))
+
+    arm = arm_state(0.0, p=(0.45, 0.0, 0.3))
+    first = mux.control_tick(0.0, np.zeros(36), arm, None, flaky)
+    for k in (1, 2):
+        tr = mux.control_tick(0.05 * k, np.zeros(36), arm, None, flaky)
+        np.testing.assert_array_equal(tr.action[:6], first.action[:6])
+        assert tr.policy_action is None
+    mux.control_tick(0.15, np.zeros(36), arm, None, flaky)
+    assert mux.counters == {"policy_error": 2}
+    assert [e.kind for e in mux.events] == ["policy_error"] and "mat1 and mat2" in mux.last_policy_error
+
+
+def test_the_hand_rate_limiter_never_takes_in_a_nan() -> None:
+    from teleop.safety import HandRateLimiter
+
+    lim = HandRateLimiter(8.0, 1 / 120)
+    lim.reset(np.full(16, 0.3))
+    q = np.full(16, 0.3)
+    np.testing.assert_array_equal(lim(np.full(16, np.nan)), np.clip(q, Q_MIN, Q_MAX))
+    lim.reset(np.full(16, np.inf))  # (kept: the previous pose)
+    assert np.isfinite(lim(np.zeros(16))).all()
+
+
 def test_workspace_clamp_and_lead_limit(mux: TakeoverMux) -> None:
     box = mux.hard_box
     arm = arm_state(0.0, p=(box.hi[0] - 0.01, 0.05, 0.35))
@@ -283,3 +327,13 @@ def test_config_errors() -> None:
         MuxConfig(hand_rate_hz=100.0, control_rate_hz=30.0)
     with pytest.raises(ConfigError, match="unknown task"):
         task_spec("juggle")
+
+
+def test_a_tick_before_initialise_is_refused() -> None:
+    from teleop.mux import MuxNotInitialisedError
+
+    m = TakeoverMux(HybridRetargeter(), TASK)
+    with pytest.raises(MuxNotInitialisedError, match="initialise"):
+        m.hand_tick(0.0, None, hand_state(0.0, np.full(16, 0.8)))
+    with pytest.raises(MuxNotInitialisedError, match="initialise"):
+        m.control_tick(0.0, np.zeros(36), arm_state(0.0), None, None)

@@ -137,7 +137,16 @@ def test_messages_unlike_their_schema_are_reported_not_crashed_on(tmp_path) -> N
         for topic, msgs in (
             (S.EVENT.topic, [{"type": "note"}, {"t": 1.0, "kind": "takeover"}]),
             (S.TRANSITION.topic, [{"t": 0.0, "foo": 1}]),
-            (S.EPISODE.topic, [[1, 2], {"t": 0.0, "kind": "begin", "episode": "zero"}]),
+            (
+                S.EPISODE.topic,
+                [
+                    [1, 2],
+                    {"t": 0.0, "kind": "begin", "episode": "zero"},
+                    {"t": None, "kind": "begin", "episode": 0},
+                    {"t": 0.0, "kind": "pause", "episode": 0},
+                ],
+            ),
+            (S.HAND_COMMAND.topic, [{"t": 0.0, "q": [0.0] * 5}]),
         ):
             cid = w.register_channel(topic, "json", sid)
             for k, m in enumerate(msgs):
@@ -148,6 +157,9 @@ def test_messages_unlike_their_schema_are_reported_not_crashed_on(tmp_path) -> N
     assert any("/transition left out: no 'episode'" in q for q in problems)
     assert any("/episode left out: a JSON list, not an object" in q for q in problems)
     assert any("/episode left out: 'episode' is str" in q for q in problems)
+    assert any("/episode left out: 't' is NoneType" in q for q in problems)  # (a time is never null)
+    assert any("/episode left out: 'kind' is 'pause', not one of ['begin', 'end']" in q for q in problems)
+    assert any("/hand/command left out: 'q' has 5 entries, not 16" in q for q in problems)
     d = info(p)
     assert d["takeovers"] == 1 and d["episodes"] == []
 

@@ -324,3 +324,15 @@ def test_ctrl_c_in_a_simulated_session_aborts_it(tmp_path) -> None:  # type: ign
         run_sim_session(SimSessionConfig(task="pick_cube", episodes=3, operator=False, record=str(tmp_path)), policy)
     (f,) = tmp_path.glob("*.mcap")
     assert verify(f) == []
+
+
+def test_a_policy_that_raises_voids_an_experiments_session() -> None:
+    """The teleop loop holds the arm when its policy raises and goes on; an experiment's rollouts would then be the
+    held arm's, not the policy's: the session raises, naming the error."""
+    from tools.sim_session import SimSessionConfig, run_sim_session
+
+    def broken(obs):  # type: ignore[no-untyped-def]
+        raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
+
+    with pytest.raises(RuntimeError, match=r"the policy raised on \d+ steps: RuntimeError: mat1 and mat2"):
+        run_sim_session(SimSessionConfig(task="pick_cube", episodes=1, operator=False, horizon=5), broken)

@@ -226,7 +226,7 @@ def test_train_needs_sessions(tmp_path) -> None:
         (["bench", "loop", "--bare", "-1"], r"bare_s \(--bare\) must be 0 \(no bare pacing\) or 1 to 3600 s"),
         (["bench", "loop", "--bare", "0.001"], r"bare_s \(--bare\) must be 0"),
         (["bench", "loop", "--bare", "nan"], r"bare_s \(--bare\) must be 0"),
-        (["bench", "loop", "--duration", "inf"], "--duration must be 1 s to 24 h"),
+        (["bench", "loop", "--duration", "inf"], "--duration must be > 0 s and at most 24 h"),
         (["bench", "record", "--seconds", "inf"], "seconds must be 1 to 3600"),
         (["teleop", "--duration", "1", "--cameras", "wrist,wrist"], "cameras must be distinct"),
         (["teleop", "--duration", "1", "--cameras", "wrist", "--camera-fps", "nan"], "camera_fps must be 1 to 120"),

@@ -265,6 +265,10 @@ def run_sim_session(
         wall = time.perf_counter() - t0
     if report.stopped_by.startswith("error"):
         raise RuntimeError(f"simulated session stopped: {report.stopped_by}")
+    if report.counters.get("policy_error"):  # (a teleop loop holds the arm and goes on; an experiment's result is void)
+        raise RuntimeError(
+            f"the policy raised on {report.counters['policy_error']} steps: {loop.mux.last_policy_error}"
+        )
     if report.stopped_by == "interrupt":  # (the loop ends a teleop session on Ctrl-C; an experiment's is aborted:
         raise KeyboardInterrupt  # its part-run result must not be stored as the whole; the recording is closed)
     return SimSessionReport(

@@ -234,8 +234,8 @@ def bench_loop(
     streams too, from `camera_device` (the simulator's, or the RealSense driver on its stand-in: "emulated")."""
     if not (bare_s == 0 or 1 <= bare_s <= 3600):
         raise ConfigError(f"bare_s (--bare) must be 0 (no bare pacing) or 1 to 3600 s, got {bare_s}")
-    if not 1 <= duration_s <= 24 * 3600:
-        raise ConfigError(f"--duration must be 1 s to 24 h for a measurement, got {duration_s}")
+    if not 0 < duration_s <= 24 * 3600:
+        raise ConfigError(f"--duration must be > 0 s and at most 24 h for a measurement, got {duration_s}")
     devices = DevicesConfig(cameras=tuple(cameras), camera_device=camera_device)  # type: ignore[arg-type]
     report = measured_run(
         TeleopRunConfig(devices=devices, scripted=True, duration_s=duration_s, realtime_priority=realtime_priority)

@@ -204,7 +204,7 @@ class LeapHandDriver(Hand):
         try:
             self._setup()
         except BaseException:
-            self._close_port()
+            self._disconnect()  # (torque off too: the servos switched on before the failure must not stay stiff)
             raise
 
     def _disconnect(self) -> None:
@@ -400,11 +400,14 @@ class LeapHandDriver(Hand):
 
         def attempt() -> tuple[int, int]:
             data, result, error = self._ph.readTxRx(self._p, dxl_id, reg.address, reg.size)
-            if result == dxl.COMM_SUCCESS:
+            if result == dxl.COMM_SUCCESS and len(data) == reg.size and not error & 0x7F:
                 out[0] = reg.decode(bytes(data))
             return result, error
 
-        self._transact(f"reading {reg.name} of servo {dxl_id}", attempt)
+        what = f"reading {reg.name} of servo {dxl_id}"
+        error = self._transact(what, attempt)
+        if error & 0x7F:  # (an error status carries no data: the SDK hands back the CRC's bytes in its place)
+            raise ProtocolError(f"{self.name}: {what}: the servo answered with error {error & 0x7F:#04x}, no value")
         return out[0]
 
     def _torque(self, joints: list[int], *, on: bool) -> None:

@@ -82,13 +82,22 @@ _JSON_TYPES: dict[str, tuple[type, ...]] = {
 }
 
 
-def _required_types(stream: S.Stream) -> tuple[tuple[str, tuple[type, ...], bool], ...]:
-    """(field, Python types, bool refused) of each required field of a whirl stream with a plain JSON type."""
+_Check = tuple[str, tuple[type, ...], bool, int | None, tuple[Any, ...] | None]
+
+
+def _required_types(stream: S.Stream) -> tuple[_Check, ...]:
+    """(field, Python types, bool refused, array length or None, allowed values or None) of each required field of a
+    whirl stream with a plain JSON type. Times are numbers, never null (a NaN time would order nothing)."""
     out = []
     for key in stream.required:
-        kind = stream.properties.get(key, {}).get("type")
+        prop = stream.properties.get(key, {})
+        kind = prop.get("type")
         types = _JSON_TYPES.get(kind, (object,)) if isinstance(kind, str) else (object,)
-        out.append((key, types, kind in ("integer", "number")))
+        if key == "t":
+            types = (int, float)
+        length = prop.get("minItems") if prop.get("minItems") == prop.get("maxItems") else None
+        enum = tuple(prop["enum"]) if "enum" in prop else None
+        out.append((key, types, kind in ("integer", "number"), length, enum))
     return tuple(out)
 
 
@@ -103,12 +112,16 @@ def _nonconforming(topic: str, msg: Any) -> str | None:
         return None
     if not isinstance(msg, dict):
         return f"a JSON {type(msg).__name__}, not an object"
-    for key, types, not_bool in req:
+    for key, types, not_bool, length, enum in req:
         if key not in msg:
             return f"no {key!r}"
         v = msg[key]
         if not isinstance(v, types) or (not_bool and isinstance(v, bool)):
             return f"{key!r} is {type(v).__name__}"
+        if length is not None and isinstance(v, list) and len(v) != length:
+            return f"{key!r} has {len(v)} entries, not {length}"
+        if enum is not None and v not in enum:
+            return f"{key!r} is {v!r}, not one of {list(enum)}"
     return None
 
 
