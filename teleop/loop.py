@@ -77,8 +77,10 @@ class LoopConfig:
     max_bad_readings: int = 12
 
     def __post_init__(self) -> None:
-        if self.spin_s < 0:
-            raise ConfigError(f"spin_s must be >= 0, got {self.spin_s}")
+        if not 0 <= self.spin_s < 1:
+            raise ConfigError(f"spin_s must be in [0, 1) s, got {self.spin_s}")
+        if self.gil_switch_interval_s is not None and not 0 < self.gil_switch_interval_s < 1:
+            raise ConfigError(f"gil_switch_interval_s must be in (0, 1) s or None, got {self.gil_switch_interval_s}")
         if self.duration_s is not None and not self.duration_s > 0:
             raise ConfigError(f"duration_s must be > 0, got {self.duration_s}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:

@@ -65,8 +65,9 @@ class MuxConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
-        if not (self.hand_rate_hz > 0 and self.control_rate_hz > 0):
-            raise ConfigError("MuxConfig rates must be > 0")
+        rates = (self.hand_rate_hz, self.control_rate_hz)
+        if not all(isinstance(r, int | float) and 0 < r < 10_000 for r in rates):
+            raise ConfigError(f"MuxConfig rates must be numbers in (0, 10000) Hz, got {rates}")
         ratio = self.hand_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
             raise ConfigError(

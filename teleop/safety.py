@@ -26,8 +26,9 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         for name in ("hard_box_margin_m", "max_target_lead_m", "hand_max_speed_rad_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"SafetyConfig.{name} must be > 0, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):  # (an inf would switch the filter off)
+                raise ConfigError(f"SafetyConfig.{name} must be finite and > 0, got {v}")
 
     def hard_box(self, task_box: WorkspaceBox) -> WorkspaceBox:
         m = self.hard_box_margin_m

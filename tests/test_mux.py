@@ -327,6 +327,18 @@ def test_config_errors() -> None:
         MuxConfig(hand_rate_hz=100.0, control_rate_hz=30.0)
     with pytest.raises(ConfigError, match="unknown task"):
         task_spec("juggle")
+    from teleop.loop import LoopConfig
+    from teleop.safety import SafetyConfig
+
+    for bad in ({"hand_rate_hz": float("inf")}, {"control_rate_hz": float("nan")}, {"hand_rate_hz": "120"}):
+        with pytest.raises(ConfigError, match="MuxConfig rates must be numbers"):
+            MuxConfig(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="max_target_lead_m must be finite and > 0"):
+        SafetyConfig(max_target_lead_m=float("inf"))  # (an inf lead limit is no limit)
+    with pytest.raises(ConfigError, match="spin_s must be in"):
+        LoopConfig(spin_s=float("nan"))
+    with pytest.raises(ConfigError, match="gil_switch_interval_s must be in"):
+        LoopConfig(gil_switch_interval_s=0.0)
 
 
 def test_a_tick_before_initialise_is_refused() -> None:

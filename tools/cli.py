@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
 import signal
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -22,7 +19,7 @@ from retarget import METHODS
 from retarget.atomic import atomic_write, check_output_file
 from retarget.errors import WhirlError
 from tools.baseline import read_baseline
-from tools.worker_pool import Terminated
+from tools.worker_pool import Terminated, sigterm_raises
 
 CAMERA_CHOICES = ("auto", "sim", "realsense", "emulated")  # = teleop.devices.CAMERA_CHOICES (kept light to import)
 
@@ -916,27 +913,11 @@ class SigtermInterrupt(KeyboardInterrupt):
     report and a closed recording; devices are disconnected on the way out). Experiments raise `Terminated`."""
 
 
-@contextlib.contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        raise SigtermInterrupt("SIGTERM")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         _check_result_paths(args)
-        with _sigterm_interrupts():
+        with sigterm_raises(SigtermInterrupt):  # (experiments raise `Terminated` within)
             return int(args.func(args))
     except WhirlError as exc:
         print(f"whirl: error: {exc}", file=sys.stderr)

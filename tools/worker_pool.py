@@ -85,14 +85,15 @@ class Terminated(BaseException):
 
 
 @contextlib.contextmanager
-def sigterm_raises() -> Iterator[None]:
-    """Within the block SIGTERM raises `Terminated` in the main thread (a no-op elsewhere); restored after."""
+def sigterm_raises(error: type[BaseException] = Terminated) -> Iterator[None]:
+    """Within the block SIGTERM raises `error` (default `Terminated`) in the main thread (a no-op elsewhere);
+    restored after."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum: int, frame: FrameType | None) -> None:
-        raise Terminated(f"signal {signal.Signals(signum).name}")
+        raise error(f"signal {signal.Signals(signum).name}")
 
     previous = signal.signal(signal.SIGTERM, handler)
     try:

@@ -517,7 +517,14 @@ class LeapHandDriver(Hand):
         deadline = time.monotonic() + _REBOOT_TIMEOUT_S
         for dxl_id in ids:  # a servo is silent while it boots
             while True:
-                _, result, _ = self._ph.ping(self._p, dxl_id)
+                try:
+                    _, result, _ = self._ph.ping(self._p, dxl_id)
+                except _PORT_ERRORS as e:
+                    self._p.is_using = False
+                    raise DeviceConnectionError(
+                        f"{self.name}: waiting for servo {dxl_id} after its reboot: serial port "
+                        f"{self.config.port} failed: {e}. Was the USB cable unplugged?"
+                    ) from e
                 if result == dxl.COMM_SUCCESS:
                     break
                 self._p.is_using = False
