@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import ctypes
+import dataclasses
 import os
 import sys
 import threading
@@ -564,6 +565,7 @@ class WhirlAgent:
             "optimizer": self.optimizer.state_dict(),
             "wm_optimizer": self.wm_optimizer.state_dict(),
             "updates": self.updates,
+            "method": dataclasses.asdict(self.config.method),  # (checked on load: another method's is refused)
         }
 
     def _checked_tensors(self) -> list[tuple[str, Tensor]]:
@@ -575,6 +577,9 @@ class WhirlAgent:
         return out
 
     def load_state_dict(self, state: dict) -> None:
+        held = state.get("method")  # (checkpoints from before it was recorded: not checked)
+        if held is not None and held != dataclasses.asdict(self.config.method):
+            raise ValueError(f"a checkpoint of method flags {held}, this agent's are {self.config.method}")
         for name in ("encoder", "critic", "target_encoder", "target_critic", "actor", "world_model"):
             getattr(self, name).load_state_dict(state[name])
         self.obs_norm.load_state_dict(state["obs_norm"])

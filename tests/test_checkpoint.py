@@ -112,6 +112,11 @@ def test_agent_checkpoint_truncated_or_foreign(data, tmp_path: Path) -> None:
     save_torch(torch.zeros(3), path)
     with pytest.raises(CheckpointError, match="not the dict of an agent's state"):
         other.load(path)
+    # another method's checkpoint (its sizes alike): refused, not carried on with an untrained world model
+    rrl = WhirlAgent(method_config("residual_rl", _config()), OBS_DIM, synergy)
+    rrl.save(path)
+    with pytest.raises(CheckpointError, match="a checkpoint of method flags .*'use_world_model': False"):
+        other.load(path)
 
 
 def test_prior_and_synergy_truncated(data, tmp_path: Path) -> None:
