@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from retarget import kernels
-from retarget.errors import ConfigError
+from retarget.errors import ConfigError, InvalidInputError
 from retarget.leap_model import FingerChain
 
 
@@ -117,7 +117,13 @@ class ThumbIK:
         q_start: NDArray[np.float64],  # (4,) warm start, and the smoothing anchor when smooth=True
         smooth: bool = True,
     ) -> NDArray[np.float64]:
-        """Solve into `self.q` / `self.stats` (no allocation); returns `self.q`."""
+        """Solve into `self.q` / `self.stats` (no allocation); returns `self.q`. Arrays of other shapes are refused:
+        the compiled kernel reads them without bounds checks."""
+        if not (target_m.shape == m_dir.shape == x_idx_m.shape == (3,) and q_start.shape == (4,)):
+            raise InvalidInputError(
+                f"thumb IK takes (3,) target, direction and index tip and a (4,) start, got {target_m.shape}, "
+                f"{m_dir.shape}, {x_idx_m.shape}, {q_start.shape}"
+            )
         kernels.thumb_gn(
             *self._consts,
             self._params_smooth if smooth else self._params_cold,

@@ -66,12 +66,18 @@ def test_operator_cap_deflection_inverts_the_driver_mapping(deadzone: float) -> 
 def test_operator_config_is_validated() -> None:
     with pytest.raises(Exception, match="reaction_delay_s"):
         OperatorConfig(reaction_delay_s=(0.5, 0.1))
-    with pytest.raises(Exception, match="must be >= 0"):
+    with pytest.raises(Exception, match="must be finite and >= 0"):
         OperatorConfig(lookahead_s=-1.0)
-    with pytest.raises(Exception, match="miss_near_m must be >= 0"):
+    with pytest.raises(Exception, match="miss_near_m must be finite and >= 0"):
         OperatorConfig(miss_near_m=-0.1)
     with pytest.raises(Exception, match="miss_closure"):
         OperatorConfig(miss_closure=0.0)
+    with pytest.raises(Exception, match="posture_noise_deg must be finite and >= 0, got nan"):
+        OperatorConfig(posture_noise_deg=float("nan"))  # (a NaN passes a `< 0` test)
+    with pytest.raises(Exception, match="reaction_delay_s must be \\(lo, hi\\)"):
+        OperatorConfig(reaction_delay_s=(0.1,))  # type: ignore[arg-type]
+    with pytest.raises(Exception, match="gain and max_takeover_s must be finite"):
+        OperatorConfig(gain=float("inf"))
 
 
 def test_autonomous_session_is_faster_than_real_time_and_deterministic() -> None:

@@ -211,3 +211,15 @@ def test_the_cold_solve_falls_back_to_the_best_of_its_grid(chains) -> None:
     for bad in ({"cold_grid": 0}, {"cold_reach_m": -1.0}, {"cold_start": (0.0, 0.0, np.nan, 0.0)}):
         with pytest.raises(ConfigError):
             ThumbIKConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_arrays_of_other_shapes_are_refused_before_the_kernel(hand) -> None:  # type: ignore[no-untyped-def]
+    """The compiled kernel reads its arrays without bounds checks: a (2,) target gave another answer, silently."""
+    from retarget.errors import InvalidInputError
+    from retarget.thumb_ik import ThumbIK
+
+    ik = ThumbIK(hand.finger_chain("thumb"))
+    with pytest.raises(InvalidInputError, match=r"\(3,\) target, .* got \(2,\), \(3,\)"):
+        ik.solve(np.array([0.05, 0.05]), np.array([1.0, 0.0, 0.0]), np.zeros(3), ik.cold_start)
+    with pytest.raises(InvalidInputError, match=r"\(4,\) start"):
+        ik.solve(np.zeros(3), np.array([1.0, 0.0, 0.0]), np.zeros(3), np.zeros(1))

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, Protocol
@@ -100,13 +101,25 @@ class OperatorConfig:
     bounces: int = 2  # pedal contact bounce cycles per press
 
     def __post_init__(self) -> None:
+        if len(self.reaction_delay_s) != 2:
+            raise ConfigError(f"reaction_delay_s must be (lo, hi) [s], got {self.reaction_delay_s}")
         lo, hi = self.reaction_delay_s
-        if not 0.0 <= lo <= hi:
+        if not 0.0 <= lo <= hi < math.inf:
             raise ConfigError(f"reaction_delay_s must be (lo, hi) with 0 <= lo <= hi, got {self.reaction_delay_s}")
-        nonneg = ("lookahead_s", "release_margin_m", "held_lift_m", "gain_error", "deflection_noise")
-        for name in (*nonneg, "miss_dwell_s", "miss_near_m"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        nonneg = (
+            "lookahead_s",
+            "release_margin_m",
+            "held_lift_m",
+            "gain_error",
+            "deflection_noise",
+            "posture_noise_deg",
+        )
+        for name in (*nonneg, "miss_dwell_s", "miss_near_m", "bounces"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):  # (a NaN passes `v < 0`)
+                raise ConfigError(f"{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.gain) and math.isfinite(self.max_takeover_s)):
+            raise ConfigError(f"gain and max_takeover_s must be finite, got {self.gain}, {self.max_takeover_s}")
         if not (self.gain > 0 and self.report_every >= 1 and self.held_links >= 1 and self.max_takeover_s > 0):
             raise ConfigError("gain and max_takeover_s must be > 0, report_every and held_links >= 1")
         if not 0.0 < self.miss_closure <= 1.5:
