@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
@@ -44,7 +43,15 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None, warned: set
     if not files:
         raise InvalidInputError(f"no session files (*.mcap) in {paths}")
     batch = load_transitions(files, outcomes)
-    warned = set() if warned is None else warned
+    _warn_incomplete(batch, set() if warned is None else warned)
+    if len(batch) == 0:
+        kept = "" if outcomes is None else f" of episodes that ended in {'/'.join(outcomes)} (demonstrations)"
+        raise InvalidInputError(f"no transitions{kept} in {len(files)} session file(s) under {paths}")
+    return batch
+
+
+def _warn_incomplete(batch: TransitionBatch, warned: set[str]) -> None:
+    """A warning for each file of `batch` read in part and not in `warned` (then added to it)."""
     for f in batch.incomplete:  # (what they hold is used: a recording cut short is still a recording)
         if f not in warned:
             print(
@@ -52,10 +59,6 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None, warned: set
                 file=sys.stderr,
             )
             warned.add(f)
-    if len(batch) == 0:
-        kept = "" if outcomes is None else f" of episodes that ended in {'/'.join(outcomes)} (demonstrations)"
-        raise InvalidInputError(f"no transitions{kept} in {len(files)} session file(s) under {paths}")
-    return batch
 
 
 def _not_an_input(output: str | Path, sessions: Iterable[str | Path]) -> Path:
@@ -97,21 +100,15 @@ def synergies_fit(sessions: list[str], k: int, output: str) -> SynergyBasis:
     if not files:
         raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
     batches = [load_transitions(f) for f in files]
-    batch = _report_incomplete(batches)
-    basis = fit_synergies_from_postures(batch[:, HAND], k)
-    basis.save(output)
-    return basis
-
-
-def _report_incomplete(batches: list[TransitionBatch]) -> NDArray[np.float64]:
-    """The batches' executed actions (N, 22), warning about the files read in part; none -> InvalidInputError."""
+    warned: set[str] = set()
     for b in batches:
-        for f in b.incomplete:
-            print(f"warning: {f} is truncated or damaged; its readable part is used", file=sys.stderr)
+        _warn_incomplete(b, warned)
     actions = [b.action for b in batches if len(b)]
     if not actions:
-        raise InvalidInputError(f"no transitions in {len(batches)} session file(s)")
-    return np.concatenate(actions)
+        raise InvalidInputError(f"no transitions in {len(files)} session file(s) under {sessions}")
+    basis = fit_synergies_from_postures(np.concatenate(actions)[:, HAND], k)
+    basis.save(output)
+    return basis
 
 
 def train_prior(
@@ -160,7 +157,7 @@ def _held_run(run: Path, method: str, resume: bool) -> dict[str, Any] | None:
         held_method = held["method"]
     except (OSError, ValueError, KeyError, TypeError):
         raise ConfigError(f"{path} is unreadable: not a `whirl train` run to continue; give another --output") from None
-    if not (run / "prior.pt").is_file() and not (run / "agent.pt").is_file():
+    if not trained:
         return None  # (nothing was trained: config.json of a start that failed; started again from nothing)
     if not resume:
         raise ConfigError(
@@ -248,8 +245,9 @@ def train(
     if not meta:
         raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
     session_list = [str(f) for f in meta]  # (absolute: the run is read from other folders, `whirl teleop --learn`)
-    demo_list = [str(Path(f).resolve()) for f in session_files(demos)] if demos else None
-    if demo_list and all(session_metadata(f).get("kind") == "demonstration" for f in demo_list):
+    demo_meta = {f.resolve(): m for f, m in _metadata(demos).items()} if demos else {}
+    demo_list = [str(f) for f in demo_meta] if demos else None
+    if demo_meta and all(m.get("kind") == "demonstration" for m in demo_meta.values()):
         only_successes = ("success",)  # (`whirl demos` recordings keep their successes, however they are given)
     if not demos:
         marked = [f for f in session_list if meta[Path(f)].get("kind") == "demonstration"]
@@ -257,7 +255,7 @@ def train(
             demo_list = marked
             session_list = [f for f in session_list if f not in marked] or marked
             only_successes = ("success",)
-    task = _sessions_task(meta | (_metadata(demo_list) if demo_list else {}))
+    task = _sessions_task(meta | demo_meta)
     prior_cfg = _task_objects(task, config.prior)
     prior_cfg = dataclasses.replace(
         prior_cfg, images=config.images, hide=tuple(prior_hide),
