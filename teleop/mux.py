@@ -236,29 +236,26 @@ class TakeoverMux:
             try:
                 out = policy(obs)
             except Exception as exc:  # (a policy's bug or a bad input to it: the arm holds, the loop goes on)
-                out = None
                 self._count("policy_error")
-                if not self._policy_failing:  # (one event per run of errors, not one per 20 Hz tick)
-                    self.events.append(MuxEvent(now, "policy_error", detail=f"{type(exc).__name__}: {exc}"[:500]))
                 self.last_policy_error = f"{type(exc).__name__}: {exc}"
+                if not self._policy_failing:  # (one event per run of errors, not one per 20 Hz tick)
+                    self.events.append(MuxEvent(now, "policy_error", detail=self.last_policy_error[:500]))
                 self._policy_failing = True
             else:
                 self._policy_failing = False
-            raw = out.action if isinstance(out, PolicyOutput) else out
-            checked = "no action" if raw is None else check_action(raw)
-            if self._policy_failing:
-                pass
-            elif raw is None:
-                self._count("policy_no_action")
-            elif isinstance(checked, str):
-                self._count("bad_policy_action")
-                self.events.append(MuxEvent(now, "bad_policy_action", detail=checked))
-            else:
-                policy_action = checked
-                if isinstance(out, PolicyOutput) and out.prior_action is not None:
-                    prior = np.asarray(out.prior_action, dtype=np.float64).copy()
+                raw = out.action if isinstance(out, PolicyOutput) else out
+                checked = "no action" if raw is None else check_action(raw)
+                if raw is None:
+                    self._count("policy_no_action")
+                elif isinstance(checked, str):
+                    self._count("bad_policy_action")
+                    self.events.append(MuxEvent(now, "bad_policy_action", detail=checked))
                 else:
-                    prior = checked.copy()
+                    policy_action = checked
+                    if isinstance(out, PolicyOutput) and out.prior_action is not None:
+                        prior = np.asarray(out.prior_action, dtype=np.float64).copy()
+                    else:
+                        prior = checked.copy()
         if self.mode is Mode.HUMAN:
             twist = np.zeros(6)
             if spacemouse is not None and now - spacemouse.t <= c.spacemouse_stale_s:
