@@ -23,3 +23,7 @@ class DeviceTimeoutError(DeviceError, TimeoutError):
 
 class ProtocolError(DeviceError):
     """A device answered with a malformed packet (bad header, length or CRC) or a hardware error status."""
+
+
+class SinkFailedError(WhirlError):
+    """A loop sink (the session recorder) can no longer keep what the loop sends it: the loop stops and holds."""

@@ -40,7 +40,7 @@ from retarget.errors import ConfigError
 from teleop.camera import Camera, camera_counts
 from teleop.clock import Clock, WallClock
 from teleop.episode import NO_FEEDBACK, EpisodeTracker, Outcome, TaskMonitor
-from teleop.errors import DeviceError
+from teleop.errors import DeviceError, SinkFailedError
 from teleop.interfaces import ArmState, Glove, HandState, Pedal, PedalState, Robot, SpaceMouse
 from teleop.mux import Mode, MuxConfig, MuxEvent, Policy, TakeoverMux, Transition
 from teleop.observation import build_observation
@@ -200,6 +200,9 @@ class TeleopLoop:
                 t_done = clock.now()
                 self.sink.end_tick()
                 self.stats.work.append(t_done - t_tick)
+                why = self.sink.failure()
+                if why is not None:
+                    raise SinkFailedError(why)
                 k += 1
                 next_deadline = t0 + k * self.period_s
                 if t_done > next_deadline:
@@ -212,7 +215,7 @@ class TeleopLoop:
             self.stats.skipped_control += self._unserved_control(k)
         except KeyboardInterrupt:
             stopped_by = "interrupt"
-        except DeviceError as exc:
+        except (DeviceError, SinkFailedError) as exc:
             stopped_by = f"error: {type(exc).__name__}: {exc}"
             self._emergency_hold(str(exc))
         except BaseException as exc:  # (a bug anywhere in a tick: the robot is held before the error goes up)

@@ -53,6 +53,11 @@ class LoopSink:
     def end_tick(self) -> None:
         """The loop finished a tick's work and is about to sleep (a recorder writes now)."""
 
+    def failure(self) -> str | None:
+        """Why this sink can no longer keep what it is sent (a recorder whose writer failed), or None. The loop asks
+        after each tick and stops at the first answer: what it would go on doing could not be recorded."""
+        return None
+
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
         pass
 
@@ -98,3 +103,10 @@ class TeeSink(LoopSink):
                     f(*args)
 
             setattr(self, name, fan)
+
+    def failure(self) -> str | None:
+        for s in self.sinks:
+            why = s.failure()
+            if why is not None:
+                return why
+        return None

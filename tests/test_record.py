@@ -429,3 +429,34 @@ def test_a_session_file_that_cannot_be_created_is_a_typed_error(tmp_path: Path) 
     with pytest.raises(RecordingError, match="File exists"):  # never overwritten
         SessionRecorder(existing, SessionMetadata(task="pick_cube", robot="sim")).start()
     assert existing.read_bytes() == b"kept"
+
+
+def test_a_recorder_whose_writer_fails_stops_the_loop_and_keeps_what_it_wrote(tmp_path, monkeypatch) -> None:
+    import errno
+
+    from teleop.record.recorder import RecordingError
+
+    write = SessionRecorder._write
+    calls = [0]
+
+    def full_disk(self, topic, t, obj) -> None:
+        calls[0] += 1
+        if calls[0] > 1500:  # (about a second of every stream)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        write(self, topic, t, obj)
+
+    monkeypatch.setattr(SessionRecorder, "_write", full_disk)
+    sink = ListSink()
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=20.0, record=str(tmp_path)), sink)
+    assert report.stopped_by.startswith("error: SinkFailedError: the session recorder stopped writing")
+    assert "No space left on device" in report.stopped_by and "whirl sessions recover" in report.stopped_by
+    assert report.recording is not None and report.transitions < 20 * 20 / 2  # stopped, not run to its end
+    fixed = tmp_path / "fixed.mcap"
+    rep = recover(report.recording, fixed)
+    assert rep.messages > 1000 and read_session(fixed).report.complete
+
+    calls[0] = 1500  # a recorder used alone: its stop() raises it
+    rec = SessionRecorder(tmp_path / "alone.mcap", SessionMetadata(task="pick_cube", robot="sim")).start()
+    rec.hand_command(0.0, np.zeros(16))
+    with pytest.raises(RecordingError, match="the session recorder stopped writing .*alone.mcap"):
+        rec.stop()

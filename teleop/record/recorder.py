@@ -187,7 +187,8 @@ class SessionRecorder(LoopSink):
         self._stop = threading.Event()
         self._wake = threading.Event()  # set by the loop after each tick: write while it sleeps
         self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
+        self._error: BaseException | None = None  # the writer thread's, which ended it
+        self._error_told = False  # `failure()` has named it to the loop: `stop()` does not raise it again
         self._clock_offset = time.time() - time.monotonic()
         self._encoders: dict[str, Any] = {
             S.GLOVE.topic: _glove,
@@ -233,15 +234,29 @@ class SessionRecorder(LoopSink):
         return self
 
     def stop(self) -> None:
-        """Drain the queue, write the counters and the file's summary, close it."""
+        """Drain the queue, write the counters and the file's summary, close it. A writer that failed is raised
+        here as a RecordingError, unless `failure()` has already told the loop (which stopped on it)."""
         if self._thread is None:
             return
         self._stop.set()
         self._wake.set()
         self._thread.join()
         self._thread = None
-        if self._error is not None:
-            raise self._error
+        if self._error is not None and not self._error_told:
+            raise RecordingError(self._failure_text()) from self._error
+
+    def failure(self) -> str | None:
+        if self._error is None:
+            return None
+        self._error_told = True
+        return self._failure_text()
+
+    def _failure_text(self) -> str:
+        e = self._error
+        return (
+            f"the session recorder stopped writing {self.path}: {type(e).__name__}: {e} (what it wrote before is "
+            f"kept: `whirl sessions recover {self.path} --output FIXED.mcap`)"
+        )
 
     def __enter__(self) -> SessionRecorder:
         return self.start()

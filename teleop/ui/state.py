@@ -138,6 +138,9 @@ class RecordingGate(LoopSink):
     def end_tick(self) -> None:
         self.inner.end_tick()  # always: a recorder's writer drains while the loop sleeps
 
+    def failure(self) -> str | None:
+        return self.inner.failure()  # (closed too: the recorder writes its counters between episodes)
+
     def episode_begin(self, t: float, episode: int, task: str) -> None:
         if self._open_pending:
             self.open, self._open_pending = True, False
