@@ -109,6 +109,17 @@ class WorldModelTerms:
     u: Tensor  # (B,)
 
 
+def _check_inputs(obs_dim: int, W: Tensor, prior: BehaviourPrior | None) -> None:
+    """The agent's sizes, once (a wrong synergy shape was a torch error at the first act)."""
+    if isinstance(obs_dim, bool) or not isinstance(obs_dim, int | np.integer) or obs_dim < 1:
+        raise ConfigError(f"obs_dim must be an int >= 1, got {obs_dim!r}")
+    hand = ACTION_DIM - ARM_DIM
+    if W.ndim != 2 or W.shape[1] != hand or not 1 <= W.shape[0] <= hand or not torch.isfinite(W).all():
+        raise ConfigError(f"the synergy basis must be finite (K, {hand}) rows, K 1-{hand}, got {tuple(W.shape)}")
+    if prior is not None and prior.obs_dim != obs_dim:
+        raise ConfigError(f"the prior sees {prior.obs_dim} observation entries, the agent was given obs_dim {obs_dim}")
+
+
 class WhirlAgent:
     """Residual actor over a frozen prior, base-aware critic and (method flag) the intervention-aware WM."""
 
@@ -119,6 +130,9 @@ class WhirlAgent:
         synergy: SynergyBasis | Tensor | NDArray[np.float64],
         prior: BehaviourPrior | None = None,
     ) -> None:
+        W = synergy.components if isinstance(synergy, SynergyBasis) else synergy
+        W_t = torch.as_tensor(np.asarray(W), dtype=torch.float32)
+        _check_inputs(obs_dim, W_t, prior)
         self.config, self.obs_dim, self.prior = config, obs_dim, prior
         prior_images = ImageConfig() if prior is None else prior.config.images
         both = config.images.enabled and prior_images.enabled
@@ -133,8 +147,6 @@ class WhirlAgent:
         if config.retain_memory:
             retain_freed_memory()
         ac, res, wm = config.ac, config.residual, config.world_model
-        W = synergy.components if isinstance(synergy, SynergyBasis) else synergy
-        W_t = torch.as_tensor(np.asarray(W), dtype=torch.float32)
         torch.manual_seed(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.obs_norm, self.bc_norm = Normalizer(obs_dim), Normalizer(ACTION_DIM)

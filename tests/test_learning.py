@@ -28,7 +28,7 @@ from learning.metrics import (
     wilson_interval,
 )
 from learning.networks import QEnsemble, WorldModel, WorldModelOutput
-from learning.prior import BehaviourPrior, fit_prior
+from learning.prior import BehaviourPrior, ChunkPolicy, fit_prior
 from learning.replay import Replay, mix_counts, prior_actions
 from learning.synergy import SynergyBasis, fit_synergies, fit_synergies_from_postures
 from learning.synthetic import OBS_DIM, synthetic_batch
@@ -922,3 +922,19 @@ def test_residual_usage_recovers_the_actors_residual_from_executed_actions(data,
     assert ResidualUsage(synergy.components, 1.0, 1.0, 1.0).summary() == {"steps": 0}
     with pytest.raises(Exception, match="synergy basis must be"):
         ResidualUsage(np.zeros((3, 15)), 1.0, 1.0, 1.0)
+
+
+def test_the_agent_refuses_sizes_that_cannot_work_at_construction(synergy) -> None:
+    cfg = small_config()
+    W = synergy.components
+    with pytest.raises(ConfigError, match=r"synergy basis must be finite \(K, 16\) rows, K 1-16, got \(3, 15\)"):
+        WhirlAgent(cfg, OBS_DIM, W[:, :15])
+    with pytest.raises(ConfigError, match="synergy basis must be finite"):
+        WhirlAgent(cfg, OBS_DIM, np.where(np.arange(16) == 0, np.nan, W))
+    with pytest.raises(ConfigError, match="obs_dim must be an int >= 1, got 0"):
+        WhirlAgent(cfg, 0, synergy)
+    with pytest.raises(ConfigError, match="obs_dim must be an int >= 1"):
+        WhirlAgent(cfg, 12.0, synergy)  # type: ignore[arg-type]
+    prior = BehaviourPrior(ChunkPolicy(OBS_DIM, cfg.prior), cfg.prior)
+    with pytest.raises(ConfigError, match=f"the prior sees {OBS_DIM} observation entries, the agent was given"):
+        WhirlAgent(cfg, OBS_DIM + 1, synergy, prior)
