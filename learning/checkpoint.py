@@ -9,13 +9,13 @@ torch load uses ``weights_only=True``: a checkpoint can hold tensors, containers
 
 from __future__ import annotations
 
-import os
 import pickle
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+from retarget.atomic import atomic_write
 from retarget.errors import CheckpointError
 
 #: What torch / numpy raise on a file that is truncated or not theirs. OSError too: torch 2.13 reads a zip cut
@@ -24,17 +24,9 @@ _READ_ERRORS = (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFi
 
 
 def write_atomic(path: str | Path, write: Callable[[IO[bytes]], object]) -> None:
-    """Call `write` on a binary file that becomes `path` only once it is complete and on disk."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Call `write` on a binary file that becomes `path` only once it is complete and on disk
+    (`retarget.atomic.atomic_write`)."""
+    atomic_write(Path(path), write)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

@@ -12,13 +12,21 @@ from retarget.errors import OutputPathError
 
 
 def _umask() -> int:
+    """The process's umask. Read from /proc on Linux: `os.umask` can only read it by setting it for a moment, and
+    a file another thread made in that moment (the recorder's, a checkpoint's) would get mode 0666."""
+    try:
+        with open("/proc/self/status", "rb") as f:
+            for line in f:
+                if line.startswith(b"Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
     mask = os.umask(0)
     os.umask(mask)
     return mask
 
 
-def check_output_file(path: Path) -> Path:
-    """Make `path`'s folder; raise `OutputPathError` where `path` is a folder or a folder on its way a file."""
+def _make_folder(path: Path) -> None:
     if path.is_dir():
         raise OutputPathError(f"{path} is a folder: give a file path to write")
     try:
@@ -27,19 +35,33 @@ def check_output_file(path: Path) -> Path:
         raise OutputPathError(f"cannot write {path}: a part of {path.parent} is a file, not a folder") from exc
     except OSError as exc:
         raise OutputPathError(f"cannot make the folder of {path}: {exc.strerror}") from exc
-    try:  # (a file made and removed: permissions alone do not tell, e.g. root in /proc)
+
+
+def _no_new_file(path: Path, exc: OSError) -> OutputPathError:
+    return OutputPathError(f"cannot write {path}: {path.parent} takes no new file ({exc.strerror})")
+
+
+def check_output_file(path: Path) -> Path:
+    """Make `path`'s folder; raise `OutputPathError` where `path` is a folder, a folder on its way a file, or its
+    folder takes no new file (a file is made there and removed: permissions alone do not tell, e.g. root in /proc)."""
+    _make_folder(path)
+    try:
         with tempfile.TemporaryFile(dir=path.parent):
             pass
     except OSError as exc:
-        raise OutputPathError(f"cannot write {path}: {path.parent} takes no new file ({exc.strerror})") from None
+        raise _no_new_file(path, exc) from None
     return path
 
 
 def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> Path:
     """Call `write(f)` on a temporary binary file, then replace `path` with it; no partial file is
-    ever left at `path`, and the temporary file is removed on failure."""
-    check_output_file(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    ever left at `path`, and the temporary file is removed on failure. A path that cannot be written: as
+    `check_output_file`, the temporary file being its probe."""
+    _make_folder(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise _no_new_file(path, exc) from None
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)

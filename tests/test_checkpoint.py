@@ -52,6 +52,26 @@ def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path: Path) -
     assert os.listdir(tmp_path) == ["f.bin"]  # no temporary left behind
 
 
+def test_atomic_write_makes_one_temporary_file_with_the_umasks_mode(tmp_path: Path, monkeypatch) -> None:
+    import tempfile
+
+    from retarget.errors import OutputPathError
+
+    made: list[str] = []
+    mkstemp, temporary = tempfile.mkstemp, tempfile.TemporaryFile
+    monkeypatch.setattr(tempfile, "mkstemp", lambda **kw: made.append("mkstemp") or mkstemp(**kw))
+    monkeypatch.setattr(tempfile, "TemporaryFile", lambda **kw: made.append("probe") or temporary(**kw))
+    old = os.umask(0o027)
+    try:
+        write_text_atomic(tmp_path / "sub" / "f.txt", "x")
+    finally:
+        os.umask(old)
+    assert made == ["mkstemp"]  # (its own temporary is the probe of the folder: no second file)
+    assert (tmp_path / "sub" / "f.txt").stat().st_mode & 0o777 == 0o640
+    with pytest.raises(OutputPathError, match="/proc takes no new file"):
+        write_text_atomic(Path("/proc/f.txt"), "x")
+
+
 def test_torch_round_trip_and_typed_errors(tmp_path: Path) -> None:
     path = tmp_path / "x.pt"
     save_torch({"w": torch.arange(3.0), "n": 2}, path)
