@@ -105,7 +105,7 @@ def test_info_and_cli(recorded, capsys) -> None:
 
 
 def test_recover_refuses_before_writing_and_never_leaves_a_partial_file(recorded, tmp_path, capsys) -> None:
-    from retarget.errors import WhirlError
+    from retarget.errors import OutputPathError, WhirlError
 
     path, _, _ = recorded
     out = tmp_path / "out" / "r.mcap"
@@ -121,8 +121,10 @@ def test_recover_refuses_before_writing_and_never_leaves_a_partial_file(recorded
     assert recover(path, out).messages > 0 and read_session(out).report.complete
     with pytest.raises(WhirlError, match="exists: recover writes a new file"):
         recover(path, out)
-    with pytest.raises(WhirlError, match="is not a directory"):
+    with pytest.raises(OutputPathError, match="a part of .*r.mcap is a file, not a folder"):
         recover(path, out / "x.mcap")
+    with pytest.raises(OutputPathError, match="/proc takes no new file"):  # (before any work, no partial file)
+        recover(path, "/proc/r.mcap")
 
 
 def test_messages_unlike_their_schema_are_reported_not_crashed_on(tmp_path) -> None:

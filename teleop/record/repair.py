@@ -9,6 +9,7 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from retarget.atomic import check_output_file
 from retarget.errors import WhirlError
 from teleop.record import schema as S
 from teleop.record.reader import finite_values, read_session
@@ -35,10 +36,7 @@ def recover(path: str | Path, output: str | Path) -> RecoverReport:
         raise WhirlError(f"cannot open session file {path}: {'a directory' if path.is_dir() else 'no such file'}")
     rep = RecoverReport(output)
     scan_rep, rec = ScanReport(path), Records()
-    try:
-        output.parent.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError) as exc:
-        raise WhirlError(f"cannot write {output}: {output.parent} is not a directory") from exc
+    check_output_file(output)
     partial = output.with_name(output.name + ".partial")  # (renamed to `output` once whole: never a half file)
     try:
         _copy_records(path, partial, rep, scan_rep, rec)
