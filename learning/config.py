@@ -17,7 +17,8 @@ How the ambiguous entries are read:
 - "Uncertainty soft gate (tau, beta) = (0.03, 0.01)": `g_u = sigmoid((tau - u) / beta)`; beta is the gate's
   temperature, not the SAC entropy temperature (that one is `alpha`, learned).
 - "Replay capacity (online / offline / intervention) = (10k, 500, 5k)": autonomous 10k, demonstrations 500,
-  intervention 5k transitions.
+  intervention 5k transitions. Demonstrations of more rows (20 of ~90 steps: 1700) are kept evenly spaced over all
+  of them, not the newest 500 (the last 6 demonstrations alone); the prior and the synergy basis see them all.
 - The L2 penalty weights alpha_arm, alpha_hand of `eq:actor_loss` are not in the table ("fixed per task, annealed
   once stable"): [ours] defaults below, applied to the physical residuals exactly as written in the equation,
   with an optional linear anneal to zero.
@@ -172,7 +173,7 @@ class ResidualConfig:
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    demo_capacity: int = 500  # offline [paper]
+    demo_capacity: int = 500  # offline [paper]; more demonstration rows: evenly spaced over all of them [ours]
     auto_capacity: int = 10_000  # online [paper]
     intervention_capacity: int = 5_000  # intervention [paper]
     batch_size: int = 128  # [paper]

@@ -144,10 +144,16 @@ def prior_actions(
 
 
 class ReplayBuffer:
-    """A ring buffer of `capacity` transitions, preallocated float32 tensors (images: uint8 (C, 3, H, W) per row)."""
+    """A ring buffer of `capacity` transitions, preallocated float32 tensors (images: uint8 (C, 3, H, W) per row).
 
-    def __init__(self, capacity: int, obs_dim: int, image_shape: tuple[int, ...] | None = None) -> None:
-        self.capacity, self.size, self._next = capacity, 0, 0
+    `spread`: an add of more rows than the capacity keeps `capacity` of them evenly spaced over all of them (the
+    demonstration buffer: 500 rows of 20 demonstrations of ~90 steps then hold every ~3.5th step of each, where
+    keeping the newest held the last 6 demonstrations alone); else the newest."""
+
+    def __init__(
+        self, capacity: int, obs_dim: int, image_shape: tuple[int, ...] | None = None, spread: bool = False
+    ) -> None:
+        self.capacity, self.size, self._next, self.spread = capacity, 0, 0, spread
         c = capacity
         self.data = {
             "obs": torch.zeros(c, obs_dim),
@@ -172,8 +178,11 @@ class ReplayBuffer:
         n = len(rows["reward"])
         if n == 0:
             return
-        if n > self.capacity:  # only the newest `capacity` rows survive
-            rows = {k: v[-self.capacity :] for k, v in rows.items()}
+        if n > self.capacity:
+            pick = (
+                np.linspace(0, n - 1, self.capacity).round().astype(int) if self.spread else slice(n - self.capacity, n)
+            )
+            rows = {k: v[pick] for k, v in rows.items()}
             n = self.capacity
         idx = (self._next + torch.arange(n)) % self.capacity
         for k, buf in self.data.items():
@@ -211,7 +220,7 @@ class Replay:
         self.config, self.obs_dim, self.use_interventions = config, obs_dim, use_interventions
         self.image_shape = image_shape  # (C, 3, H, W) with an image encoder, else None
         self.buffers = (
-            ReplayBuffer(config.demo_capacity, obs_dim, image_shape),
+            ReplayBuffer(config.demo_capacity, obs_dim, image_shape, spread=True),
             ReplayBuffer(config.auto_capacity, obs_dim, image_shape),
             ReplayBuffer(config.intervention_capacity, obs_dim, image_shape),
         )

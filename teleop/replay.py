@@ -3,8 +3,8 @@ original timing: re-run a session against another calibration or retargeter (`wh
 
 Each replay device implements the live interface; message times are moved onto the loop's clock
 (`t_new = t_recorded - t_first + t_start`, one offset shared by the three devices), and a device
-serves the newest message whose time has come. `t_start` is the first read of any of them, i.e. the loop's
-first tick, not their connection: whatever runs between the two (loading the simulator, warming up the
+serves, at each read, the next message whose time has come (in order; skipping ahead only when 50 ms behind).
+`t_start` is the first read of any of them, i.e. the loop's first tick, not their connection: whatever runs between the two (loading the simulator, warming up the
 retargeter: a second or more on a loaded machine) would otherwise shift the operator's timeline against the
 loop's and cut the start of the session.
 """
@@ -22,6 +22,10 @@ from teleop.interfaces import Glove, Pedal, PedalState, SpaceMouse, SpaceMouseSt
 from teleop.record import schema as S
 from teleop.record.reader import Session, read_session
 from teleop.record.scan import SessionFileError
+
+
+#: How far behind its recorded time a replayed message may be served (`_Stream.next_due`) [s]
+MAX_LAG_S = 0.05
 
 
 class ReplayClock:
@@ -47,15 +51,18 @@ class _Stream:
         self.clock = clock
         self.i = 0  # next message not yet served
 
-    def newest_due(self) -> dict[str, Any] | None:
-        """The newest message whose time has come, if any new one did."""
+    def next_due(self) -> dict[str, Any] | None:
+        """The oldest message not yet served whose time has come, if any: one per read, in order, as the recording
+        loop read them (a tick that finds two due, after a late one, serves the older and the next tick the other:
+        taking the newest lost a tenth of the glove's samples on a loaded machine, and could lose a pedal press).
+        Where the oldest is more than `MAX_LAG_S` behind, the newest due (a stalled replay catches up)."""
         self.clock.start()
         t = self.clock.recorded_now()
         j = int(np.searchsorted(self.times, t, side="right"))
         if j <= self.i:
             return None
-        self.i = j
-        return self.messages[j - 1]
+        self.i = self.i + 1 if t - self.times[self.i] <= MAX_LAG_S else j
+        return self.messages[self.i - 1]
 
     @property
     def finished(self) -> bool:
@@ -79,7 +86,7 @@ class ReplayGlove(Glove):
 
     def poll(self) -> GloveSample | None:
         self._require_connected()
-        m = self._s.newest_due()
+        m = self._s.next_due()
         if m is None:
             return None
         assert self._s.clock.offset is not None
@@ -119,7 +126,7 @@ class ReplaySpaceMouse(SpaceMouse):
 
     def read(self) -> SpaceMouseState:
         self._require_connected()
-        m = self._s.newest_due()
+        m = self._s.next_due()
         if m is not None:
             assert self._s.clock.offset is not None
             self._last = m["t"] + self._s.clock.offset
@@ -147,7 +154,7 @@ class ReplayPedal(Pedal):
 
     def read(self) -> PedalState:
         self._require_connected()
-        m = self._s.newest_due()
+        m = self._s.next_due()
         if m is not None:
             assert self._s.clock.offset is not None
             self._state = PedalState(m["t"] + self._s.clock.offset, m["pressed"], m["engaged"], m["presses"])

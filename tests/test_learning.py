@@ -483,6 +483,20 @@ def test_replay_ring_capacity():
     assert replay.sizes[1] == 50
 
 
+def test_the_demonstration_buffer_keeps_rows_of_every_demonstration():
+    cfg = replace(small_config().replay, demo_capacity=20, auto_capacity=20)
+    replay = Replay(cfg, OBS_DIM)
+    b = synthetic_batch(episodes=5, steps=30, seed=2)
+    replay.add_transitions(b, demo=True)
+    replay.add_transitions(b)
+    demo, auto = (buf.data["obs"][: buf.size].numpy() for buf in replay.buffers[:2])
+    row_of = {tuple(np.float32(o)): i for i, o in enumerate(b.obs)}
+    demo_eps = {int(b.episode[row_of[tuple(o)]]) for o in demo}
+    auto_eps = {int(b.episode[row_of[tuple(o)]]) for o in auto}
+    assert len(demo) == 20 and demo_eps == set(range(5))  # evenly spaced over the five
+    assert auto_eps == {int(b.episode[-1])}  # (a ring buffer: the newest rows)
+
+
 # --- metrics --------------------------------------------------------------------------------------------------
 def test_rolling_intervention_fraction():
     u, T_ = [10, 0, 5, 0, 0, 20, 0], [100, 50, 50, 100, 100, 200, 100]

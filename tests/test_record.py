@@ -462,3 +462,22 @@ def test_a_recorder_whose_writer_fails_stops_the_loop_and_keeps_what_it_wrote(tm
     rec.hand_command(0.0, np.zeros(16))
     with pytest.raises(RecordingError, match="the session recorder stopped writing .*alone.mcap"):
         rec.stop()
+
+
+def test_replay_serves_every_recorded_message_in_order_and_catches_up_when_far_behind() -> None:
+    from teleop.replay import ReplayClock, _Stream
+
+    now = [0.0]
+    clock = ReplayClock(0.0)
+    clock.recorded_now = lambda: now[0]  # type: ignore[method-assign]
+    times = [0.000, 0.0075, 0.0083, 0.016, 0.0249]  # (a loop reads one a tick: two may fall within one tick)
+    s = _Stream([{"t": t} for t in times], clock)
+    served = []
+    for k in range(6):  # ticks at 8.3 ms
+        now[0] = k / 120 + 0.0001
+        m = s.next_due()
+        served.append(None if m is None else m["t"])
+    assert served == [0.0, 0.0075, 0.0083, 0.016, 0.0249, None]  # (the newest due would have lost 0.0075)
+    s = _Stream([{"t": 0.001 * k} for k in range(200)], clock)
+    now[0] = 0.1495  # a stalled replay: the oldest due is 150 ms behind
+    assert s.next_due() == {"t": 0.149} and s.next_due() is None
