@@ -192,6 +192,9 @@ class ReplayConfig:
 
 IMAGE_POOLS = ("flatten", "keypoints")
 
+#: Which demonstration episodes `whirl train` fits the prior on (`tools.train.train`'s docstring)
+DEMO_OUTCOMES = ("auto", "success", "all")
+
 
 @dataclass(frozen=True)
 class ImageConfig:

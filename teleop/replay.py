@@ -4,9 +4,9 @@ original timing: re-run a session against another calibration or retargeter (`wh
 Each replay device implements the live interface; message times are moved onto the loop's clock
 (`t_new = t_recorded - t_first + t_start`, one offset shared by the three devices), and a device
 serves, at each read, the next message whose time has come (in order; skipping ahead only when 50 ms behind).
-`t_start` is the first read of any of them, i.e. the loop's first tick, not their connection: whatever runs between the two (loading the simulator, warming up the
-retargeter: a second or more on a loaded machine) would otherwise shift the operator's timeline against the
-loop's and cut the start of the session.
+`t_start` is the first read of any of them, i.e. the loop's first tick, not their connection: whatever runs
+between the two (loading the simulator, warming up the retargeter: a second or more on a loaded machine) would
+otherwise shift the operator's timeline against the loop's and cut the start of the session.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from teleop.interfaces import Glove, Pedal, PedalState, SpaceMouse, SpaceMouseSt
 from teleop.record import schema as S
 from teleop.record.reader import Session, read_session
 from teleop.record.scan import SessionFileError
-
 
 #: How far behind its recorded time a replayed message may be served (`_Stream.next_due`) [s]
 MAX_LAG_S = 0.05

@@ -281,3 +281,48 @@ def test_a_truncated_session_trains_on_what_it_holds_and_says_so(sessions, tmp_p
     assert f"warning: {cut} is truncated or damaged" in capsys.readouterr().err
     whole = load_transitions(sessions)
     assert whole.incomplete == () and 0 < out["transitions"] < len(whole)
+
+
+def test_demonstrations_beside_hil_sessions_each_reach_their_buffers(sessions, tmp_path, capsys) -> None:
+    """A folder of `whirl demos` recordings and teleop sessions with takeovers (the usual one after a day at the
+    rig): the demonstrations seed the demonstration buffer, the takeovers the intervention buffer (the teleop
+    sessions were added as demonstrations, their takeovers lost, and the demonstrations left out of replay)."""
+    import shutil
+
+    from tools.sim_session import record_demos
+
+    mixed = tmp_path / "mixed"
+    record_demos("pick_cube", 1, mixed, seed=0)
+    for f in sessions.glob("*.mcap"):
+        shutil.copy(f, mixed / f.name)
+    common = dict(method="whirl", steps=1, prior_steps=3)
+    rows = train([str(mixed)], None, output=str(tmp_path / "run"), **common)["replay_rows"]  # type: ignore[arg-type]
+    assert rows["demonstrations"] > 0 and rows["intervention"] > 0 and rows["autonomous"] > 0
+    alone = train([str(sessions)], None, output=str(tmp_path / "alone"), **common)["replay_rows"]  # type: ignore[arg-type]
+    assert alone["intervention"] == alone["autonomous"] == 0  # (sessions that are the demonstrations: all of them)
+    err = capsys.readouterr().err  # (a person's sessions as demonstrations: their episodes' ends are told)
+    assert err.count("note: the demonstrations hold 1 episodes (aborted 1); every one is fit") == 1
+    with pytest.raises(InvalidInputError, match="no transitions of episodes that ended in success"):
+        train([str(sessions)], None, output=str(tmp_path / "s"), demo_outcomes="success", **common)  # type: ignore[arg-type]
+    assert main(["train", "--sessions", str(mixed), "--demo-outcomes", "all", "--prior-steps", "3", "--steps", "1",
+                 "--output", str(tmp_path / "all")]) == 0  # fmt: skip
+    assert "note:" not in capsys.readouterr().err
+
+
+def test_train_prior_fits_the_demonstrations_successes_as_train_does(sessions, tmp_path, monkeypatch, capsys) -> None:
+    """`whirl demos` records its failed episodes too: `train prior` fit them (`train`'s prior did not)."""
+    import tools.train as train_mod
+    from tools.sim_session import record_demos
+
+    demos = tmp_path / "demos"
+    record_demos("pick_cube", 1, demos, seed=3)
+    asked: list[object] = []
+    real = train_mod.load_transitions
+    monkeypatch.setattr(train_mod, "load_transitions", lambda f, o=None: asked.append(o) or real(f, o))
+    for d, how in ((demos, "auto"), (demos, "all"), (sessions, "auto"), (sessions, "success")):
+        argv = ["train", "prior", "--sessions", str(d), "--steps", "2", "--demo-outcomes", how]
+        assert main([*argv, "--output", str(tmp_path / f"{len(asked)}.pt")]) == (2 if how == "success" else 0)
+    assert asked == [("success",), None, None, ("success",)]
+    err = capsys.readouterr().err  # (a teleop session's episodes: all fit, and told)
+    assert err.count("note: the demonstrations hold 1 episodes (aborted 1)") == 1
+    assert "no transitions of episodes that ended in success" in err

@@ -306,7 +306,7 @@ def _cmd_train_prior(a: argparse.Namespace) -> int:
     from tools.train import train_prior
 
     cams, hide = _cameras_arg(a.cameras), _cameras_arg(a.hide)
-    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, cams, hide, a.chunk)
+    _, losses = train_prior(a.sessions, a.output, a.steps, a.seed, cams, hide, a.chunk, a.demo_outcomes)
     print(f"prior: {len(losses)} steps, L1 {losses[0]:.4f} -> {losses[-1]:.4f} -> {a.output}")
     return 0
 
@@ -326,7 +326,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
     out = train(
         a.sessions, a.demos, a.method, a.steps, a.output, a.seed, a.resume, prior_steps=a.prior_steps,
         precision=a.precision, cameras=_cameras_arg(a.cameras), image_pool=a.image_pool,
-        prior_hide=_cameras_arg(a.prior_hide), prior_chunk=a.prior_chunk,
+        prior_hide=_cameras_arg(a.prior_hide), prior_chunk=a.prior_chunk, demo_outcomes=a.demo_outcomes,
     )  # fmt: skip
     print(json.dumps(out, indent=2))
     return 0
@@ -661,11 +661,16 @@ def build_parser() -> argparse.ArgumentParser:
     syf.add_argument("--output", required=True)
     syf.set_defaults(func=_cmd_synergies_fit)
 
+    from learning.config import DEMO_OUTCOMES
     from learning.config import METHODS as LEARN_METHODS
 
     tr = sub.add_parser("train", help="train from recorded sessions (subcommand prior: the behaviour prior)")
     tr.add_argument("--sessions", nargs="+", help="session files or folders")
     tr.add_argument("--demos", nargs="+", help="demonstration sessions (default: --sessions)")
+    tr.add_argument(
+        "--demo-outcomes", choices=list(DEMO_OUTCOMES), default="auto",
+        help="the demonstration episodes fit (auto: the successes of `whirl demos` recordings, all of others)",
+    )  # fmt: skip
     tr.add_argument("--method", choices=list(LEARN_METHODS), default="whirl")
     tr.add_argument("--steps", type=int, default=1000)
     tr.add_argument("--prior-steps", type=int, help="behaviour-prior fitting steps (default: the config's)")
@@ -701,6 +706,10 @@ def build_parser() -> argparse.ArgumentParser:
     trp.add_argument("--cameras", metavar="NAMES", help="the prior also sees these recorded camera streams")
     trp.add_argument("--hide", metavar="GROUPS", help="observation groups the prior does not see, e.g. arm_dq")
     trp.add_argument("--chunk", type=int, help="actions per prior prediction, H (default 10: 0.5 s at 20 Hz)")
+    trp.add_argument(
+        "--demo-outcomes", choices=list(DEMO_OUTCOMES), default="auto",
+        help="the episodes fit (auto: the successes where every session is a `whirl demos` recording, else all)",
+    )  # fmt: skip
     trp.set_defaults(func=_cmd_train_prior)
 
     from teleop.workspace import SIMULATED_TASKS

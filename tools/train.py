@@ -12,6 +12,7 @@ import dataclasses
 import json
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ import torch
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
 from learning.checkpoint import write_text_atomic
-from learning.config import ImageConfig, LearnerConfig, PriorConfig, method_config
+from learning.config import DEMO_OUTCOMES, ImageConfig, LearnerConfig, PriorConfig, method_config
 from learning.images import transition_images
 from learning.online import run_images
 from learning.precision import resolve_bf16
@@ -48,6 +49,19 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None, warned: set
         kept = "" if outcomes is None else f" of episodes that ended in {'/'.join(outcomes)} (demonstrations)"
         raise InvalidInputError(f"no transitions{kept} in {len(files)} session file(s) under {paths}")
     return batch
+
+
+def _note_unsuccessful(demos: TransitionBatch) -> None:
+    """A note where demonstrations not recorded as such (`whirl demos`) hold episodes that did not end in success:
+    they are all fit (a person's sessions may have no outcome marked), which a user should know."""
+    counts = Counter("no end recorded" if o is None else o for o in demos.outcomes)
+    if set(counts) - {"success"}:
+        told = ", ".join(f"{o} {n}" for o, n in sorted(counts.items()))
+        print(
+            f"note: the demonstrations hold {len(demos.outcomes)} episodes ({told}); every one is fit "
+            "(--demo-outcomes success keeps the successful ones)",
+            file=sys.stderr,
+        )
 
 
 def _warn_incomplete(batch: TransitionBatch, warned: set[str]) -> None:
@@ -119,16 +133,25 @@ def train_prior(
     cameras: tuple[str, ...] = (),
     hide: tuple[str, ...] = (),
     chunk: int | None = None,
+    demo_outcomes: str = "auto",
 ) -> tuple[BehaviourPrior, list[float]]:
     """`cameras`: the prior also sees these recorded camera streams (`learning.images`); `hide`: observation groups
-    it does not see (`PriorConfig.hide`); `chunk`: its chunk length H (None: 10)."""
+    it does not see (`PriorConfig.hide`); `chunk`: its chunk length H (None: 10); `demo_outcomes`: the episodes fit,
+    as `train`'s (auto: the successes of sessions all recorded as demonstrations, as `train` fits its prior)."""
+    if demo_outcomes not in DEMO_OUTCOMES:
+        raise ConfigError(f"demo_outcomes must be one of {DEMO_OUTCOMES}, got {demo_outcomes!r}")
     _not_an_input(output, sessions)
-    cfg = _task_objects(_sessions_task(_metadata(sessions)), LearnerConfig().prior)
+    meta = _metadata(sessions)
+    cfg = _task_objects(_sessions_task(meta), LearnerConfig().prior)
     cfg = dataclasses.replace(
         cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide),
         steps=cfg.steps if steps is None else steps, chunk=cfg.chunk if chunk is None else chunk,
     )  # fmt: skip
-    batch = _load(sessions)
+    marked = bool(meta) and all(m.get("kind") == "demonstration" for m in meta.values())
+    kept = {"success": ("success",), "all": None}.get(demo_outcomes, ("success",) if marked else None)
+    batch = _load(sessions, kept)
+    if demo_outcomes == "auto" and kept is None:
+        _note_unsuccessful(batch)
     prior, losses = fit_prior(batch, cfg, seed, transition_images(batch, cfg.images) if cameras else None)
     prior.save(output)
     return prior, losses
@@ -218,17 +241,22 @@ def train(
     image_pool: str = "flatten",
     prior_hide: tuple[str, ...] = (),
     prior_chunk: int | None = None,
+    demo_outcomes: str = "auto",
 ) -> dict[str, Any]:
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
-    kind "demonstration"); else the sessions themselves. Of sessions recorded as demonstrations only the successful
-    episodes are used, whichever way they are given. `precision`: the
-    learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`). `cameras`: the
-    prior and the critic encoder also see these recorded camera streams (`learning.images`; every session,
-    demonstrations included, must hold them); a resumed run keeps the cameras it was started with. `prior_hide`:
-    observation groups the prior does not see (`PriorConfig.hide`); `prior_chunk`: its chunk length H (None: 10)."""
+    kind "demonstration"); else the sessions themselves. `demo_outcomes` (`DEMO_OUTCOMES`): "auto" keeps the
+    successful episodes of sessions recorded as demonstrations, whichever way they are given, and every episode of
+    others (a note counts those that did not end in success); "success" or "all" say so for every demonstration.
+    `precision`: the learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`).
+    `cameras`: the prior and the critic encoder also see these recorded camera streams (`learning.images`; every
+    session, demonstrations included, must hold them); a resumed run keeps the cameras it was started with.
+    `prior_hide`: observation groups the prior does not see (`PriorConfig.hide`); `prior_chunk`: its chunk length H
+    (None: 10)."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
+    if demo_outcomes not in DEMO_OUTCOMES:
+        raise ConfigError(f"demo_outcomes must be one of {DEMO_OUTCOMES}, got {demo_outcomes!r}")
     if prior_steps is not None and prior_steps < 1:
         raise ConfigError(f"--prior-steps must be >= 1, got {prior_steps}")
     run = Path(output)
@@ -255,6 +283,9 @@ def train(
             demo_list = marked
             session_list = [f for f in session_list if f not in marked] or marked
             only_successes = ("success",)
+    if demo_outcomes != "auto":
+        only_successes = ("success",) if demo_outcomes == "success" else None
+        demo_list = demo_list or session_list
     task = _sessions_task(meta | demo_meta)
     prior_cfg = _task_objects(task, config.prior)
     prior_cfg = dataclasses.replace(
@@ -266,6 +297,8 @@ def train(
     warned: set[str] = set()
     data = _load(session_list, warned=warned)
     demo_batch = _load(demo_list, only_successes, warned) if demo_list else data
+    if demo_outcomes == "auto" and only_successes is None:
+        _note_unsuccessful(demo_batch)
     if demo_batch.obs.shape[1] != data.obs.shape[1]:
         raise InvalidInputError(
             f"the demonstrations' observations have {demo_batch.obs.shape[1]} entries, the sessions' "
@@ -315,11 +348,11 @@ def train(
         config.replay, data.obs.shape[1], config.method.use_interventions, img.shape if img.enabled else None
     )
     carry = arm_carry(config.residual, config.method.learn_residual)  # (bases of an increment arm residual)
-    if demos:
-        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=demo_images)
+    # demonstrations apart from the sessions (given, or recorded as such beside others): each to its buffers; else
+    # the sessions are the demonstrations (those kept of them)
+    replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=demo_images)
+    if demo_list is not None and set(demo_list) != set(session_list):
         replay.add_transitions(data, demo=False, prior=prior, carry=carry, images=data_images)
-    else:
-        replay.add_transitions(data, demo=True, prior=prior, carry=carry, images=data_images)
     if sum(replay.sizes) == 0:
         raise InvalidInputError(
             f"no transition of {len(data)} has a frame of every camera {list(img.cameras)} within "
@@ -352,6 +385,7 @@ def train(
     out: dict[str, Any] = {
         "run": str(run), "steps": steps, "trained": steps - start, "transitions": len(data), "last": last,
         "dropped_non_finite": dropped,
+        "replay_rows": dict(zip(("demonstrations", "autonomous", "intervention"), replay.sizes, strict=True)),
         "incomplete_sessions": sorted(set(data.incomplete) | set(demo_batch.incomplete)),
     }  # fmt: skip
     if img.enabled:

@@ -196,6 +196,7 @@ class TransitionBatch:
     episodes: tuple[tuple[str, int], ...]  # (session path, episode index) per episode id
     non_finite: int = 0  # pairs left out: a NaN or inf in o_k, a_k, o_{k+1} or r_{k+1} (`load_transitions`)
     incomplete: tuple[str, ...] = ()  # session files read in part (truncated or damaged: `whirl sessions verify`)
+    outcomes: tuple[str | None, ...] = ()  # per episode id: how it ended (None: no end recorded, a file cut short)
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -228,6 +229,7 @@ def load_transitions(
     non_finite = 0
     incomplete: list[str] = []
     episodes: list[tuple[str, int]] = []
+    ended_as: list[str | None] = []
     nan22 = np.full(22, np.nan)
     dims: dict[int, str] = {}  # observation size -> the first file that has it (one batch needs one size)
     for path in session_files(paths):
@@ -237,6 +239,7 @@ def load_transitions(
         by_ep: dict[int, list[dict[str, Any]]] = {}
         keep = None if outcomes is None else {e.index for e in s.episodes if e.outcome in outcomes}
         faulted = {e.index for e in s.episodes if e.outcome == "fault"}  # (teleop.sim.fault)
+        ended = {e.index: e.outcome for e in s.episodes}
         for tr in s.messages.get(S.TRANSITION.topic, []):
             if keep is not None and tr["episode"] not in keep:
                 continue
@@ -253,6 +256,7 @@ def load_transitions(
             recs.sort(key=lambda r: r["step"])
             eid = len(episodes)
             episodes.append((str(path), ep))
+            ended_as.append(ended.get(ep))
             for a, b in itertools.pairwise(recs):
                 if b["step"] != a["step"] + 1 or a["done"] or a["truncated"]:
                     continue  # a gap (dropped messages) or a step after the end
@@ -272,6 +276,7 @@ def load_transitions(
         return TransitionBatch(
             np.zeros((0, 0)), np.zeros((0, 22)), np.zeros((0, 22)), z, z, z, z, z, np.zeros((0, 0)),
             np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, tuple(episodes), non_finite, tuple(incomplete),
+            tuple(ended_as),
         )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     return TransitionBatch(
@@ -291,6 +296,7 @@ def load_transitions(
         episodes=tuple(episodes),
         non_finite=non_finite,
         incomplete=tuple(incomplete),
+        outcomes=tuple(ended_as),
     )
 
 
