@@ -527,7 +527,7 @@ def test_mcnemar_one_sided_against_the_binomial_tail():
     assert mcnemar_one_sided(3, 0) == pytest.approx(1 / 8)
     assert mcnemar_one_sided(2, 2) == pytest.approx(11 / 16)  # P(X >= 2 | 4) = (6 + 4 + 1) / 16
     assert mcnemar_one_sided(0, 5) == 1.0 and mcnemar_one_sided(0, 0) == 1.0
-    with pytest.raises(InvalidInputError, match="discordant counts must be >= 0"):
+    with pytest.raises(InvalidInputError, match="only_a must be a count"):
         mcnemar_one_sided(-1, 3)
 
 
@@ -952,3 +952,21 @@ def test_the_agent_refuses_sizes_that_cannot_work_at_construction(synergy) -> No
     prior = BehaviourPrior(ChunkPolicy(OBS_DIM, cfg.prior), cfg.prior)
     with pytest.raises(ConfigError, match=f"the prior sees {OBS_DIM} observation entries, the agent was given"):
         WhirlAgent(cfg, OBS_DIM + 1, synergy, prior)
+
+
+def test_the_metrics_refuse_what_no_count_can_be():
+    with pytest.raises(InvalidInputError, match="success_a must be a count"):
+        fisher_one_sided(-1, 30, 5, 30)
+    with pytest.raises(InvalidInputError, match="need 0 <= successes <= n"):
+        fisher_one_sided(31, 30, 5, 30)  # (scipy took the negative cell and gave a p)
+    with pytest.raises(InvalidInputError, match="successes must be a count"):
+        wilson_interval(2.5, 30)  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="confidence must be in"):
+        wilson_interval(3, 30, confidence=95)
+    with pytest.raises(InvalidInputError, match="0 <= u_i <= T_i"):
+        rolling_intervention_fraction([5, 1], [3, 10])  # more operator steps than steps
+    with pytest.raises(InvalidInputError, match="0 <= u_i <= T_i"):
+        intervention_fraction([np.nan], [10])
+    with pytest.raises(InvalidInputError, match="window must be an int"):
+        rolling_intervention_fraction([1], [2], window=2.5)  # type: ignore[arg-type]
+    assert wilson_interval(np.int64(3), 30.0) == wilson_interval(3, 30)  # type: ignore[arg-type]
