@@ -238,6 +238,26 @@ def test_app_wizard_through_state(tmp_path: Path) -> None:
 
 
 @needs_viser
+def test_app_save_into_an_unwritable_folder_says_why(tmp_path: Path) -> None:
+    """An output folder through a file: the save is refused with the reason, the worker carries on."""
+    from calibration.ui.app import CalibrationApp, CalibrationAppConfig
+
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("")
+    with CalibrationApp(CalibrationAppConfig(port=0, output_dir=blocker / "cals")) as app:
+        assert app.wait_until_ticking()
+        st = app.state
+        st.update(fitted=Calibration.nominal(), message="")
+        st.request("save", ("bob", False))
+        _wait(lambda: st.snapshot().message != "", what="the save's outcome")
+        message = st.snapshot().message
+        assert message.startswith("save failed: ") and "is a file, not a folder" in message, message
+        st.request("live", "nominal")
+        _wait(lambda: st.snapshot().message.startswith("live:"), what="the next request")
+        assert app.worker_error is None
+
+
+@needs_viser
 def test_app_compiles_the_retargeter_before_its_worker_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """On a fresh install the first retarget call JIT-compiles for seconds: start() pays it, not the first tick."""
     import threading

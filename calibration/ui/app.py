@@ -881,9 +881,8 @@ class CalibrationApp:
         if path.exists() and not overwrite:
             self.state.update(message=f"save: {path} exists; pick another name or tick Overwrite existing")
             return
-        path.parent.mkdir(parents=True, exist_ok=True)
         cal = replace(cal, operator=name)
-        written = cal.save(path)
+        written = cal.save(path)  # (makes the folder; OutputPathError where it cannot)
         Calibration.load(written)  # what we wrote must read back
         self.state.update(fitted=cal, saved_path=written, message=f"saved {written}")
         if self.state.snapshot().live_name.startswith("fitted"):
