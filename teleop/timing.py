@@ -102,6 +102,7 @@ class LoopReport:
     realtime: str = "off"  # scheduler of the loop thread
     outcomes: dict[str, int] = field(default_factory=dict)  # episodes by outcome
     recording: str | None = None  # the session file, when recorded
+    unrecorded: str = ""  # why a recording asked for left no session file
     cameras: dict[str, dict[str, int]] = field(default_factory=dict)  # per stream: frames read, dropped, recoveries
 
     def format(self) -> str:
@@ -128,6 +129,8 @@ class LoopReport:
             lines.append(f"camera {name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         if self.recording:
             lines.append(f"recorded {self.recording}")
+        if self.unrecorded:
+            lines.append(f"recorded nothing: {self.unrecorded}")
         if self.glove_dropped:
             lines.append("glove dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(self.glove_dropped.items())))
         return "\n".join(lines)

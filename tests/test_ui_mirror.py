@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from retarget.errors import ConfigError
 from retarget.synthetic_glove import posture
 from teleop.action import rotvec_to_matrix
 from teleop.episode import Outcome
@@ -215,6 +216,56 @@ def test_recording_gate_keeps_whole_episodes_and_commands_reach_the_loop() -> No
     sink.transition(_transition(0, 3))
     assert rec.log == [("begin", 1), ("step", 1), ("end", 1), ("begin", 2), ("step", 2), ("end", 2)]
     assert not state.snapshot().recording
+
+
+def _wait_for(cond, timeout_s: float = 30.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
+
+
+def test_ui_recording_never_started_keeps_no_session_file(tmp_path: Path) -> None:
+    """--ui --record DIR stopped without Start episode: no metadata-only file (which `sessions verify` refuses)."""
+    from teleop.ui.mirror import MirrorConfig
+    from teleop.ui.run import BackgroundUI, UIRunConfig
+    from tools.teleop_run import TeleopRunConfig
+
+    run_config = TeleopRunConfig(duration_s=None, record=str(tmp_path / "rec"), horizon=100_000)
+    ui = BackgroundUI(run_config, UIRunConfig(mirror=MirrorConfig(port=0)))
+    with ui as s:
+        assert s.recorder is not None and s.recorder.path.is_file()  # opened before the loop starts
+        assert _wait_for(lambda: s.loop.stats.period_err.n > 60)
+    report = ui.report
+    assert report is not None and report.recording is None
+    assert list((tmp_path / "rec").glob("*.mcap")) == []
+    assert "recorded nothing: no episode was started" in report.format()
+
+
+def test_ui_refused_start_keeps_no_session_file(tmp_path: Path) -> None:
+    from teleop.ui.mirror import MirrorConfig
+    from teleop.ui.run import UIRunConfig, run_with_ui
+    from tools.teleop_run import TeleopRunConfig
+
+    run_config = TeleopRunConfig(duration_s=1.0, record=str(tmp_path / "rec"))
+    with pytest.raises(ConfigError, match="cannot serve the UI"):  # (TEST-NET-3: no machine's address)
+        run_with_ui(run_config, UIRunConfig(mirror=MirrorConfig(host="203.0.113.7", port=0)))
+    assert list((tmp_path / "rec").glob("*.mcap")) == []
+
+
+def test_recording_gate_counts_the_episodes_it_forwards() -> None:
+    gate = RecordingGate(_Recorder())
+    gate.episode_begin(0.0, 0, "t")
+    gate.episode_end(0.1, 0, Outcome.ABORTED, 1)
+    assert gate.episodes == 0
+    gate.open_next()
+    gate.episode_begin(0.2, 1, "t")
+    gate.close_after()
+    gate.episode_end(0.3, 1, Outcome.SUCCESS, 1)
+    gate.episode_begin(0.4, 2, "t")
+    assert gate.episodes == 1
 
 
 def test_timing_figures_come_from_the_loops_own_series() -> None:

@@ -7,15 +7,16 @@ socket, driven by the finger sliders and presets, read by the real `ManusZmqGlov
 the gizmo (`VirtualSpaceMouse`), the pedal is the UI's button (`VirtualPedal`). Devices set to "real"
 are opened as in `teleop.devices`. With `run_config.record` the session is recorded through a
 `RecordingGate`: whole episodes, from the "Start episode" button (or from the first episode with
-`UIRunConfig.record_on_start`) to "Stop episode".
+`UIRunConfig.record_on_start`) to "Stop episode"; a run that recorded no episode keeps no file (the report's
+`unrecorded` says why).
 """
 
 from __future__ import annotations
 
 import platform
 import threading
-from collections.abc import Callable
-from contextlib import ExitStack
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -182,12 +183,13 @@ def run_with_ui(
 
         sink: LoopSink = state.sink
         recorder: SessionRecorder | None = None
+        gate: RecordingGate | None = None
         if run_config.record is not None:
             recorder = SessionRecorder(
                 session_path(run_config.record, run_config.task), _metadata(run_config, cal, kinds), run_config.recorder
             )
-            stack.enter_context(recorder)
             gate = RecordingGate(recorder, open_=ui.record_on_start)
+            stack.enter_context(_kept_if_recorded(recorder, gate))
             state.sink.gate = gate
             sink = TeeSink(state.sink, gate)
 
@@ -235,9 +237,30 @@ def run_with_ui(
         if on_ready is not None:
             on_ready(UISession(app, loop, state, posture, recorder))
         report = loop.run()
-    if recorder is not None:
+    if recorder is not None and gate is not None and gate.episodes:
         report = replace(report, recording=str(recorder.path))
+    elif recorder is not None:
+        report = replace(report, unrecorded=NOTHING_RECORDED)
     return report
+
+
+#: Why `whirl teleop --ui --record` kept no file: the gate never opened.
+NOTHING_RECORDED = (
+    "no episode was started (press Start episode in the UI, or run with --record-on-start); no session file kept"
+)
+
+
+@contextmanager
+def _kept_if_recorded(recorder: SessionRecorder, gate: RecordingGate) -> Iterator[SessionRecorder]:
+    """The recorder, open for the run; at its end (or a refused start) its file is removed when the gate forwarded
+    no episode: it holds the metadata alone, which `whirl sessions verify` refuses."""
+    recorder.start()
+    try:
+        yield recorder
+    finally:
+        recorder.stop()
+        if not gate.episodes:
+            recorder.path.unlink(missing_ok=True)
 
 
 class BackgroundUI:

@@ -112,6 +112,7 @@ class RecordingGate(LoopSink):
     def __init__(self, inner: LoopSink, open_: bool = False) -> None:
         self.inner = inner
         self.open = open_
+        self.episodes = 0  # episodes forwarded to `inner` (begun while open)
         self._open_pending = False
         self._close_pending = False
         for name in (
@@ -142,6 +143,7 @@ class RecordingGate(LoopSink):
         if self._open_pending:
             self.open, self._open_pending = True, False
         if self.open:
+            self.episodes += 1
             self.inner.episode_begin(t, episode, task)
 
     def episode_end(self, t: float, episode: int, outcome: Outcome, steps: int) -> None:
