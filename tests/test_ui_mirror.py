@@ -268,6 +268,68 @@ def test_recording_gate_counts_the_episodes_it_forwards() -> None:
     assert gate.episodes == 1
 
 
+def test_a_verdict_ends_the_episode_it_was_given_for_only() -> None:
+    """A double click on Mark success (or Start): the second click, applied once the next episode runs, is stale."""
+    gate = RecordingGate(_Recorder())
+    state = UIState(UISink(gate))
+    sink = TeeSink(state.sink, gate)
+    loop = _FakeLoop()
+    sink.episode_begin(0.0, 0, "t")
+    state.request(EpisodeCommand.START, 0)
+    state.apply(loop)
+    state.request(EpisodeCommand.START, 0)
+    sink.episode_end(0.1, 0, Outcome.ABORTED, 1)
+    sink.episode_begin(0.2, 1, "t")
+    state.apply(loop)
+    assert loop.calls == [Outcome.ABORTED] and state.snapshot().recording
+    state.request(EpisodeCommand.SUCCESS, 1)
+    state.request(EpisodeCommand.SUCCESS, 1)
+    state.apply(loop)
+    state.request(EpisodeCommand.FAILURE, 1)
+    sink.episode_end(0.3, 1, Outcome.SUCCESS, 1)
+    sink.episode_begin(0.4, 2, "t")
+    state.apply(loop)
+    assert loop.calls == [Outcome.ABORTED, Outcome.SUCCESS] and state.pending == 0
+    assert state.stale_commands == 3 and state.snapshot().recording
+    state.request(EpisodeCommand.SUCCESS)  # meant for no episode: the running one
+    state.apply(loop)
+    assert loop.calls[-1] is Outcome.SUCCESS and len(loop.calls) == 3
+
+
+def test_mirror_buttons_mean_the_episode_on_screen() -> None:
+    import viser
+
+    from teleop.sim.scene import build_scene
+    from teleop.ui.mirror import MirrorApp
+
+    state = UIState()
+    app = MirrorApp(state, build_scene())
+    loop = _FakeLoop()
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        app._build_gui(server)
+        state.sink.episode_begin(0.0, 0, "t")
+        app.update(status=True)
+        assert app.shown_episode == 0
+        click = app._requester(EpisodeCommand.SUCCESS)
+        click(None)
+        state.apply(loop)
+        state.sink.episode_end(0.1, 0, Outcome.SUCCESS, 1)
+        state.sink.episode_begin(0.2, 1, "t")
+        click(None)  # the second click of a double click: the screen still shows episode 0
+        state.apply(loop)
+        assert loop.calls == [Outcome.SUCCESS] and state.stale_commands == 1
+        app.update(status=True)
+        assert "ignored 1" in app.status_markdown(state.snapshot())
+        click(None)  # episode 1 on screen now
+        state.apply(loop)
+        assert loop.calls == [Outcome.SUCCESS, Outcome.SUCCESS]
+    finally:
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+
+
 def test_timing_figures_come_from_the_loops_own_series() -> None:
     state = UIState()
     assert state.timing() is None
@@ -475,6 +537,7 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
                 "click"
             )  # straight to the button: a pointer click can miss a re-rendering panel
             assert wait_for(lambda: state.snapshot().recording, 30)
+            assert wait_for(lambda: app.shown_episode == state.snapshot().episode, 30)  # a verdict means the shown one
             page.wait_for_timeout(300)
             page.get_by_role("button", name="Mark success").dispatch_event(
                 "click"

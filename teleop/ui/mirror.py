@@ -36,7 +36,7 @@ from teleop.mux import Mode
 from teleop.sim.scene import Scene
 from teleop.ui.host import check_host
 from teleop.ui.scene import MirrorScene, MirrorSceneConfig
-from teleop.ui.state import EpisodeCommand, LoopControl, UISnapshot, UIState
+from teleop.ui.state import ON_SCREEN_COMMANDS, EpisodeCommand, LoopControl, UISnapshot, UIState
 from teleop.ui.virtual_devices import PRESETS, finger_curl_posture
 from teleop.workspace import WorkspaceBox
 
@@ -117,6 +117,7 @@ class MirrorApp:
         self._last_seq = -1
         self._last_status = ""
         self._pedal_label = ""
+        self.shown_episode: int | None = None  # the episode the status text shows (None: none began yet)
         self.update_errors = 0
         self.last_error: str = ""
         self.frames = 0
@@ -244,7 +245,7 @@ class MirrorApp:
 
     def _requester(self, cmd: EpisodeCommand) -> Callable[[Any], None]:
         def request(_: Any) -> None:
-            self.state.request(cmd)
+            self.state.request(cmd, self.shown_episode if cmd in ON_SCREEN_COMMANDS else None)
 
         return request
 
@@ -302,6 +303,7 @@ class MirrorApp:
         self._sync_pedal_label()
         if status:
             text = self.status_markdown(snap)
+            self.shown_episode = snap.episode if snap.episode >= 0 else None
             if text != self._last_status:
                 self._last_status = text
                 self._gui["status"].content = text
@@ -319,6 +321,10 @@ class MirrorApp:
         if not gizmo.visible:
             gizmo.visible = True
 
+    def _stale_note(self) -> str:
+        n = self.state.stale_commands
+        return f"; clicks for an ended episode ignored {n}" if n else ""
+
     def status_markdown(self, snap: UISnapshot) -> str:
         tm = self.state.timing()
         mode = snap.mode.value.upper()
@@ -329,7 +335,7 @@ class MirrorApp:
             f"Episode {snap.episode if snap.episode >= 0 else '-'}: step {snap.episode_steps}, "
             f"intervention {100 * snap.intervention_fraction:.1f} % of steps",
             f"Episodes done {snap.episodes_done}; last {snap.last_outcome or '-'}; "
-            f"recording {'ON' if snap.recording else 'off'}",
+            f"recording {'ON' if snap.recording else 'off'}" + self._stale_note(),
         ]
         if tm is not None:
             lines.append(

@@ -45,6 +45,10 @@ class EpisodeCommand(enum.Enum):
     ESTOP = "estop"  # latched emergency stop of the loop
 
 
+#: The commands a button click means for the episode on the operator's screen (Stop and the e-stop: for any).
+ON_SCREEN_COMMANDS = frozenset({EpisodeCommand.START, EpisodeCommand.SUCCESS, EpisodeCommand.FAILURE})
+
+
 class LoopControl(Protocol):
     """The part of `TeleopLoop` the UI drives (thread-safe flag writes on the loop's side)."""
 
@@ -299,8 +303,9 @@ class UIState:
         self._pedal_engaged = False
         self._pedal_presses = 0
         self._gizmo: NDArray[np.float64] | None = None
-        self._commands: deque[EpisodeCommand] = deque(maxlen=64)
+        self._commands: deque[tuple[EpisodeCommand, int | None]] = deque(maxlen=64)  # (command, episode meant)
         self._marked_episode = -2  # the episode an episode command has already ended (loop thread)
+        self.stale_commands = 0  # commands whose episode had ended (or was ended by an earlier one): not applied
         self._stats: TimingStats | None = None
         self._lock = threading.Lock()  # UI threads only (several tabs may click at once)
 
@@ -341,8 +346,10 @@ class UIState:
         self._gizmo = T  # atomic reference swap
 
     # -- episode commands ---------------------------------------------------------------------------
-    def request(self, command: EpisodeCommand) -> None:
-        self._commands.append(command)
+    def request(self, command: EpisodeCommand, episode: int | None = None) -> None:
+        """Queue `command` for `episode` (None: the first one running when it is applied that no earlier command
+        has ended; see `apply`)."""
+        self._commands.append((command, episode))
 
     @property
     def pending(self) -> int:
@@ -352,17 +359,23 @@ class UIState:
         """Run the queued commands against the loop. Call on the loop thread (e.g. from `on_tick`):
         with nothing queued this is one length check.
 
-        The e-stop goes through at once. An episode command waits until an episode runs that no earlier
-        command has ended yet (a verdict given between two episodes, or a second one given before the
-        first took effect, would otherwise be lost: the loop keeps one mark per episode)."""
+        The e-stop goes through at once. An episode command meant for no particular episode waits until an
+        episode runs that no earlier command has ended yet. One meant for an episode ends that one only: once it
+        is over, or ended by an earlier command (a double click), the command does not end the next episode too
+        (it is counted in `stale_commands`; a Start still opens the recording gate)."""
         if not self._commands:
             return
-        gate, sink = self.sink.gate, self.sink
+        sink = self.sink
         while self._commands:
-            cmd = self._commands[0]
+            cmd, meant = self._commands[0]
             if cmd is not EpisodeCommand.ESTOP:
-                if not sink._active or sink._episode == self._marked_episode:
+                if meant is None and (not sink._active or sink._episode == self._marked_episode):
                     return  # retried at the next tick
+                if meant is not None and (meant != sink._episode or not sink._active or meant == self._marked_episode):
+                    self._commands.popleft()
+                    self.stale_commands += 1
+                    self._apply_gate(cmd)
+                    continue
                 self._marked_episode = sink._episode
             self._commands.popleft()
             if cmd is EpisodeCommand.ESTOP:
@@ -371,14 +384,17 @@ class UIState:
                 loop.mark_episode(Outcome.SUCCESS)
             elif cmd is EpisodeCommand.FAILURE:
                 loop.mark_episode(Outcome.FAILURE)
-            elif cmd is EpisodeCommand.START:
-                if gate is not None:
-                    gate.open_next()
-                loop.mark_episode(Outcome.ABORTED)  # a fresh episode begins at the next step
-            elif cmd is EpisodeCommand.STOP:
-                if gate is not None:
-                    gate.close_after()
-                loop.mark_episode(Outcome.ABORTED)
+            else:
+                self._apply_gate(cmd)
+                loop.mark_episode(Outcome.ABORTED)  # (START: a fresh episode begins at the next step)
+
+    def _apply_gate(self, cmd: EpisodeCommand) -> None:
+        """The recording gate's part of Start and Stop."""
+        gate = self.sink.gate
+        if gate is not None and cmd is EpisodeCommand.START:
+            gate.open_next()
+        elif gate is not None and cmd is EpisodeCommand.STOP:
+            gate.close_after()
 
     # -- loop timing ------------------------------------------------------------------------------
     def attach_timing(self, stats: TimingStats) -> None:
