@@ -330,6 +330,15 @@ def test_mirror_buttons_mean_the_episode_on_screen() -> None:
             server.stop()
 
 
+def test_the_estop_is_not_held_behind_a_waiting_command() -> None:
+    state = UIState()
+    loop = _FakeLoop()
+    state.request(EpisodeCommand.START)  # clicked before the first episode: waits for it
+    state.request(EpisodeCommand.ESTOP)
+    state.apply(loop)
+    assert loop.calls == [("estop", "ui: e-stop button")] and state.pending == 1
+
+
 def test_timing_figures_come_from_the_loops_own_series() -> None:
     state = UIState()
     assert state.timing() is None

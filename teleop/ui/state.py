@@ -305,6 +305,7 @@ class UIState:
         self._gizmo: NDArray[np.float64] | None = None
         self._commands: deque[tuple[EpisodeCommand, int | None]] = deque(maxlen=64)  # (command, episode meant)
         self._marked_episode = -2  # the episode an episode command has already ended (loop thread)
+        self._estop = False  # the e-stop button (a flag: never behind a queued command that waits)
         self.stale_commands = 0  # commands whose episode had ended (or was ended by an earlier one): not applied
         self._stats: TimingStats | None = None
         self._lock = threading.Lock()  # UI threads only (several tabs may click at once)
@@ -349,38 +350,38 @@ class UIState:
     def request(self, command: EpisodeCommand, episode: int | None = None) -> None:
         """Queue `command` for `episode` (None: the first one running when it is applied that no earlier command
         has ended; see `apply`)."""
-        self._commands.append((command, episode))
+        if command is EpisodeCommand.ESTOP:
+            self._estop = True
+        else:
+            self._commands.append((command, episode))
 
     @property
     def pending(self) -> int:
-        return len(self._commands)
+        return len(self._commands) + self._estop
 
     def apply(self, loop: LoopControl) -> None:
         """Run the queued commands against the loop. Call on the loop thread (e.g. from `on_tick`):
         with nothing queued this is one length check.
 
-        The e-stop goes through at once. An episode command meant for no particular episode waits until an
-        episode runs that no earlier command has ended yet. One meant for an episode ends that one only: once it
-        is over, or ended by an earlier command (a double click), the command does not end the next episode too
-        (it is counted in `stale_commands`; a Start still opens the recording gate)."""
-        if not self._commands:
-            return
+        The e-stop goes through at once, whatever waits in the queue. An episode command meant for no particular
+        episode waits until an episode runs that no earlier command has ended yet. One meant for an episode ends
+        that one only: once it is over, or ended by an earlier command (a double click), the command does not end
+        the next episode too (it is counted in `stale_commands`; a Start still opens the recording gate)."""
+        if self._estop:
+            self._estop = False
+            loop.request_estop("ui: e-stop button")
         sink = self.sink
         while self._commands:
             cmd, meant = self._commands[0]
-            if cmd is not EpisodeCommand.ESTOP:
-                if meant is None and (not sink._active or sink._episode == self._marked_episode):
-                    return  # retried at the next tick
-                if meant is not None and (meant != sink._episode or not sink._active or meant == self._marked_episode):
-                    self._commands.popleft()
-                    self.stale_commands += 1
-                    self._apply_gate(cmd)
-                    continue
-                self._marked_episode = sink._episode
+            if meant is None and (not sink._active or sink._episode == self._marked_episode):
+                return  # retried at the next tick
             self._commands.popleft()
-            if cmd is EpisodeCommand.ESTOP:
-                loop.request_estop("ui: e-stop button")
-            elif cmd is EpisodeCommand.SUCCESS:
+            if meant is not None and (meant != sink._episode or not sink._active or meant == self._marked_episode):
+                self.stale_commands += 1
+                self._apply_gate(cmd)
+                continue
+            self._marked_episode = sink._episode
+            if cmd is EpisodeCommand.SUCCESS:
                 loop.mark_episode(Outcome.SUCCESS)
             elif cmd is EpisodeCommand.FAILURE:
                 loop.mark_episode(Outcome.FAILURE)
