@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from retarget.errors import ConfigError
 from retarget.synthetic_glove import posture
 from teleop.action import rotvec_to_matrix
 from teleop.episode import Outcome
@@ -215,6 +216,127 @@ def test_recording_gate_keeps_whole_episodes_and_commands_reach_the_loop() -> No
     sink.transition(_transition(0, 3))
     assert rec.log == [("begin", 1), ("step", 1), ("end", 1), ("begin", 2), ("step", 2), ("end", 2)]
     assert not state.snapshot().recording
+
+
+def _wait_for(cond, timeout_s: float = 30.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
+
+
+def test_ui_recording_never_started_keeps_no_session_file(tmp_path: Path) -> None:
+    """--ui --record DIR stopped without Start episode: no metadata-only file (which `sessions verify` refuses)."""
+    from teleop.ui.mirror import MirrorConfig
+    from teleop.ui.run import BackgroundUI, UIRunConfig
+    from tools.teleop_run import TeleopRunConfig
+
+    run_config = TeleopRunConfig(duration_s=None, record=str(tmp_path / "rec"), horizon=100_000)
+    ui = BackgroundUI(run_config, UIRunConfig(mirror=MirrorConfig(port=0)))
+    with ui as s:
+        assert s.recorder is not None and s.recorder.path.is_file()  # opened before the loop starts
+        assert _wait_for(lambda: s.loop.stats.period_err.n > 60)
+    report = ui.report
+    assert report is not None and report.recording is None
+    assert list((tmp_path / "rec").glob("*.mcap")) == []
+    assert "recorded nothing: no episode was started" in report.format()
+
+
+def test_ui_refused_start_keeps_no_session_file(tmp_path: Path) -> None:
+    from teleop.ui.mirror import MirrorConfig
+    from teleop.ui.run import UIRunConfig, run_with_ui
+    from tools.teleop_run import TeleopRunConfig
+
+    run_config = TeleopRunConfig(duration_s=1.0, record=str(tmp_path / "rec"))
+    with pytest.raises(ConfigError, match="cannot serve the UI"):  # (TEST-NET-3: no machine's address)
+        run_with_ui(run_config, UIRunConfig(mirror=MirrorConfig(host="203.0.113.7", port=0)))
+    assert list((tmp_path / "rec").glob("*.mcap")) == []
+
+
+def test_recording_gate_counts_the_episodes_it_forwards() -> None:
+    gate = RecordingGate(_Recorder())
+    gate.episode_begin(0.0, 0, "t")
+    gate.episode_end(0.1, 0, Outcome.ABORTED, 1)
+    assert gate.episodes == 0
+    gate.open_next()
+    gate.episode_begin(0.2, 1, "t")
+    gate.close_after()
+    gate.episode_end(0.3, 1, Outcome.SUCCESS, 1)
+    gate.episode_begin(0.4, 2, "t")
+    assert gate.episodes == 1
+
+
+def test_a_verdict_ends_the_episode_it_was_given_for_only() -> None:
+    """A double click on Mark success (or Start): the second click, applied once the next episode runs, is stale."""
+    gate = RecordingGate(_Recorder())
+    state = UIState(UISink(gate))
+    sink = TeeSink(state.sink, gate)
+    loop = _FakeLoop()
+    sink.episode_begin(0.0, 0, "t")
+    state.request(EpisodeCommand.START, 0)
+    state.apply(loop)
+    state.request(EpisodeCommand.START, 0)
+    sink.episode_end(0.1, 0, Outcome.ABORTED, 1)
+    sink.episode_begin(0.2, 1, "t")
+    state.apply(loop)
+    assert loop.calls == [Outcome.ABORTED] and state.snapshot().recording
+    state.request(EpisodeCommand.SUCCESS, 1)
+    state.request(EpisodeCommand.SUCCESS, 1)
+    state.apply(loop)
+    state.request(EpisodeCommand.FAILURE, 1)
+    sink.episode_end(0.3, 1, Outcome.SUCCESS, 1)
+    sink.episode_begin(0.4, 2, "t")
+    state.apply(loop)
+    assert loop.calls == [Outcome.ABORTED, Outcome.SUCCESS] and state.pending == 0
+    assert state.stale_commands == 3 and state.snapshot().recording
+    state.request(EpisodeCommand.SUCCESS)  # meant for no episode: the running one
+    state.apply(loop)
+    assert loop.calls[-1] is Outcome.SUCCESS and len(loop.calls) == 3
+
+
+def test_mirror_buttons_mean_the_episode_on_screen() -> None:
+    import viser
+
+    from teleop.sim.scene import build_scene
+    from teleop.ui.mirror import MirrorApp
+
+    state = UIState()
+    app = MirrorApp(state, build_scene())
+    loop = _FakeLoop()
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        app._build_gui(server)
+        state.sink.episode_begin(0.0, 0, "t")
+        app.update(status=True)
+        assert app.shown_episode == 0
+        click = app._requester(EpisodeCommand.SUCCESS)
+        click(None)
+        state.apply(loop)
+        state.sink.episode_end(0.1, 0, Outcome.SUCCESS, 1)
+        state.sink.episode_begin(0.2, 1, "t")
+        click(None)  # the second click of a double click: the screen still shows episode 0
+        state.apply(loop)
+        assert loop.calls == [Outcome.SUCCESS] and state.stale_commands == 1
+        app.update(status=True)
+        assert "ignored 1" in app.status_markdown(state.snapshot())
+        click(None)  # episode 1 on screen now
+        state.apply(loop)
+        assert loop.calls == [Outcome.SUCCESS, Outcome.SUCCESS]
+    finally:
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+
+
+def test_the_estop_is_not_held_behind_a_waiting_command() -> None:
+    state = UIState()
+    loop = _FakeLoop()
+    state.request(EpisodeCommand.START)  # clicked before the first episode: waits for it
+    state.request(EpisodeCommand.ESTOP)
+    state.apply(loop)
+    assert loop.calls == [("estop", "ui: e-stop button")] and state.pending == 1
 
 
 def test_timing_figures_come_from_the_loops_own_series() -> None:
@@ -424,6 +546,7 @@ def test_browser_end_to_end(tmp_path: Path) -> None:
                 "click"
             )  # straight to the button: a pointer click can miss a re-rendering panel
             assert wait_for(lambda: state.snapshot().recording, 30)
+            assert wait_for(lambda: app.shown_episode == state.snapshot().episode, 30)  # a verdict means the shown one
             page.wait_for_timeout(300)
             page.get_by_role("button", name="Mark success").dispatch_event(
                 "click"
