@@ -125,7 +125,9 @@ class RealSenseCamera(Camera):
         self._stats = RealSenseStats()
         self._last_number: int | None = None
         self._info: dict[str, Any] = {}
-        self._proc: subprocess.Popen[bytes] | None = None
+        self._proc: subprocess.Popen[bytes] | None = None  # the capture process the reader reads
+        self._children: list[subprocess.Popen[bytes]] = []  # every one started and not yet ended
+        self._children_lock = threading.Lock()  # (a start and a disconnect's sweep, one at a time)
         self._reader: threading.Thread | None = None
         self._closing = threading.Event()
 
@@ -145,20 +147,33 @@ class RealSenseCamera(Camera):
         self._reader.start()
 
     def _disconnect(self) -> None:
+        # Every capture process started is ended, also one the reader is starting right now (a restart): a start
+        # takes `_children_lock` and refuses once `_closing` is set, so after this sweep none can begin.
         self._closing.set()
-        self._end_worker()
+        with self._children_lock:
+            children = list(self._children)
+        for proc in children:
+            self._end_worker(proc)
         reader, self._reader = self._reader, None
         if reader is not None:
             reader.join(self.config.stop_timeout_s)
             if reader.is_alive():
                 raise DeviceTimeoutError(
-                    f"camera {self.name!r}: the reader did not stop within {self.config.stop_timeout_s} s"
+                    f"camera {self.name!r}: the reader did not stop within {self.config.stop_timeout_s} s "
+                    "(its capture processes were ended)"
                 )
+        for proc in children:  # (the reader has ended: nothing reads these pipes now)
+            if proc.stdout is not None:
+                proc.stdout.close()
 
     def _spawn_and_wait(self, timeout_s: float) -> None:
         """Start the capture process and wait for its first message: ready, or an error (raised)."""
         cmd = [sys.executable, "-m", "teleop.realsense_worker", self._worker_config, self._sdk]
-        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None)
+        with self._children_lock:
+            if self._closing.is_set():
+                raise DeviceConnectionError(f"camera {self.name!r}: disconnecting, no capture process started")
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None)
+            self._children.append(proc)
         self._proc = proc
         assert proc.stdout is not None
         try:
@@ -182,15 +197,12 @@ class RealSenseCamera(Camera):
                 raise DeviceConnectionError(f"camera {self.name!r}: the capture process sent {msg[:1]!r} before ready")
             self._info = json.loads(msg[1:])
         except BaseException:
-            self._end_worker()
+            self._end_worker(proc)
             proc.stdout.close()
             raise
 
-    def _end_worker(self) -> None:
+    def _end_worker(self, proc: subprocess.Popen[bytes]) -> None:
         """Close the capture process's stdin (its signal to end) and kill it if it does not."""
-        proc = self._proc
-        if proc is None:
-            return
         if proc.stdin is not None and not proc.stdin.closed:
             try:
                 proc.stdin.close()
@@ -200,7 +212,16 @@ class RealSenseCamera(Camera):
             proc.wait(self.config.stop_timeout_s)
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.wait(self.config.stop_timeout_s)
+            try:
+                proc.wait(self.config.stop_timeout_s)
+            except subprocess.TimeoutExpired as exc:  # (in the kernel: a USB call that does not return)
+                raise DeviceTimeoutError(
+                    f"camera {self.name!r}: capture process {proc.pid} did not end within "
+                    f"{self.config.stop_timeout_s} s of SIGKILL"
+                ) from exc
+        with self._children_lock:
+            if proc in self._children:
+                self._children.remove(proc)
 
     # --- reader thread ----------------------------------------------------------------------------
 
@@ -217,7 +238,7 @@ class RealSenseCamera(Camera):
                 break
             with self._lock:
                 self._stats.worker_exits += 1
-            self._end_worker()
+            self._end_worker(proc)
             _log.warning(
                 "camera %r: the capture process ended (exit code %s); starting it again", self.name, proc.returncode
             )

@@ -336,3 +336,41 @@ def test_bench_loop_with_emulated_cameras_says_it_is_not_like_for_like(
     assert "not like for like: cameras ['wrist'] against the baseline's []" in capsys.readouterr().out
     res = json.loads(out.read_text())["cameras"]
     assert res["device"] == "emulated" and res["streams"] == ["wrist"] and res["counters"]["wrist"]["read"] >= 20
+
+
+def test_disconnect_during_a_restart_ends_the_new_capture_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The race: the reader is starting a new capture process (the old one died) when disconnect() comes."""
+    import subprocess
+    import threading
+
+    import teleop.realsense as realsense
+
+    started: list[subprocess.Popen[bytes]] = []
+    real_popen = subprocess.Popen
+    restarting = threading.Event()
+    cam = RealSenseCamera(RealSenseConfig(name="wrist", restart_backoff_s=0.01), sdk=_emu())
+
+    def popen(*args: object, **kwargs: object) -> subprocess.Popen[bytes]:
+        if started:  # the restart: let disconnect() begin before the child exists
+            restarting.set()
+            assert cam._closing.wait(10.0)
+        proc = real_popen(*args, **kwargs)  # type: ignore[call-overload]
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(realsense.subprocess, "Popen", popen)
+    cam.connect()
+    try:
+        assert cam.wait_frame(10.0) is not None
+        os.kill(started[0].pid, signal.SIGKILL)
+        assert restarting.wait(10.0)
+    finally:
+        try:
+            cam.disconnect()
+        finally:
+            alive = [p.pid for p in started if p.poll() is None]
+            for p in started:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(5.0)
+    assert len(started) == 2 and alive == []
