@@ -15,6 +15,14 @@ While streaming nothing raises into the control loop: a stalled stream is restar
 frame replaced before `read()` took it as ``dropped["unread"]``, a malformed message as
 ``dropped["bad_message"]``. A policy that needs the images holds its last safe command meanwhile.
 
+Watchdog (`RealSenseConfig.watchdog_s`: `watchdog_frames` frame periods, 30 by default = 1 s at 30 Hz, never
+under 0.25 s): no frame for that long makes the stream stale (`stats.stale` counts the episodes,
+`stats.stale_since` is the time of the last frame until the next one arrives). The child says it is alive
+while it has no frame to send (a heartbeat every quarter of the watchdog time, also while it waits for a
+re-plugged device); a capture process that sent nothing at all for the watchdog time (stopped, or stuck in an
+SDK call), or for `connect_timeout_s` while it restarts its pipeline, is hung: it is killed and started again
+(`stats.hangs`). The counters reach the loop's report through `camera_counts` like the others.
+
 `sdk`: ``"pyrealsense2"`` (the default, the real SDK: `pip install pyrealsense2`) or an `EmulatedRealSense`
 (`teleop.realsense_emulator`: virtual cameras with test-pattern images and scripted faults), which the child
 rebuilds from its JSON: the same code path either way.
@@ -25,6 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import select
 import subprocess
 import sys
@@ -65,6 +74,7 @@ class RealSenseConfig:
     stall_timeout_s: float = 1.0  # [s] without a frame: the child restarts the pipeline
     restart_backoff_s: float = 0.5  # [s] between tries to start again (pipeline or process)
     stop_timeout_s: float = 3.0  # [s] for the capture process to end on disconnect
+    watchdog_frames: int = 30  # frame periods without a frame: stale; without any message: hung (module docstring)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -91,15 +101,29 @@ class RealSenseConfig:
             v = getattr(self, field_name)
             if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"{field_name} must be in [{lo}, {hi}] s, got {v!r}")
+        w = self.watchdog_frames
+        if not isinstance(w, int) or isinstance(w, bool) or not 3 <= w <= 10_000:
+            raise ConfigError(f"watchdog_frames must be an int in [3, 10000] frame periods, got {w!r}")
+
+    @property
+    def watchdog_s(self) -> float:
+        """[s] the watchdog's time: `watchdog_frames` frame periods, at least 0.25 s."""
+        return max(self.watchdog_frames / self.fps, 0.25)
 
 
 @dataclass
 class RealSenseStats(CameraStats):
     """`CameraStats` plus the stream's recoveries: `restarts` (the child restarted a stalled pipeline),
-    `worker_exits` (the capture process ended unasked and was started again)."""
+    `worker_exits` (the capture process ended unasked and was started again), and the watchdog's findings:
+    `stale` (times no frame came for `watchdog_s`), `hangs` (times the capture process sent nothing for it, and
+    was killed and started again), `stale_since` (`time.monotonic()` of the last frame while the stream is
+    stale; None while frames arrive)."""
 
     restarts: int = 0
     worker_exits: int = 0
+    stale: int = 0
+    hangs: int = 0
+    stale_since: float | None = None
 
 
 class RealSenseCamera(Camera):
@@ -119,6 +143,7 @@ class RealSenseCamera(Camera):
         self._worker_config = WorkerConfig(
             serial=c.serial, width=c.width, height=c.height, fps=c.fps, jpeg_quality=c.jpeg_quality,
             stall_timeout_s=c.stall_timeout_s, restart_backoff_s=c.restart_backoff_s,
+            heartbeat_s=c.watchdog_s / 4, poll_ms=max(1, min(100, int(c.watchdog_s / 4 * 1e3))),
         ).to_json()  # fmt: skip
         self._lock = threading.Lock()
         self._frame: CameraFrame | None = None
@@ -126,6 +151,7 @@ class RealSenseCamera(Camera):
         self._last_number: int | None = None
         self._info: dict[str, Any] = {}
         self._proc: subprocess.Popen[bytes] | None = None  # the capture process the reader reads
+        self._messages: _Messages | None = None  # ... its stdout
         self._children: list[subprocess.Popen[bytes]] = []  # every one started and not yet ended
         self._children_lock = threading.Lock()  # (a start and a disconnect's sweep, one at a time)
         self._reader: threading.Thread | None = None
@@ -172,20 +198,23 @@ class RealSenseCamera(Camera):
         with self._children_lock:
             if self._closing.is_set():
                 raise DeviceConnectionError(f"camera {self.name!r}: disconnecting, no capture process started")
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None)
+            # (unbuffered: `_Messages` selects on the pipe itself, so no byte may wait in a Python buffer)
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None, bufsize=0)
             self._children.append(proc)
-        self._proc = proc
         assert proc.stdout is not None
+        messages = _Messages(proc.stdout)
+        self._proc, self._messages = proc, messages
         try:
-            if not select.select([proc.stdout], [], [], timeout_s)[0]:
+            try:
+                msg = messages.next(time.monotonic() + timeout_s)
+            except (EOFError, OSError):
+                raise DeviceConnectionError(
+                    f"camera {self.name!r}: the RealSense capture process ended at start (exit code {proc.wait(5)})"
+                ) from None
+            if msg is None:
                 raise DeviceTimeoutError(
                     f"camera {self.name!r}: the RealSense capture process did not stream within {timeout_s} s; "
                     + _HINTS["not_found"]
-                )
-            msg = _read_message(proc.stdout)
-            if msg is None:
-                raise DeviceConnectionError(
-                    f"camera {self.name!r}: the RealSense capture process ended at start (exit code {proc.wait(5)})"
                 )
             if msg[:1] == MSG_ERROR:
                 err = json.loads(msg[1:])
@@ -201,16 +230,19 @@ class RealSenseCamera(Camera):
             proc.stdout.close()
             raise
 
-    def _end_worker(self, proc: subprocess.Popen[bytes]) -> None:
-        """Close the capture process's stdin (its signal to end) and kill it if it does not."""
+    def _end_worker(self, proc: subprocess.Popen[bytes], kill: bool = False) -> None:
+        """Close the capture process's stdin (its signal to end) and kill it if it does not (`kill`: at once)."""
         if proc.stdin is not None and not proc.stdin.closed:
             try:
                 proc.stdin.close()
             except OSError:
                 pass
-        try:
-            proc.wait(self.config.stop_timeout_s)
-        except subprocess.TimeoutExpired:
+        if not kill:
+            try:
+                proc.wait(self.config.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                kill = True
+        if kill:
             proc.kill()
             try:
                 proc.wait(self.config.stop_timeout_s)
@@ -227,40 +259,78 @@ class RealSenseCamera(Camera):
 
     def _read_loop(self) -> None:
         while not self._closing.is_set():
-            proc = self._proc
-            assert proc is not None and proc.stdout is not None
-            try:
-                while (msg := _read_message(proc.stdout)) is not None:
-                    self._handle(msg)
-            except (OSError, ValueError):  # (ValueError: the pipe was closed under the read)
-                pass
+            proc, messages = self._proc, self._messages
+            assert proc is not None and proc.stdout is not None and messages is not None
+            hung = self._follow(messages)
             if self._closing.is_set():
                 break
-            with self._lock:
-                self._stats.worker_exits += 1
-            self._end_worker(proc)
-            _log.warning(
-                "camera %r: the capture process ended (exit code %s); starting it again", self.name, proc.returncode
-            )
+            if hung:
+                with self._lock:
+                    self._stats.hangs += 1
+                self._end_worker(proc, kill=True)
+                _log.warning(
+                    "camera %r: the capture process sent nothing for %.2f s (hung); killed it, starting it again",
+                    self.name, hung,
+                )  # fmt: skip
+            else:
+                with self._lock:
+                    self._stats.worker_exits += 1
+                self._end_worker(proc)
+                _log.warning(
+                    "camera %r: the capture process ended (exit code %s); starting it again", self.name, proc.returncode
+                )
             proc.stdout.close()
             while not self._closing.wait(self.config.restart_backoff_s):
                 try:
                     self._spawn_and_wait(self.config.connect_timeout_s)
                     break
                 except (DeviceConnectionError, DeviceTimeoutError) as exc:
-                    _log.warning("camera %r: not streaming yet: %s", self.name, exc)
+                    if not self._closing.is_set():
+                        _log.warning("camera %r: not streaming yet: %s", self.name, exc)
         proc = self._proc
         if proc is not None and proc.stdout is not None:
             proc.stdout.close()
 
-    def _handle(self, msg: bytes) -> None:
+    def _follow(self, messages: _Messages) -> float:
+        """Handle the capture process's messages until its stdout ends (-> 0.0) or the watchdog finds it hung
+        (-> the seconds it was silent). Marks the stream stale when no frame came for `watchdog_s`."""
+        window = self.config.watchdog_s
+        heard = frame_at = time.monotonic()  # (its ready message)
+        recovering = False  # between its "stall" and "restart": an SDK restart may take up to connect_timeout_s
+        while True:
+            hang_at = heard + (self.config.connect_timeout_s if recovering else window)
+            with self._lock:
+                stale_at = frame_at + window if self._stats.stale_since is None else math.inf
+            try:
+                msg = messages.next(min(hang_at, stale_at))
+            except (EOFError, OSError):
+                return 0.0
+            now = time.monotonic()
+            if msg is None:
+                if now >= stale_at:  # (a hung child's stream is stale too)
+                    with self._lock:
+                        self._stats.stale += 1
+                        self._stats.stale_since = frame_at
+                    _log.warning("camera %r: no frame for %.2f s (stale)", self.name, now - frame_at)
+                if now >= hang_at:
+                    return now - heard
+                continue
+            heard = now
+            event = self._handle(msg)
+            if event == "frame":
+                frame_at = now
+            elif event in ("stall", "restart"):
+                recovering = event == "stall"
+
+    def _handle(self, msg: bytes) -> str | None:
+        """Count and keep one message; -> "frame", or a status's event, or None (a ready or a dropped one)."""
         kind = msg[:1]
         if kind == MSG_FRAME and len(msg) > 1 + FRAME_HEADER.size:
             t, number, width, height = FRAME_HEADER.unpack_from(msg, 1)
             if not (math.isfinite(t) and width > 0 and height > 0):
                 with self._lock:
                     self._stats.drop("bad_message")
-                return
+                return None
             frame = CameraFrame(
                 t=t, name=self.name, width=width, height=height, format="jpeg", data=msg[1 + FRAME_HEADER.size :],
                 seq=number,
@@ -277,21 +347,25 @@ class RealSenseCamera(Camera):
                 if self._frame is not None:
                     s.drop("unread")
                 self._frame = frame
-            return
+                s.stale_since = None
+            return "frame"
         try:
             body = json.loads(msg[1:]) if kind in (MSG_STATUS, MSG_READY) else None
         except ValueError:
             body = None
         if isinstance(body, dict) and kind == MSG_STATUS:
+            event = body.get("event")
             with self._lock:
-                if body.get("event") == "restart":
+                if event == "restart":
                     self._stats.restarts += 1
                     self._last_number = None  # (frame numbers may start again)
-        elif isinstance(body, dict) and kind == MSG_READY:
+            return event if isinstance(event, str) else None
+        if isinstance(body, dict) and kind == MSG_READY:
             self._info = body
-        else:
-            with self._lock:
-                self._stats.drop("bad_message")
+            return None
+        with self._lock:
+            self._stats.drop("bad_message")
+        return None
 
     # --- Camera -----------------------------------------------------------------------------------
 
@@ -318,14 +392,30 @@ class RealSenseCamera(Camera):
             time.sleep(0.002)
 
 
-def _read_message(stream: Any) -> bytes | None:
-    """One length-prefixed message from the capture process's stdout; None at its end."""
-    head = stream.read(LENGTH.size)
-    if len(head) < LENGTH.size:
-        return None
-    (n,) = LENGTH.unpack(head)
-    body = stream.read(n)
-    return body if len(body) == n else None
+class _Messages:
+    """Length-prefixed messages from the capture process's stdout, waited for with a deadline (`select` on the
+    unbuffered pipe: every byte not taken yet is here or in the pipe)."""
+
+    def __init__(self, pipe: Any) -> None:
+        self._fd = pipe.fileno()
+        self._buf = bytearray()
+
+    def next(self, deadline: float) -> bytes | None:
+        """The next message; None when `deadline` (`time.monotonic()`) passed first; EOFError at the pipe's end."""
+        while True:
+            if len(self._buf) >= LENGTH.size:
+                (n,) = LENGTH.unpack_from(self._buf)
+                end = LENGTH.size + n
+                if len(self._buf) >= end:
+                    msg = bytes(self._buf[LENGTH.size : end])
+                    del self._buf[:end]
+                    return msg
+            if not select.select([self._fd], [], [], max(deadline - time.monotonic(), 0.0))[0]:
+                return None
+            chunk = os.read(self._fd, 1 << 16)
+            if not chunk:
+                raise EOFError("the capture process's stdout ended")
+            self._buf += chunk
 
 
 def list_realsense(sdk: str | EmulatedRealSense = "pyrealsense2") -> list[dict[str, Any]]:

@@ -13,7 +13,9 @@ bytes; no pickle: the parent parses these bytes itself and nothing else):
 - ``b"R" + JSON``: ready: ``{"serial", "name", "firmware", "width", "height", "fps"}`` (once per start).
 - ``b"F" + <dqII> + JPEG``: a frame: capture time [s] on `time.monotonic()` (CLOCK_MONOTONIC is one clock
   for every process on Linux), the SDK's frame number, width, height [px]; then the JPEG bytes.
-- ``b"S" + JSON``: a status event while streaming: ``{"event": "stall" | "restart", "message"}``.
+- ``b"S" + JSON``: a status event while streaming: ``{"event": "stall" | "restart" | "alive", "message"}``
+  (``alive``: the heartbeat, sent when nothing else was sent for `heartbeat_s`: no frame, or waiting for the
+  device; the driver takes a child that sends nothing at all for its watchdog time as hung).
 - ``b"E" + JSON``: a fatal error before streaming: ``{"kind": "sdk_missing" | "not_found" | "profile" |
   "sdk", "message"}``; the child exits after it.
 
@@ -63,7 +65,8 @@ class WorkerConfig:
     jpeg_quality: int
     stall_timeout_s: float
     restart_backoff_s: float
-    poll_ms: int = 100  # [ms] the longest one wait for frames blocks (how fast a stop is seen)
+    heartbeat_s: float = 0.25  # [s] the longest the child stays silent (the driver's watchdog time / 4)
+    poll_ms: int = 100  # [ms] the longest one wait for frames blocks (how fast a stop is seen; <= heartbeat_s)
 
     def to_json(self) -> str:
         return json.dumps(self.__dict__)
@@ -197,7 +200,24 @@ def serve(out: BinaryIO, stop: threading.Event, config_json: str, sdk: str) -> N
         pass  # the parent went away
 
 
-def _serve(send: Callable[[bytes], None], stop: threading.Event, cfg: WorkerConfig, sdk: str) -> None:
+class _Sender:
+    """`send` that remembers when it last sent, and the heartbeat that fills a silence of `heartbeat_s`."""
+
+    def __init__(self, send: Callable[[bytes], None], heartbeat_s: float) -> None:
+        self._send, self._heartbeat_s = send, heartbeat_s
+        self._sent_at = time.monotonic()
+
+    def __call__(self, msg: bytes) -> None:
+        self._send(msg)
+        self._sent_at = time.monotonic()
+
+    def beat(self, why: str) -> None:
+        if time.monotonic() - self._sent_at >= self._heartbeat_s:
+            self(MSG_STATUS + json.dumps({"event": "alive", "message": why}).encode())
+
+
+def _serve(send_raw: Callable[[bytes], None], stop: threading.Event, cfg: WorkerConfig, sdk: str) -> None:
+    send = _Sender(send_raw, cfg.heartbeat_s)
     try:
         import simplejpeg
 
@@ -223,6 +243,8 @@ def _serve(send: Callable[[bytes], None], stop: threading.Event, cfg: WorkerConf
                     pipe = _restart(send, stop, rs, ctx, cfg, pipe, now - last_frame_at)
                     clock.reset()
                     last_frame_at = time.monotonic()
+                else:
+                    send.beat(f"no frame for {now - last_frame_at:.2f} s")
                 continue
             last_frame_at = now
             t = clock.to_monotonic(color.get_timestamp(), color.get_frame_timestamp_domain(), now)
@@ -238,7 +260,7 @@ def _serve(send: Callable[[bytes], None], stop: threading.Event, cfg: WorkerConf
 
 
 def _restart(
-    send: Callable[[bytes], None],
+    send: _Sender,
     stop: threading.Event,
     rs: Any,
     ctx: Any,
@@ -256,7 +278,10 @@ def _restart(
         try:
             pipe, _ = _start(rs, ctx, cfg)
         except (SetupError, RuntimeError):  # not listed again yet, or not ready to stream
-            stop.wait(cfg.restart_backoff_s)
+            retry_at = time.monotonic() + cfg.restart_backoff_s
+            while not stop.is_set() and (wait := retry_at - time.monotonic()) > 0:
+                send.beat("waiting for the device")
+                stop.wait(min(wait, cfg.heartbeat_s))
             continue
         send(MSG_STATUS + json.dumps({"event": "restart", "message": "streaming again"}).encode())
         return pipe

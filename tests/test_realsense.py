@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from retarget.errors import ConfigError
+from teleop.camera import camera_counts
 from teleop.devices import CAMERA_CHOICES, DevicesConfig, open_devices
 from teleop.errors import DeviceConnectionError
 from teleop.realsense import RealSenseCamera, RealSenseConfig, list_realsense
@@ -53,6 +54,7 @@ def _frames(cam: RealSenseCamera, seconds: float) -> list[tuple[float, int, int,
         ({"fps": 30.5}, "fps must be an int"),
         ({"jpeg_quality": 0}, "jpeg_quality"),
         ({"stall_timeout_s": 0.0}, "stall_timeout_s"),
+        ({"watchdog_frames": 2}, r"watchdog_frames must be an int in \[3, 10000\]"),
     ],
 )
 def test_config_refuses_bad_values(kwargs: dict[str, object], match: str) -> None:
@@ -374,3 +376,46 @@ def test_disconnect_during_a_restart_ends_the_new_capture_process(monkeypatch: p
                     p.kill()
                     p.wait(5.0)
     assert len(started) == 2 and alive == []
+
+
+def test_a_hung_capture_process_is_noticed_killed_and_started_again() -> None:
+    """SIGSTOP: the child neither streams nor ends (as one stuck in the SDK); the watchdog replaces it."""
+    cfg = RealSenseConfig(name="wrist", watchdog_frames=12, restart_backoff_s=0.05)  # 0.4 s at 30 Hz
+    assert cfg.watchdog_s == pytest.approx(0.4)
+    with RealSenseCamera(cfg, sdk=_emu()) as cam:
+        assert cam.wait_frame(10.0) is not None
+        hung = cam._proc
+        assert hung is not None
+        os.kill(hung.pid, signal.SIGSTOP)
+        try:
+            deadline = time.monotonic() + 20.0
+            while cam.stats.hangs == 0 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            stats = cam.stats
+            assert stats.hangs >= 1 and stats.stale >= 1 and stats.worker_exits == 0
+            assert hung.wait(5.0) == -signal.SIGKILL  # the hung one was killed, not left stopped
+            assert cam.wait_frame(20.0) is not None  # a new capture process streams
+            assert cam._proc is not hung and cam.stats.stale_since is None
+            assert camera_counts(cam.stats)["hangs"] >= 1  # in the loop's report
+        finally:
+            if hung.poll() is None:
+                hung.kill()
+                hung.wait(5.0)
+
+
+def test_a_stale_stream_is_reported_while_the_capture_process_recovers_it() -> None:
+    """No frames, but the child is alive (its heartbeat): stale, counted once, not killed."""
+    cfg = RealSenseConfig(name="wrist", watchdog_frames=15, stall_timeout_s=2.0, restart_backoff_s=0.05)
+    with RealSenseCamera(cfg, sdk=_emu(stall_after_s=0.5)) as cam:
+        deadline = time.monotonic() + 20.0
+        while cam.stats.stale_since is None and time.monotonic() < deadline:
+            cam.read()
+            time.sleep(0.01)
+        stale = cam.stats
+        assert stale.stale == 1 and stale.stale_since is not None and stale.hangs == 0
+        while cam.stats.restarts == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert cam.wait_frame(10.0) is not None
+        stats = cam.stats
+    assert stats.stale == 1 and stats.stale_since is None  # fresh again with the restarted pipeline
+    assert stats.hangs == 0 and stats.worker_exits == 0 and stats.restarts == 1
