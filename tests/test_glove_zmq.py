@@ -353,3 +353,72 @@ def test_publish_to_poll_latency(pair, traj, record_property):
     print(f"publish->poll latency over {len(lat)} samples: p50 {p50:.3f} ms, p99 {p99:.3f} ms")
     assert 0 <= p50 < 20 and p99 < 100  # loopback; generous so that loaded CI machines do not flake
     assert glove.stats.seq_gaps == 0
+
+
+# -- the stand-in publisher in its own process ---------------------------------------------------------------
+
+
+def _record_children(monkeypatch: pytest.MonkeyPatch) -> list:
+    import subprocess
+
+    import teleop.glove.standin_process as standin_process
+
+    started: list[subprocess.Popen[bytes]] = []
+    real_popen = subprocess.Popen
+
+    def popen(*args: object, **kwargs: object) -> subprocess.Popen[bytes]:
+        proc = real_popen(*args, **kwargs)  # type: ignore[call-overload]
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(standin_process.subprocess, "Popen", popen)
+    return started
+
+
+def test_publisher_process_that_does_not_come_up_times_out_and_leaves_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from teleop.errors import DeviceTimeoutError
+    from teleop.glove.standin_process import GlovePublisherProcess
+
+    started = _record_children(monkeypatch)
+    pub = GlovePublisherProcess()
+    pub._cmd = [sys.executable, "-c", "import time; time.sleep(30)"]  # never prints its endpoint
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(DeviceTimeoutError, match=r"did not print its endpoint within 1.0 s"):
+            pub.start(timeout_s=1.0)
+        assert time.monotonic() - t0 < 20.0  # (not the child's 30 s)
+        assert not pub.running and len(started) == 1 and started[0].poll() is not None
+        assert started[0].stdout is not None and started[0].stdout.closed
+    finally:
+        for p in started:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5.0)
+    with pytest.raises(ConfigError, match="timeout_s must be"):
+        pub.start(timeout_s=0.0)
+
+
+def test_publisher_process_that_fails_says_why_and_leaves_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from teleop.glove.standin_process import GlovePublisherProcess
+
+    started = _record_children(monkeypatch)
+    pub = GlovePublisherProcess()
+    pub._cmd = [sys.executable, "-c", "import sys; print('hello'); sys.stderr.write('no socket for you'); sys.exit(3)"]
+    with pytest.raises(DeviceConnectionError, match="failed to start: hello"):
+        pub.start(timeout_s=20.0)
+    assert not pub.running and started[0].returncode is not None and started[0].stderr.closed
+
+
+def test_publisher_process_streams_to_the_driver_and_stops() -> None:
+    from teleop.glove.standin_process import GlovePublisherProcess
+
+    with GlovePublisherProcess(seed=1, seconds=2.0, fmt="bridge") as pub:
+        assert pub.running and pub.endpoint.startswith("tcp://127.0.0.1:")
+        proc = pub._proc
+        with ManusZmqGlove(ManusZmqConfig(address=pub.endpoint, bind=False, hand="right")) as glove:
+            poll_until(glove, deadline_s=20.0)
+    assert not pub.running and proc is not None and proc.poll() is not None

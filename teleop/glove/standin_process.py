@@ -8,13 +8,17 @@ PUSH socket, prints `endpoint <address>` on stdout and publishes until its stdin
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import select
 import subprocess
 import sys
+import time
 from types import TracebackType
 from typing import Self
 
-from teleop.errors import DeviceConnectionError
+from retarget.errors import ConfigError
+from teleop.errors import DeviceConnectionError, DeviceTimeoutError
 
 
 class GlovePublisherProcess:
@@ -23,38 +27,41 @@ class GlovePublisherProcess:
     def __init__(
         self, seed: int = 0, seconds: float = 20.0, fmt: str = "bridge", address: str = "tcp://127.0.0.1:0"
     ) -> None:
-        self._argv = ["--seed", str(seed), "--seconds", str(seconds), "--fmt", fmt, "--address", address]
-        self._proc: subprocess.Popen[str] | None = None
+        argv = ["--seed", str(seed), "--seconds", str(seconds), "--fmt", fmt, "--address", address]
+        self._cmd = [sys.executable, "-m", "teleop.glove.standin_process", *argv]
+        self._proc: subprocess.Popen[bytes] | None = None
         self.endpoint = ""
 
     def start(self, timeout_s: float = 60.0) -> Self:
+        """Start the child and wait up to `timeout_s` for its endpoint line (it builds the trajectory first).
+        Raises `DeviceTimeoutError` when it did not come up in time, `DeviceConnectionError` when it failed; no
+        process is left running then."""
+        if not (isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ConfigError(f"timeout_s must be a finite time > 0 [s], got {timeout_s!r}")
         if self._proc is not None:
             return self
-        cmd = [sys.executable, "-m", "teleop.glove.standin_process", *self._argv]
-        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(self._cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         assert proc.stdout is not None
-        line = proc.stdout.readline().strip()  # the child prints its endpoint once bound (or exits)
+        try:
+            line = _read_line(proc.stdout.fileno(), time.monotonic() + timeout_s)
+            if line is None:
+                raise DeviceTimeoutError(
+                    f"glove stand-in process did not print its endpoint within {timeout_s} s (a loaded machine: "
+                    "pass a longer timeout_s)"
+                )
+        except BaseException:
+            _end(proc, kill=True)
+            raise
         if not line.startswith("endpoint "):
-            proc.kill()
-            err = proc.stderr.read() if proc.stderr else ""
+            _, err = _end(proc, kill=True)
             raise DeviceConnectionError(f"glove stand-in process failed to start: {line or err.strip()[-500:]}")
         self._proc, self.endpoint = proc, line.split(" ", 1)[1]
         return self
 
     def stop(self) -> None:
         proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        if proc.stdin is not None:
-            proc.stdin.close()
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(1.0)
-        for f in (proc.stdout, proc.stderr):
-            if f is not None:
-                f.close()
+        if proc is not None:
+            _end(proc, kill=False)
 
     @property
     def running(self) -> bool:
@@ -67,6 +74,32 @@ class GlovePublisherProcess:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.stop()
+
+
+def _read_line(fd: int, deadline: float) -> str | None:
+    """The child's first stdout line (without its end; all it wrote if it ended first); None at `deadline`."""
+    data = b""
+    while b"\n" not in data:
+        if not select.select([fd], [], [], max(deadline - time.monotonic(), 0.0))[0]:
+            return None
+        chunk = os.read(fd, 4096)
+        if not chunk:
+            break
+        data += chunk
+    return data.split(b"\n", 1)[0].decode(errors="replace").strip()
+
+
+def _end(proc: subprocess.Popen[bytes], *, kill: bool) -> tuple[str, str]:
+    """End the child (its stdin's EOF asks it to; `kill`: at once), reap it, close its pipes; -> what was left
+    on its stdout and stderr."""
+    if kill:
+        proc.kill()
+    try:
+        out, err = proc.communicate(timeout=5.0)  # (closes stdin first: the child's signal to stop)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate(timeout=5.0)
+    return out.decode(errors="replace"), err.decode(errors="replace")
 
 
 def main(argv: list[str] | None = None) -> int:
