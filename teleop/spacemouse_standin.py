@@ -26,7 +26,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from retarget.errors import ConfigError, InvalidInputError
-from teleop.spacemouse import AXIS_NAMES, ReportCallback, SpaceMouseBackend, SpaceMouseConfig
+from teleop.errors import DeviceConnectionError
+from teleop.spacemouse import _HIDRAW_HINT, AXIS_NAMES, ReportCallback, SpaceMouseBackend, SpaceMouseConfig
 
 if TYPE_CHECKING:
     from pyspacemouse import DeviceInfo
@@ -102,7 +103,10 @@ class ScriptedSpaceMouse:
 
     A report is readable once `clock() - t_open >= report.t`; each `read(size)` returns one report truncated /
     zero-padded to `size` bytes (as easyhid does), or an empty bytearray when none is due. `unplug()` makes
-    every later read raise `easyhid.HIDException`, as hidapi does when the device goes away.
+    every later read raise `easyhid.HIDException`, as hidapi does when the device goes away, and opening it
+    fail until `replug()`. As an opener it fails as `open_pyspacemouse` does, with `DeviceConnectionError`; one
+    stand-in is one open device, so a second driver cannot open it while the first has it (on hidraw the real
+    device would serve both).
     """
 
     vendor_id: int
@@ -149,6 +153,10 @@ class ScriptedSpaceMouse:
     def unplug(self) -> None:
         self._unplugged = True
 
+    def replug(self) -> None:
+        """The device is back: it opens again (a driver that lost it must `disconnect()` and `connect()`)."""
+        self._unplugged = False
+
     @property
     def opened_at(self) -> float | None:
         """`clock()` when the device was opened: schedule times are relative to it (None before)."""
@@ -166,7 +174,13 @@ class ScriptedSpaceMouse:
 
         mouse = pyspacemouse.SpaceMouseDevice(info=self.spec, device=self)
         mouse.configure(callback=on_report, dof_callback=on_axes)
-        mouse.open()
+        held = self._is_open
+        try:
+            mouse.open()
+        except RuntimeError as exc:  # pyspacemouse's wrap of easyhid's HIDException (open_pyspacemouse's case)
+            why = f"{exc} ({exc.__cause__})" if exc.__cause__ is not None else str(exc)
+            hint = "another driver has this stand-in open: disconnect it first" if held else _HIDRAW_HINT
+            raise DeviceConnectionError(f"cannot open {self.product_string}: {why}. {hint}") from exc
         self.set_nonblocking(True)
         return mouse
 

@@ -305,3 +305,43 @@ def test_real_opener_runs_pyspacemouse_open(monkeypatch, capsys):
         np.testing.assert_allclose(drv.read().twist, [0, 0, 0.1, 0, 0, 0])
         assert drv.button_names == ("LEFT", "RIGHT")
     assert capsys.readouterr().out == ""  # pyspacemouse's "found" print is captured into the log
+
+
+# -- reconnecting: the stand-in answers as the real opener does ------------------------------------------------
+@pytest.mark.parametrize("opener", ["standin", "real"])
+def test_reconnect_after_unplug_is_a_typed_error_then_works_after_replug(monkeypatch, opener):
+    clock = FakeClock()
+    sm = ScriptedSpaceMouse([SpaceMouseReport(0.0, (0, 0, 1, 0, 0, 0))], clock=clock)
+    if opener == "real":  # pyspacemouse.open() finding the stand-in through a fake hidapi enumeration
+        monkeypatch.setattr(pyspacemouse.api, "Enumeration", FakeEnumeration)
+        monkeypatch.setattr(FakeEnumeration, "devices", [sm])
+        drv = SpaceMouseDriver(SpaceMouseConfig(deadzone=0.0), clock=clock)
+    else:
+        drv = SpaceMouseDriver(SpaceMouseConfig(deadzone=0.0), opener=sm, clock=clock)
+    drv.connect()
+    drv.connect()  # (twice: already connected, nothing happens)
+    clock.t = 0.01
+    np.testing.assert_allclose(drv.read().twist, [0, 0, 0.1, 0, 0, 0])
+    drv.disconnect()
+    drv.connect()  # connect after disconnect: the same device opens again
+    assert drv.read().t == clock.t
+    sm.unplug()
+    with pytest.raises(DeviceConnectionError, match="unplugged"):
+        drv.read()
+    drv.disconnect()
+    with pytest.raises(DeviceConnectionError, match=r"cannot open .*Failed to open device.*udev"):
+        drv.connect()
+    assert not drv.connected
+    sm.replug()
+    sm.extend([SpaceMouseReport(0.0, (0, 0, -1, 0, 0, 0))])  # (times from the new open)
+    with drv:
+        clock.t += 0.01
+        np.testing.assert_allclose(drv.read().twist, [0, 0, -0.1, 0, 0, 0])
+
+
+def test_a_standin_open_by_another_driver_is_a_typed_error():
+    _, sm, first = make([])
+    with first:
+        with pytest.raises(DeviceConnectionError, match="already open"):
+            SpaceMouseDriver(opener=sm).connect()
+        first.read()  # the first one is unaffected
