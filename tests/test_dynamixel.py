@@ -433,3 +433,16 @@ def test_config_validation() -> None:
     cfg = LeapHandConfig(ids=list(range(16)))  # type: ignore[arg-type]
     assert cfg.ids == tuple(range(16))
     assert cfg.gains(0) == (450, 0, 150) and cfg.gains(1) == (600, 0, 200)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"baudrate": 115201}, r"baudrate must be one of \[9600, "),
+        ({"ids": [3, 300]}, r"servo IDs must be in 0..252, got 300"),
+        ({"model_number": 7}, r"unsupported Dynamixel model number 7; supported: 1240 \(XC330-M288\)"),
+    ],
+)
+def test_emulator_refuses_bad_arguments_with_a_config_error(kwargs: dict[str, object], match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        EmulatedDynamixelBus(**kwargs)  # type: ignore[arg-type]

@@ -48,6 +48,7 @@ from collections.abc import Iterable
 from types import TracebackType
 from typing import Self
 
+from retarget.errors import ConfigError
 from teleop.dynamixel import control_table as ct
 from teleop.dynamixel.protocol import (
     ALERT_BIT,
@@ -250,12 +251,15 @@ class EmulatedDynamixelBus:
         time_constant_s: float = 0.03,
     ) -> None:
         if baudrate not in _BAUD_CODE_OF:
-            raise ValueError(f"baudrate must be one of {sorted(_BAUD_CODE_OF)}, got {baudrate}")
-        model = ct.model_info(model_number)
+            raise ConfigError(f"baudrate must be one of {sorted(_BAUD_CODE_OF)}, got {baudrate}")
+        try:
+            model = ct.model_info(model_number)
+        except KeyError as e:
+            raise ConfigError(e.args[0]) from None
         self._servos: dict[int, EmulatedServo] = {}
         for dxl_id in sorted(set(ids)):
             if not 0 <= dxl_id <= 252:
-                raise ValueError(f"servo IDs must be in 0..252, got {dxl_id}")
+                raise ConfigError(f"servo IDs must be in 0..252, got {dxl_id}")
             self._servos[dxl_id] = EmulatedServo(
                 dxl_id, model, baudrate=baudrate, position_ticks=position_ticks, time_constant_s=time_constant_s
             )
