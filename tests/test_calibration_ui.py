@@ -427,3 +427,29 @@ def test_browser_walks_the_wizard_with_two_tabs(tmp_path: Path) -> None:
     # Only printed: how fast software WebGL walks the wizard is the machine's figure (78.6 s on a loaded CI
     # host, 27.8 s idle); each step above is bounded by its own 15 s wait, and page load is `whirl bench ui`'s.
     print(f"browser e2e: {total:.1f} s")
+
+
+@pytest.mark.parametrize("saved", [False, True])
+def test_quitting_with_a_fit_never_saved_warns(saved: bool, tmp_path: Path, monkeypatch, capsys) -> None:
+    import types
+
+    import calibration.ui.app as app_mod
+    from calibration.ui.cli import build_parser, run
+
+    class Wizard:  # (the app after a fit, with or without a save)
+        url = "http://127.0.0.1:0"
+
+        def __init__(self, config: object) -> None:
+            where = tmp_path / "x.json" if saved else None
+            snap = types.SimpleNamespace(fitted=Calibration.nominal(), saved_path=where)
+            self.state = types.SimpleNamespace(snapshot=lambda: snap)
+
+        def start(self) -> Wizard:
+            return self
+
+        def stop(self) -> None:
+            pass
+
+    monkeypatch.setattr(app_mod, "CalibrationApp", Wizard)
+    assert run(build_parser().parse_args(["--port", "0", "--duration", "0.01", "--output-dir", str(tmp_path)])) == 0
+    assert ("the last fitted calibration was not saved" in capsys.readouterr().err) is not saved

@@ -104,6 +104,13 @@ def run(a: argparse.Namespace, stop: threading.Event | None = None) -> int:
             pass
     finally:
         app.stop()
+        snap = app.state.snapshot()
+        if snap.fitted is not None and snap.saved_path is None:  # (quitting is no reason to lose it unnoticed)
+            print(
+                "whirl calibrate: warning: the last fitted calibration was not saved (Save in the wizard writes it; "
+                "or fit the same captures with `whirl calibrate fit`)",
+                file=sys.stderr,
+            )
     return 0
 
 
