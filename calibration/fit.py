@@ -120,6 +120,28 @@ class FitReport:
         return "\n".join(lines)
 
 
+#: Where the half capture's finger flexion must lie, from the open capture's (0) to the closed one's (1): the median
+#: over the fingers' flexion channels (a person's half-bent hand: 0.2-0.8; the synthetic glove's: 0.47)
+HALF_BETWEEN = (0.1, 0.9)
+
+
+def _check_half_between(G: NDArray[np.float64], degenerate: NDArray[np.bool_]) -> None:
+    """The half capture is a posture between the other two (an open hand captured as half is as flexed as the open
+    one: the three points of each channel's fit are then two, and the capture asked for was not the one held)."""
+    rows = [i for i, n in enumerate(JOINT_NAMES) if n in _FINGER_FLEX and not degenerate[i]]
+    if not rows:
+        return
+    where = float(np.median((G[rows, 1] - G[rows, 0]) / (G[rows, 2] - G[rows, 0])))
+    lo, hi = HALF_BETWEEN
+    if not lo <= where <= hi:
+        held = "the open hand" if where < lo else "the fist"
+        raise CalibrationError(
+            f"the half capture's finger flexion is {100 * where:.0f}% of the way from the open capture to the closed "
+            f"one (expected {100 * lo:.0f}-{100 * hi:.0f}%): it looks like {held}; capture half with the fingers "
+            "half bent"
+        )
+
+
 def fit_calibration(
     captures: dict[str, GloveTrajectory],
     operator: str = "operator",
@@ -165,6 +187,7 @@ def fit_calibration(
             f"{', '.join(reversed_)} flex less in the closed capture than in the open one: the captures are in the "
             "wrong order (open: flat hand, half: fingers half bent, closed: a fist) or the glove reads reversed"
         )
+    _check_half_between(G, degenerate)
     offset = qm[:, 0] - gain * gm[:, 0]
     residual = Q - (gain[:, None] * G + offset[:, None])
 

@@ -123,6 +123,9 @@ def test_bad_captures() -> None:
         CalibrationError, match=r"index_flex, .*ring_dip flex less in the closed capture .* wrong order"
     ):
         fit_calibration({**caps, "open": caps["closed"], "closed": caps["open"]})
+    for held, like in (("open", "the open hand"), ("closed", "the fist")):  # a half capture of another posture
+        with pytest.raises(CalibrationError, match=rf"half capture's finger flexion is \d+% .* looks like {like}"):
+            fit_calibration({**caps, "half": caps[held]})
     with pytest.raises(CalibrationError, match="match the LEAP reference postures to 7[0-9] mm rms"):
         fit_calibration({**caps, "half": replace(caps["half"], tips=0.0 * caps["half"].tips)})
     with pytest.raises(CalibrationError, match=r"scale 0.0016[0-9], outside \(0.5, 4.0\).*metres"):
