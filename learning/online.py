@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import threading
 import time
@@ -42,6 +43,8 @@ from teleop.interfaces import HandState
 from teleop.mux import PolicyOutput, Transition
 from teleop.record.reader import load_transitions, session_files
 from teleop.sink import LoopSink
+
+_log = logging.getLogger(__name__)
 
 _ACTING = ("encoder", "actor", "obs_norm", "bc_norm")
 Picked = tuple[tuple[float, bytes], ...] | None  # `FrameBuffer.pick`: a step's frames, undecoded
@@ -204,7 +207,12 @@ class OnlineLearner(LoopSink):
         seed: int = 0,
         seed_replay: bool = True,
         cpus: tuple[int, ...] | None = None,
+        save_every: int = 500,
     ) -> None:
+        if isinstance(save_every, bool) or not isinstance(save_every, int) or save_every < 1:
+            raise ConfigError(f"save_every must be an int >= 1 update, got {save_every!r}")
+        self.save_every = save_every  # the learner thread saves the run every this many updates (a crash keeps them)
+        self.saved_at = 0  # the updates of the run's last checkpoint written by this learner (0: none yet)
         self.policy = policy
         self.cpus = cpus  # CPUs for the learner thread (keep it off the loop's), None: any
         self.agent, meta = load_run(policy.run_dir)  # the learner's own copy
@@ -269,18 +277,31 @@ class OnlineLearner(LoopSink):
         return self
 
     def stop(self) -> None:
+        """Stop the learner thread. An error that ended it is in `error` (the run's checkpoint is then the last one
+        saved before it, `saved_at`: `save` refuses to write a learner an update failed in)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(30)
             self._thread = None
-        if self.error is not None:
-            raise self.error
 
     def save(self) -> Path:
+        if self.error is not None:
+            raise RuntimeError(f"the online learner failed ({self.failure_text()}): its weights are not saved")
         path = self.policy.run_dir / "agent.pt"
         self.agent.save(path)
         write_text_atomic(self.policy.run_dir / "progress.json", json.dumps({"step": self.agent.updates}))
+        self.saved_at = self.updates
         return path
+
+    def failure_text(self) -> str:
+        """What ended the learner thread, and what the run folder keeps ("" while it runs or ran to its end)."""
+        if self.error is None:
+            return ""
+        kept = f"update {self.saved_at} of this run" if self.saved_at else "none of this run's updates"
+        return (
+            f"the online learner stopped at update {self.updates} on {type(self.error).__name__}: {self.error}; "
+            f"the run folder keeps {kept}"
+        )
 
     def _drain(self) -> None:
         with self._lock:
@@ -308,9 +329,12 @@ class OnlineLearner(LoopSink):
                 self.updates += 1
                 if self.updates % self.sync_every == 0:
                     self.policy.take_weights(self.agent)
+                if self.updates % self.save_every == 0:
+                    self.save()
                 time.sleep(0)  # let the loop thread take the interpreter lock
-        except BaseException as exc:  # surfaced by stop()
+        except BaseException as exc:  # (the loop goes on with the last weights handed over: `failure_text`)
             self.error = exc
+            _log.error("%s", self.failure_text())
 
 
 def transition_rows(pairs: list[tuple[Transition, Transition]]) -> dict[str, NDArray[np.float64]]:

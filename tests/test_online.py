@@ -57,3 +57,34 @@ def test_policy_output_and_errors(run_dir, tmp_path) -> None:
     # a run trained on pick_cube's observations (36 robot + 7 task state) cannot drive the drawer (4)
     with pytest.raises(ConfigError, match=r"trained on 43-entry observations .* --task pull_drawer .* gives 40"):
         run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, policy=str(run_dir), task="pull_drawer"))
+
+
+def test_a_learner_that_fails_is_reported_and_keeps_its_last_checkpoint(run_dir, tmp_path, monkeypatch) -> None:
+    """The learner thread's error was raised after the run by stop(): the report was lost, the updates before it
+    too (the run was saved only at its end), and nobody was told while the robot ran on."""
+    import json
+    import shutil
+
+    import learning.online as online
+    from learning.agent import WhirlAgent
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    real_init, real_update = online.OnlineLearner.__init__, WhirlAgent.update
+    monkeypatch.setattr(online.OnlineLearner, "__init__", lambda self, p, **kw: real_init(self, p, save_every=2, **kw))
+    calls = [0]
+
+    def update(self, batch):  # type: ignore[no-untyped-def]
+        calls[0] += 1
+        if calls[0] > 3:  # (few: a loaded machine's learner may do only a handful of updates in the run)
+            raise FloatingPointError("the critic loss is NaN")
+        return real_update(self, batch)
+
+    monkeypatch.setattr(WhirlAgent, "update", update)
+    updates_before = json.loads((run / "progress.json").read_text())["step"]
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=5.0, policy=str(run), learn=True))
+    assert report.stopped_by.startswith("error: the online learner stopped at update 3 on FloatingPointError")
+    assert "the run folder keeps update 2 of this run (the loop: duration)" in report.stopped_by
+    assert report.counters["learner_updates"] == 3 and report.transitions > 0  # (the loop ran on)
+    assert json.loads((run / "progress.json").read_text())["step"] == updates_before + 2
+    load_run(run)

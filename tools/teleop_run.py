@@ -193,7 +193,8 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         finally:
             if learner is not None:
                 learner.stop()
-                learner.save()
+                if learner.error is None:
+                    learner.save()
     if learner is not None:
         report = replace(
             report,
@@ -204,6 +205,8 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
                 "learner_dropped_non_finite": learner.replay.dropped_non_finite,
             },
         )
+        if learner.error is not None:  # (the loop ran on with the last weights handed over; the run is not whole)
+            report = replace(report, stopped_by=f"error: {learner.failure_text()} (the loop: {report.stopped_by})")
     if getattr(policy, "frames", None) is not None:  # a policy that sees cameras: the steps it had no frame
         report = replace(report, counters=report.counters | {"steps_without_image": policy.steps_without_image})  # type: ignore[attr-defined]
     if config.record is not None:
