@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from retarget.errors import WhirlError
+from tools import teleop_run as T
 from tools.baseline import machine_note, read_baseline, save_baseline
 from tools.cli import main
 from tools.train import compare_bench
@@ -85,3 +86,61 @@ def test_a_baseline_from_another_cpu_is_flagged() -> None:
     assert machine_note({"cpu": "AMD EPYC"}, {}) == ""
     note = machine_note({"cpu": "AMD EPYC"}, {"cpu": "Intel Xeon"})
     assert note == "note: the baseline ran on 'Intel Xeon', this run on 'AMD EPYC'; their timings do not compare\n"
+
+
+@pytest.mark.parametrize(
+    ("bench", "module", "fn", "keys", "held", "argv", "message"),
+    [
+        ("loop", "tools.teleop_run", "bench_loop", ("loop",), {"duration": 60.0}, ["--duration", "5"],
+         "measured with --duration 60, this run with --duration 5"),
+        ("loop", "tools.teleop_run", "bench_loop", ("loop",), {"cameras": []}, ["--cameras", "wrist,front"],
+         "measured with no --cameras, this run with --cameras wrist,front"),
+        ("learner", "tools.train", "bench_learner", ("runs",), {"steps": 100, "cameras": 0}, ["--steps", "20"],
+         "measured with --steps 100, this run with --steps 20"),
+        ("record", "tools.bench_record", "run", ("loop_without_recording", "loop_with_recording", "kills"),
+         {"seconds": 30.0, "kills": 20}, ["--kills", "3"], "measured with --kills 20, this run with --kills 3"),
+        ("ui", "tools.bench_ui", "run", ("loop_with_tabs", "loop_ui_server_only"),
+         {"seconds": 10.0, "tabs": 2, "no_pin": False}, ["--seconds", "2", "--tabs", "1"],
+         "measured with --seconds 10 --tabs 2, this run with --seconds 2 --tabs 1"),
+        ("retarget", "tools.bench_retarget", "run", ("methods",), {"input": None}, ["--input", "g.npz"],
+         "measured with no --input, this run with --input /"),
+    ],
+)  # fmt: skip
+def test_a_baseline_of_other_settings_is_refused_before_the_bench_runs(
+    bench: str, module: str, fn: str, keys: tuple[str, ...], held: dict, argv: list[str], message: str,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
+) -> None:  # fmt: skip
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module(module), fn, _never)
+    path = tmp_path / "base.json"
+    path.write_text(json.dumps({k: {} if k != "runs" else [] for k in keys} | {"settings": held}))
+    assert main(["bench", bench, *argv, "--compare", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "do not compare" in err and str(path) in err, err
+
+
+def _fake_loop(duration_s: float, *args: object) -> dict:
+    keys = ("ticks", "rate_hz", "overruns", "skipped_control_deadlines", *T.COMPARE_KEYS)
+    return {"loop": dict.fromkeys(keys, 1.0), "takeovers": 0, "scheduler": "off", "bare_pacing": None}
+
+
+def test_a_legacy_baseline_s_settings_are_read_from_its_figures(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    path = tmp_path / "old.json"  # (a result from before `settings` was recorded)
+    path.write_text(json.dumps(_fake_loop(60.0) | {"duration_s": 60.0}))
+    monkeypatch.setattr(T, "bench_loop", _never)
+    assert main(["bench", "loop", "--duration", "5", "--bare", "0", "--compare", str(path)]) == 2
+    assert "measured with --duration 60, this run with --duration 5:" in capsys.readouterr().err
+    monkeypatch.setattr(T, "bench_loop", _fake_loop)
+    out = tmp_path / "new.json"
+    assert main(["bench", "loop", "--duration", "60", "--bare", "0", "--compare", str(path), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "note: the baseline does not record --rt-priority\n" in printed
+    assert "comparison with baseline (current / baseline): period_error_ms_p50 1/1" in printed
+    settings = {"duration": 60.0, "bare": 0.0, "rt_priority": None, "cameras": [], "camera_device": "sim"}
+    assert json.loads(out.read_text())["settings"] == settings
+    # a result that records its settings compares with a run of the same, and notes nothing
+    assert main(["bench", "loop", "--duration", "60", "--bare", "0", "--compare", str(out)]) == 0
+    assert "does not record" not in capsys.readouterr().out

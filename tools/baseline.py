@@ -1,15 +1,17 @@
 """Stored bench baselines: `whirl bench X --save [PATH]` keeps a run's JSON result, `--compare [PATH]` reads one back.
 
 The default path is `.whirl-bench/X.json`. A baseline is read, and checked to be a result of the same bench, before
-the bench runs, so a wrong path or a foreign file costs no minutes of measuring. Comparisons print current /
-baseline for each bench's headline figures, and say so when the two ran on different CPUs: timings from another
-machine are not a regression.
+the bench runs, so a wrong path or a foreign file costs no minutes of measuring; so is a baseline measured with
+other settings (another --duration, other cameras, ...): a comparison of unlike runs is refused, naming the settings
+that differ. A result keeps the settings it was measured with under `settings` (flag name -> value; a baseline from
+before they were recorded: what its figures tell of them). Comparisons print current / baseline for each bench's
+headline figures, and say so when the two ran on different CPUs: timings from another machine are not a regression.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +25,16 @@ def baseline_path(arg: str, bench: str) -> Path:
     return Path(arg) if arg else DIR / f"{bench}.json"
 
 
-def read_baseline(arg: str | None, bench: str, keys: Iterable[str]) -> dict[str, Any] | None:
-    """The stored result to compare with (None without --compare); a missing, unreadable or foreign file ->
-    `WhirlError` naming it. `keys`: top-level entries every result of this bench has."""
+def read_baseline(
+    arg: str | None,
+    bench: str,
+    keys: Iterable[str],
+    settings: Mapping[str, Any] | None = None,
+    legacy: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+) -> dict[str, Any] | None:
+    """The stored result to compare with (None without --compare); a missing, unreadable or foreign file, or one
+    measured with other `settings` than this run's -> `WhirlError` naming it. `keys`: top-level entries every result
+    of this bench has; `legacy`: the settings a result from before they were recorded tells of (its figures)."""
     if arg is None:
         return None
     path = baseline_path(arg, bench)
@@ -42,7 +51,56 @@ def read_baseline(arg: str | None, bench: str, keys: Iterable[str]) -> dict[str,
     missing = [k for k in keys if not isinstance(raw, dict) or k not in raw]
     if missing:
         raise WhirlError(f"{path} is not a `whirl bench {bench}` result (no {', '.join(map(repr, missing))}); {again}")
+    if settings is not None:
+        held = baseline_settings(raw, legacy)
+        diff = [k for k in settings if k in held and held[k] != settings[k]]
+        if diff:
+            raise WhirlError(
+                f"{path} was measured with {flags(held, diff)}, this run with {flags(settings, diff)}: figures of "
+                f"unlike runs do not compare; run with {flags(held, diff)}, or --save a new baseline to another file"
+            )
     return raw
+
+
+def baseline_settings(
+    raw: dict[str, Any], legacy: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """The settings a stored result was measured with: its `settings`, or what `legacy` reads of them from its
+    figures ({} where neither tells)."""
+    held = raw.get("settings")
+    if isinstance(held, dict):
+        return held
+    try:
+        return legacy(raw) if legacy is not None else {}
+    except (KeyError, TypeError, ValueError, AttributeError):  # (a damaged result tells nothing of them)
+        return {}
+
+
+def flag(name: str, value: Any) -> str:
+    """A setting as the command line gives it: `--duration 60`, `--no-pin`, `no --cameras`."""
+    opt = "--" + name.replace("_", "-")
+    if value is True:
+        return opt
+    if value is None or value is False or value == []:
+        return f"no {opt}"
+    if isinstance(value, list):
+        return f"{opt} {','.join(map(str, value))}"
+    if isinstance(value, float):
+        return f"{opt} {value:g}"
+    return f"{opt} {value}"
+
+
+def flags(settings: Mapping[str, Any], names: Iterable[str]) -> str:
+    return " ".join(flag(k, settings.get(k)) for k in names)
+
+
+def unrecorded_note(current: dict[str, Any], baseline: dict[str, Any], legacy: Callable[..., Any] | None) -> str:
+    """A line naming the settings of this run the baseline does not record ("" when it records them all)."""
+    held = baseline_settings(baseline, legacy)
+    unknown = [k for k in current.get("settings", {}) if k not in held]
+    if not unknown:
+        return ""
+    return f"note: the baseline does not record {', '.join('--' + k.replace('_', '-') for k in unknown)}\n"
 
 
 def stamp(result: dict[str, Any]) -> dict[str, Any]:

@@ -134,6 +134,11 @@ def run(seconds: float = 30.0, kills: int = 20, seed: int = 0) -> dict[str, Any]
     }
 
 
+def legacy_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `run` result from before they were recorded tells of."""
+    return {"seconds": float(result["seconds"]), "kills": int(result["kills"]["n"])}
+
+
 def format_result(r: dict[str, Any]) -> str:
     a, b = r["loop_without_recording"], r["loop_with_recording"]
     c = r["recording_cost_fraction_of_budget"]

@@ -176,6 +176,12 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def legacy_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `run` result from before they were recorded tells of: its trajectory."""
+    source = str(result["trajectory"]["source"])
+    return {"input": None if source.startswith("built-in synthetic demo") else str(Path(source).resolve())}
+
+
 def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     lines = ["comparison with baseline (current / baseline):"]
     for name, m in current["methods"].items():

@@ -111,6 +111,12 @@ def run(seconds: float = 10.0, tabs: int = 2, pinned: bool = True) -> dict[str, 
     }
 
 
+def legacy_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `run` result from before they were recorded tells of (--no-pin: not its `pinned`, which
+    also says whether the machine allowed pinning)."""
+    return {"seconds": float(result["seconds"]), "tabs": int(result["tabs"])}
+
+
 def format_result(r: dict[str, Any]) -> str:
     a, b = r["loop_ui_server_only"], r["loop_with_tabs"]
     return (

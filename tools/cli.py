@@ -70,10 +70,11 @@ def _cmd_calibrate_fit(a: argparse.Namespace) -> int:
 def _cmd_bench_retarget(a: argparse.Namespace) -> int:
     from tools import bench_retarget as B
 
-    base = read_baseline(a.compare, "retarget", ("methods",))
+    settings = {"input": None if a.input is None else str(Path(a.input).resolve())}
+    base = read_baseline(a.compare, "retarget", ("methods",), settings, B.legacy_settings)
     result = B.run(a.input, tuple(a.methods), peer=not a.no_peer, dex_urdf=a.dex_urdf, unit_ablation=a.unit_ablation)
     print(B.format_table(result))
-    return _bench_outputs(a, "retarget", result, base, B.compare)
+    return _bench_outputs(a, "retarget", result, base, B.compare, settings, B.legacy_settings)
 
 
 def _bench_outputs(
@@ -82,15 +83,19 @@ def _bench_outputs(
     result: dict[str, Any],
     base: dict[str, Any] | None,
     compare: Callable[[dict[str, Any], dict[str, Any]], str],
+    settings: dict[str, Any],
+    legacy: Callable[[dict[str, Any]], dict[str, Any]],
 ) -> int:
-    """--json, --compare (with `base`, read before the bench ran) and --save of a bench's result."""
-    from tools.baseline import machine_note, save_baseline, stamp, write_json
+    """--json, --compare (with `base`, read before the bench ran and checked to hold the same `settings`; `legacy`
+    reads them from a result that does not record them) and --save of a bench's result."""
+    from tools.baseline import machine_note, save_baseline, stamp, unrecorded_note, write_json
 
     stamp(result)
+    result["settings"] = settings
     if a.json:
         print(f"wrote {write_json(result, a.json)}")
     if base is not None:
-        print(machine_note(result, base) + compare(result, base))
+        print(machine_note(result, base) + unrecorded_note(result, base, legacy) + compare(result, base))
     if a.save is not None:
         print(f"saved baseline {save_baseline(result, a.save, bench)}")
     return 0
@@ -233,8 +238,13 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
 def _cmd_bench_loop(a: argparse.Namespace) -> int:
     from tools import teleop_run as T
 
-    base = read_baseline(a.compare, "loop", ("loop",))
-    result = T.bench_loop(a.duration, a.bare, a.rt_priority, _cameras_arg(a.cameras), a.camera_device)
+    cameras = _cameras_arg(a.cameras)
+    settings = {
+        "duration": a.duration, "bare": a.bare, "rt_priority": a.rt_priority, "cameras": list(cameras),
+        "camera_device": a.camera_device,
+    }  # fmt: skip
+    base = read_baseline(a.compare, "loop", ("loop",), settings, T.legacy_loop_settings)
+    result = T.bench_loop(a.duration, a.bare, a.rt_priority, cameras, a.camera_device)
     t = result["loop"]
     print(
         f"loop {t['ticks']} ticks at {t['rate_hz']:.0f} Hz over {a.duration:.0f} s: period error p50 "
@@ -251,7 +261,7 @@ def _cmd_bench_loop(a: argparse.Namespace) -> int:
             f"{b['period_error_ms_p50']:.3f} ms p99 {b['period_error_ms_p99']:.3f} ms max "
             f"{b['period_error_ms_max']:.3f} ms, {b['late_over_2ms']} ticks late > 2 ms"
         )
-    return _bench_outputs(a, "loop", result, base, T.compare_loop)
+    return _bench_outputs(a, "loop", result, base, T.compare_loop, settings, T.legacy_loop_settings)
 
 
 def _cmd_sessions_info(a: argparse.Namespace) -> int:
@@ -287,10 +297,13 @@ def _cmd_sessions_recover(a: argparse.Namespace) -> int:
 def _cmd_bench_record(a: argparse.Namespace) -> int:
     from tools import bench_record as B
 
-    base = read_baseline(a.compare, "record", ("loop_without_recording", "loop_with_recording", "kills"))
+    settings = {"seconds": a.seconds, "kills": a.kills}
+    keys = ("loop_without_recording", "loop_with_recording", "kills")
+    base = read_baseline(a.compare, "record", keys, settings, B.legacy_settings)
     result = B.run(a.seconds, a.kills)
     print(B.format_result(result))
-    return _bench_outputs(a, "record", result, base, lambda _r, b: "baseline:\n" + B.format_result(b))
+    compare = lambda _r, b: "baseline:\n" + B.format_result(b)  # noqa: E731
+    return _bench_outputs(a, "record", result, base, compare, settings, B.legacy_settings)
 
 
 def _cmd_synergies_fit(a: argparse.Namespace) -> int:
@@ -333,21 +346,23 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
 
 def _cmd_bench_ui(a: argparse.Namespace) -> int:
-    from tools.bench_ui import compare, format_result, run
+    from tools.bench_ui import compare, format_result, legacy_settings, run
 
-    base = read_baseline(a.compare, "ui", ("loop_with_tabs", "loop_ui_server_only"))
+    settings = {"seconds": a.seconds, "tabs": a.tabs, "no_pin": a.no_pin}
+    base = read_baseline(a.compare, "ui", ("loop_with_tabs", "loop_ui_server_only"), settings, legacy_settings)
     result = run(a.seconds, a.tabs, pinned=not a.no_pin)
     print(format_result(result))
-    return _bench_outputs(a, "ui", result, base, compare)
+    return _bench_outputs(a, "ui", result, base, compare, settings, legacy_settings)
 
 
 def _cmd_bench_learner(a: argparse.Namespace) -> int:
-    from tools.train import bench_learner, compare_bench, format_bench
+    from tools.train import bench_learner, compare_bench, format_bench, legacy_bench_settings
 
-    base = read_baseline(a.compare, "learner", ("runs",))
+    settings = {"steps": a.steps, "cameras": a.cameras}  # (--precision: runs are paired by their precision)
+    base = read_baseline(a.compare, "learner", ("runs",), settings, legacy_bench_settings)
     result = bench_learner(a.steps, a.precision, a.cameras)
     print(format_bench(result))
-    return _bench_outputs(a, "learner", result, base, compare_bench)
+    return _bench_outputs(a, "learner", result, base, compare_bench, settings, legacy_bench_settings)
 
 
 def _cmd_glove_synth(a: argparse.Namespace) -> int:

@@ -269,6 +269,15 @@ COMPARE_KEYS = (
 )
 
 
+def legacy_loop_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `bench_loop` result from before they were recorded tells of (no cameras before they were)."""
+    cams = result.get("cameras", {"device": "sim", "streams": []})
+    out = {"duration": float(result["duration_s"]), "cameras": list(cams["streams"]), "camera_device": cams["device"]}
+    if result.get("bare_pacing", 0) is None:
+        out["bare"] = 0.0
+    return out
+
+
 def compare_loop(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     parts = [f"{k} {current['loop'][k]:.3g}/{baseline['loop'][k]:.3g}" for k in COMPARE_KEYS if k in baseline["loop"]]
     note = ""

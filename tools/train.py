@@ -403,6 +403,11 @@ def bench_learner(steps: int = 100, precision: str = "auto", cameras: int = 0) -
     return run_bench(steps=steps, precisions=precisions, cameras=cameras)
 
 
+def legacy_bench_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `bench_learner` result from before they were recorded tells of (no cameras before they were)."""
+    return {"steps": int(result["steps"]), "cameras": int(result.get("cameras", 0))}
+
+
 def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     """Current / baseline per (threads, precision) run and method: updates/s and the p50 / p99 update times."""
     from tools.baseline import ratios
