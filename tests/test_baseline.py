@@ -144,3 +144,26 @@ def test_a_legacy_baseline_s_settings_are_read_from_its_figures(
     # a result that records its settings compares with a run of the same, and notes nothing
     assert main(["bench", "loop", "--duration", "60", "--bare", "0", "--compare", str(out)]) == 0
     assert "does not record" not in capsys.readouterr().out
+
+
+def test_record_comparison_gives_current_over_baseline() -> None:
+    from tools.bench_record import compare
+
+    def result(scale: float) -> dict:
+        loop = {"tick_work_ms_p50": 1.0 * scale, "tick_work_ms_p99": 2.0 * scale, "period_error_ms_p50": 0.01,
+                "period_error_ms_p99": 0.5 * scale, "overruns": 2}  # fmt: skip
+        return {
+            "loop_without_recording": loop, "loop_with_recording": loop | {"tick_work_ms_p50": 1.5 * scale},
+            "recording_cost_fraction_of_budget": {"tick_work_ms_p50": 0.06 * scale, "tick_work_ms_p99": 0.0},
+            "kills": {"n": 3, "lost_s_p50": 0.1 * scale, "lost_s_max": 0.2 * scale, "within_0_5_s": 3},
+            "file": {"bytes": 10, "bytes_per_s": 1e5, "messages": 4000}, "read_messages_per_s": 2e5 / scale,
+        }  # fmt: skip
+
+    lines = compare(result(2.0), result(1.0)).splitlines()
+    assert lines[0] == "comparison with baseline (current / baseline):"
+    assert lines[2] == (
+        "  loop_with_recording: tick_work_ms_p50 3/1.5, tick_work_ms_p99 4/2, period_error_ms_p50 0.01/0.01, "
+        "period_error_ms_p99 1/0.5, overruns 2/2"
+    )
+    assert lines[4] == "  kills: lost_s_p50 0.2/0.1, lost_s_max 0.4/0.2, within_0_5_s 3/3"
+    assert lines[6] == "  read_messages_per_s 1e+05/2e+05"

@@ -123,6 +123,12 @@ def save_baseline(result: dict[str, Any], arg: str, bench: str) -> Path:
     return write_json(result, baseline_path(arg, bench))
 
 
+def table(result: dict[str, Any], key: str) -> dict[str, Any]:
+    """`result[key]` where it is a table of figures ({} where it is none: a baseline's missing or damaged part)."""
+    part = result.get(key)
+    return part if isinstance(part, dict) else {}
+
+
 def ratios(current: dict[str, Any], baseline: dict[str, Any], keys: Iterable[str]) -> str:
     """ "k current/baseline" for each of `keys` that both hold as numbers."""
     parts = []

@@ -139,6 +139,26 @@ def legacy_settings(result: dict[str, Any]) -> dict[str, Any]:
     return {"seconds": float(result["seconds"]), "kills": int(result["kills"]["n"])}
 
 
+def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """Current / baseline: the loop without and with recording, the recording's cost, what a SIGKILL lost, the
+    file's rate and the read rate."""
+    from tools.baseline import ratios, table
+
+    loop = ("tick_work_ms_p50", "tick_work_ms_p99", "period_error_ms_p50", "period_error_ms_p99", "overruns")
+    parts = {
+        "loop_without_recording": loop,
+        "loop_with_recording": loop,
+        "recording_cost_fraction_of_budget": ("tick_work_ms_p50", "tick_work_ms_p99"),
+        "kills": ("lost_s_p50", "lost_s_max", "within_0_5_s"),
+        "file": ("bytes_per_s", "messages"),
+    }
+    lines = ["comparison with baseline (current / baseline):"]
+    for part, keys in parts.items():
+        lines.append(f"  {part}: " + ratios(table(current, part), table(baseline, part), keys))
+    lines.append("  " + ratios(current, baseline, ("read_messages_per_s",)))
+    return "\n".join(lines)
+
+
 def format_result(r: dict[str, Any]) -> str:
     a, b = r["loop_without_recording"], r["loop_with_recording"]
     c = r["recording_cost_fraction_of_budget"]

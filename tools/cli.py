@@ -302,8 +302,7 @@ def _cmd_bench_record(a: argparse.Namespace) -> int:
     base = read_baseline(a.compare, "record", keys, settings, B.legacy_settings)
     result = B.run(a.seconds, a.kills)
     print(B.format_result(result))
-    compare = lambda _r, b: "baseline:\n" + B.format_result(b)  # noqa: E731
-    return _bench_outputs(a, "record", result, base, compare, settings, B.legacy_settings)
+    return _bench_outputs(a, "record", result, base, B.compare, settings, B.legacy_settings)
 
 
 def _cmd_synergies_fit(a: argparse.Namespace) -> int:
