@@ -167,3 +167,66 @@ def test_record_comparison_gives_current_over_baseline() -> None:
     )
     assert lines[4] == "  kills: lost_s_p50 0.2/0.1, lost_s_max 0.4/0.2, within_0_5_s 3/3"
     assert lines[6] == "  read_messages_per_s 1e+05/2e+05"
+
+
+@pytest.mark.parametrize(
+    ("bench", "module", "fn", "text", "message"),
+    [
+        ("loop", "tools.teleop_run", "bench_loop", '{"loop": 5}', "'loop' is int, not dict"),
+        ("learner", "tools.train", "bench_learner", '{"runs": {"threads": 1}}', "'runs' is dict, not list"),
+        ("retarget", "tools.bench_retarget", "run", '{"methods": []}', "'methods' is list, not dict"),
+        ("ui", "tools.bench_ui", "run", '{"loop_with_tabs": null, "loop_ui_server_only": {}}',
+         "'loop_with_tabs' is NoneType, not dict"),
+        ("record", "tools.bench_record", "run",
+         '{"loop_without_recording": {}, "loop_with_recording": "x", "kills": {}}', "'loop_with_recording' is str"),
+    ],
+)  # fmt: skip
+def test_a_damaged_baseline_is_refused_before_the_bench_runs(
+    bench: str, module: str, fn: str, text: str, message: str,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
+) -> None:  # fmt: skip
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module(module), fn, _never)
+    path = tmp_path / "damaged.json"
+    path.write_text(text)
+    assert main(["bench", bench, "--compare", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"is a damaged `whirl bench {bench}` result ({message}" in err and str(path) in err, err
+
+
+def test_damaged_figures_in_a_baseline_are_left_out_of_the_comparison() -> None:
+    from tools.bench_retarget import compare as compare_retarget
+    from tools.bench_ui import compare as compare_ui
+
+    m = {"p50_us": 10.0, "p99_us": 20.0}
+    got = compare_retarget(
+        {"methods": {"hybrid": m, "direct": m}}, {"methods": {"hybrid": {"p50_us": "x", "p99_us": 10.0}, "direct": 3}}
+    )
+    assert got.splitlines()[1:] == ["  hybrid: p99_us 20/10", "  direct: not in baseline"]
+    loop = dict.fromkeys(T.COMPARE_KEYS, 2.0)
+    got = T.compare_loop(
+        {"loop": loop, "cameras": {"device": "sim", "streams": []}},
+        {"loop": {"period_error_ms_p50": "x", "overruns": 1}, "cameras": 7},
+    )
+    assert got.startswith("comparison with baseline (current / baseline): overruns 2/1 (not like for like")
+    runs = [{"threads": 1, "precision": "fp32", "whirl": {"updates_per_s": 10.0}}]
+    assert compare_bench({"runs": runs}, {"runs": [{"threads": "1"}, 5, {"threads": 1, "whirl": None}]}).endswith(
+        "threads 1 fp32 whirl: not in baseline"
+    )
+    tables = {"loop_ui_server_only": {"overruns": 1}, "loop_with_tabs": {"overruns": 2}}
+    assert "loop_with_tabs: overruns 2/2" in compare_ui(tables, tables | {"loop_ui_server_only": {"overruns": []}})
+
+
+def test_a_run_is_saved_before_its_comparison_is_printed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    base, saved = tmp_path / "base.json", tmp_path / "new.json"
+    base.write_text(json.dumps(_fake_loop(60.0)))
+    monkeypatch.setattr(T, "bench_loop", _fake_loop)
+
+    def broken(current: dict, baseline: dict) -> str:
+        raise RuntimeError("the comparison failed")
+
+    monkeypatch.setattr(T, "compare_loop", broken)
+    with pytest.raises(RuntimeError, match="the comparison failed"):
+        main(["bench", "loop", "--duration", "1", "--compare", str(base), "--save", str(saved)])
+    assert json.loads(saved.read_text())["loop"]["ticks"] == 1.0

@@ -28,13 +28,14 @@ def baseline_path(arg: str, bench: str) -> Path:
 def read_baseline(
     arg: str | None,
     bench: str,
-    keys: Iterable[str],
+    keys: Mapping[str, type] | Iterable[str],
     settings: Mapping[str, Any] | None = None,
     legacy: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> dict[str, Any] | None:
     """The stored result to compare with (None without --compare); a missing, unreadable or foreign file, or one
-    measured with other `settings` than this run's -> `WhirlError` naming it. `keys`: top-level entries every result
-    of this bench has; `legacy`: the settings a result from before they were recorded tells of (its figures)."""
+    measured with other `settings` than this run's, or whose `keys` are damaged -> `WhirlError` naming it. `keys`:
+    top-level entries every result of this bench has (a mapping: and the JSON type of each, dict or list); `legacy`:
+    the settings a result from before they were recorded tells of (its figures)."""
     if arg is None:
         return None
     path = baseline_path(arg, bench)
@@ -51,6 +52,10 @@ def read_baseline(
     missing = [k for k in keys if not isinstance(raw, dict) or k not in raw]
     if missing:
         raise WhirlError(f"{path} is not a `whirl bench {bench}` result (no {', '.join(map(repr, missing))}); {again}")
+    kinds = keys if isinstance(keys, Mapping) else {}
+    damaged = [f"{k!r} is {type(raw[k]).__name__}, not {t.__name__}" for k, t in kinds.items() if type(raw[k]) is not t]
+    if damaged:
+        raise WhirlError(f"{path} is a damaged `whirl bench {bench}` result ({'; '.join(damaged)}); {again}")
     if settings is not None:
         held = baseline_settings(raw, legacy)
         diff = [k for k in settings if k in held and held[k] != settings[k]]

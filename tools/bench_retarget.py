@@ -183,12 +183,13 @@ def legacy_settings(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
+    from tools.baseline import ratios, table
+
     lines = ["comparison with baseline (current / baseline):"]
     for name, m in current["methods"].items():
-        b = baseline.get("methods", {}).get(name)
-        if b is None:
+        b = table(table(baseline, "methods"), name)
+        if not b:
             lines.append(f"  {name}: not in baseline")
             continue
-        parts = [f"{k} {m[k]:.3g}/{b[k]:.3g}" for k in m if k in b]
-        lines.append(f"  {name}: " + ", ".join(parts))
+        lines.append(f"  {name}: " + ratios(m, b, m))
     return "\n".join(lines)

@@ -71,7 +71,7 @@ def _cmd_bench_retarget(a: argparse.Namespace) -> int:
     from tools import bench_retarget as B
 
     settings = {"input": None if a.input is None else str(Path(a.input).resolve())}
-    base = read_baseline(a.compare, "retarget", ("methods",), settings, B.legacy_settings)
+    base = read_baseline(a.compare, "retarget", {"methods": dict}, settings, B.legacy_settings)
     result = B.run(a.input, tuple(a.methods), peer=not a.no_peer, dex_urdf=a.dex_urdf, unit_ablation=a.unit_ablation)
     print(B.format_table(result))
     return _bench_outputs(a, "retarget", result, base, B.compare, settings, B.legacy_settings)
@@ -94,10 +94,10 @@ def _bench_outputs(
     result["settings"] = settings
     if a.json:
         print(f"wrote {write_json(result, a.json)}")
+    if a.save is not None:  # (before the comparison: what it prints is no reason to lose the run)
+        print(f"saved baseline {save_baseline(result, a.save, bench)}")
     if base is not None:
         print(machine_note(result, base) + unrecorded_note(result, base, legacy) + compare(result, base))
-    if a.save is not None:
-        print(f"saved baseline {save_baseline(result, a.save, bench)}")
     return 0
 
 
@@ -243,7 +243,7 @@ def _cmd_bench_loop(a: argparse.Namespace) -> int:
         "duration": a.duration, "bare": a.bare, "rt_priority": a.rt_priority, "cameras": list(cameras),
         "camera_device": a.camera_device,
     }  # fmt: skip
-    base = read_baseline(a.compare, "loop", ("loop",), settings, T.legacy_loop_settings)
+    base = read_baseline(a.compare, "loop", {"loop": dict}, settings, T.legacy_loop_settings)
     result = T.bench_loop(a.duration, a.bare, a.rt_priority, cameras, a.camera_device)
     t = result["loop"]
     print(
@@ -298,7 +298,7 @@ def _cmd_bench_record(a: argparse.Namespace) -> int:
     from tools import bench_record as B
 
     settings = {"seconds": a.seconds, "kills": a.kills}
-    keys = ("loop_without_recording", "loop_with_recording", "kills")
+    keys = dict.fromkeys(("loop_without_recording", "loop_with_recording", "kills"), dict)
     base = read_baseline(a.compare, "record", keys, settings, B.legacy_settings)
     result = B.run(a.seconds, a.kills)
     print(B.format_result(result))
@@ -348,7 +348,8 @@ def _cmd_bench_ui(a: argparse.Namespace) -> int:
     from tools.bench_ui import compare, format_result, legacy_settings, run
 
     settings = {"seconds": a.seconds, "tabs": a.tabs, "no_pin": a.no_pin}
-    base = read_baseline(a.compare, "ui", ("loop_with_tabs", "loop_ui_server_only"), settings, legacy_settings)
+    keys = dict.fromkeys(("loop_with_tabs", "loop_ui_server_only"), dict)
+    base = read_baseline(a.compare, "ui", keys, settings, legacy_settings)
     result = run(a.seconds, a.tabs, pinned=not a.no_pin)
     print(format_result(result))
     return _bench_outputs(a, "ui", result, base, compare, settings, legacy_settings)
@@ -358,7 +359,7 @@ def _cmd_bench_learner(a: argparse.Namespace) -> int:
     from tools.train import bench_learner, compare_bench, format_bench, legacy_bench_settings
 
     settings = {"steps": a.steps, "cameras": a.cameras}  # (--precision: runs are paired by their precision)
-    base = read_baseline(a.compare, "learner", ("runs",), settings, legacy_bench_settings)
+    base = read_baseline(a.compare, "learner", {"runs": list}, settings, legacy_bench_settings)
     result = bench_learner(a.steps, a.precision, a.cameras)
     print(format_bench(result))
     return _bench_outputs(a, "learner", result, base, compare_bench, settings, legacy_bench_settings)

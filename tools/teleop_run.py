@@ -279,9 +279,12 @@ def legacy_loop_settings(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def compare_loop(current: dict[str, Any], baseline: dict[str, Any]) -> str:
-    parts = [f"{k} {current['loop'][k]:.3g}/{baseline['loop'][k]:.3g}" for k in COMPARE_KEYS if k in baseline["loop"]]
+    from tools.baseline import ratios, table
+
     note = ""
     mine, theirs = current.get("cameras", {}), baseline.get("cameras", {"device": "sim", "streams": []})
+    theirs = theirs if isinstance(theirs, dict) else {}
     if (mine.get("device"), mine.get("streams")) != (theirs.get("device"), theirs.get("streams")):
         note = f" (not like for like: cameras {mine.get('streams')} against the baseline's {theirs.get('streams')})"
-    return "comparison with baseline (current / baseline): " + ", ".join(parts) + note
+    figures = ratios(current["loop"], table(baseline, "loop"), COMPARE_KEYS)
+    return "comparison with baseline (current / baseline): " + figures + note

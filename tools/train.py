@@ -418,7 +418,7 @@ def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     cams, base_cams = current.get("cameras", 0), baseline.get("cameras", 0)
     if cams != base_cams:
         return f"comparison with baseline: not comparable (cameras {cams} here, {base_cams} in the baseline)"
-    base = {key(r): r for r in baseline["runs"]}
+    base = {key(r): r for r in baseline["runs"] if isinstance(r, dict) and isinstance(r.get("threads"), int)}
     lines = ["comparison with baseline (current / baseline):"]
     for run in current["runs"]:
         threads, precision = key(run)
@@ -427,7 +427,7 @@ def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
             if m not in run:
                 continue
             head = f"  threads {threads} {precision} {m}: "
-            if old is None or m not in old:
+            if old is None or not isinstance(old.get(m), dict):
                 lines.append(head + "not in baseline")
             else:
                 lines.append(head + ratios(run[m], old[m], ("updates_per_s", "p50_ms", "p99_ms")))
