@@ -230,3 +230,31 @@ def test_a_run_is_saved_before_its_comparison_is_printed(tmp_path: Path, monkeyp
     with pytest.raises(RuntimeError, match="the comparison failed"):
         main(["bench", "loop", "--duration", "1", "--compare", str(base), "--save", str(saved)])
     assert json.loads(saved.read_text())["loop"]["ticks"] == 1.0
+
+
+def test_a_result_names_its_commit_host_and_time_and_a_baseline_of_others_is_labelled(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import subprocess
+
+    from tools import baseline as B
+
+    result = B.stamp({"cpu": "x"})
+    head = subprocess.run(["git", "-C", str(B.REPO), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True)
+    assert result["commit"] is not None and result["commit"].removesuffix("-dirty") == head.stdout.strip()
+    assert result["host"] and result["created"].endswith("Z")
+    assert B.provenance_note(result, dict(result)) == ""
+    old = {"host": "rig-2", "commit": "0123456789ab", "created": "2026-12-01T10:00:00Z"}
+    assert B.provenance_note({"host": "rig-1", "commit": "0123456789ab"}, old) == (
+        "note: the baseline is of host rig-2, commit 0123456789ab (saved 2026-12-01T10:00:00Z); this run: host rig-1, "
+        "commit 0123456789ab\n"
+    )
+    assert "baseline is of host unknown, commit unknown (saved at an unknown time)" in B.provenance_note(result, {})
+    monkeypatch.setattr(B, "REPO", tmp_path)  # (an installed copy, outside a checkout)
+    assert B.commit() is None
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps(_fake_loop(60.0) | {"host": "rig-2", "commit": "abc", "created": "then"}))
+    monkeypatch.setattr(T, "bench_loop", _fake_loop)
+    assert main(["bench", "loop", "--duration", "1", "--compare", str(base), "--json", str(tmp_path / "r.json")]) == 0
+    assert "note: the baseline is of host rig-2, commit abc (saved then); this run: host " in capsys.readouterr().out
+    assert {"commit", "host", "created", "cpu", "settings"} <= set(json.loads((tmp_path / "r.json").read_text()))

@@ -6,11 +6,16 @@ other settings (another --duration, other cameras, ...): a comparison of unlike 
 that differ. A result keeps the settings it was measured with under `settings` (flag name -> value; a baseline from
 before they were recorded: what its figures tell of them). Comparisons print current / baseline for each bench's
 headline figures, and say so when the two ran on different CPUs: timings from another machine are not a regression.
+A result names the commit it was measured on (`commit`, "-dirty" with uncommitted changes), the host and the time
+(`created`, UTC); a comparison names the baseline's where they are another machine's or commit's.
 """
 
 from __future__ import annotations
 
 import json
+import platform
+import subprocess
+import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -18,6 +23,7 @@ from typing import Any
 from retarget.errors import WhirlError
 
 DIR = Path(".whirl-bench")
+REPO = Path(__file__).resolve().parents[1]
 
 
 def baseline_path(arg: str, bench: str) -> Path:
@@ -109,11 +115,45 @@ def unrecorded_note(current: dict[str, Any], baseline: dict[str, Any], legacy: C
 
 
 def stamp(result: dict[str, Any]) -> dict[str, Any]:
-    """The result with the CPU's model name (`cpu`) if it has none, for `machine_note`."""
+    """The result with the CPU's model name (`cpu`) if it has none, for `machine_note`, and the commit, host and
+    time it was measured on, for `provenance_note`."""
     from learning.precision import cpu_model
 
     result.setdefault("cpu", cpu_model())
+    result.setdefault("commit", commit())
+    result.setdefault("host", platform.node() or None)
+    result.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     return result
+
+
+def commit() -> str | None:
+    """The checkout's commit ("-dirty" with uncommitted changes to tracked files); None outside a git checkout (an
+    installed copy: a repository around it, e.g. of its virtual environment's folder, is not its commit)."""
+    if not (REPO / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                              text=True, timeout=10)  # fmt: skip
+        if head.returncode != 0:
+            return None
+        status = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True, timeout=10)  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if status.returncode == 0 and status.stdout.strip() else "")
+
+
+def provenance_note(current: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """A line naming the baseline's host, commit and time where its host or commit is not this run's ("" when
+    both are the same); "unknown" for what a baseline from before they were recorded does not say."""
+    keys = ("host", "commit")
+    if all(baseline.get(k) == current.get(k) for k in keys):
+        return ""
+    said = ", ".join(f"{k} {baseline.get(k) or 'unknown'}" for k in keys)
+    now = ", ".join(f"{k} {current.get(k) or 'unknown'}" for k in keys)
+    return (
+        f"note: the baseline is of {said} (saved {baseline.get('created') or 'at an unknown time'}); this run: {now}\n"
+    )
 
 
 def write_json(result: dict[str, Any], path: str | Path) -> Path:

@@ -88,7 +88,7 @@ def _bench_outputs(
 ) -> int:
     """--json, --compare (with `base`, read before the bench ran and checked to hold the same `settings`; `legacy`
     reads them from a result that does not record them) and --save of a bench's result."""
-    from tools.baseline import machine_note, save_baseline, stamp, unrecorded_note, write_json
+    from tools.baseline import machine_note, provenance_note, save_baseline, stamp, unrecorded_note, write_json
 
     stamp(result)
     result["settings"] = settings
@@ -97,7 +97,8 @@ def _bench_outputs(
     if a.save is not None:  # (before the comparison: what it prints is no reason to lose the run)
         print(f"saved baseline {save_baseline(result, a.save, bench)}")
     if base is not None:
-        print(machine_note(result, base) + unrecorded_note(result, base, legacy) + compare(result, base))
+        notes = provenance_note(result, base) + machine_note(result, base) + unrecorded_note(result, base, legacy)
+        print(notes + compare(result, base))
     return 0
 
 
