@@ -258,3 +258,13 @@ def test_a_result_names_its_commit_host_and_time_and_a_baseline_of_others_is_lab
     assert main(["bench", "loop", "--duration", "1", "--compare", str(base), "--json", str(tmp_path / "r.json")]) == 0
     assert "note: the baseline is of host rig-2, commit abc (saved then); this run: host " in capsys.readouterr().out
     assert {"commit", "host", "created", "cpu", "settings"} <= set(json.loads((tmp_path / "r.json").read_text()))
+
+
+def test_the_default_save_path_is_checked_before_the_bench_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".whirl-bench").write_text("")  # (a file where the baselines' folder goes)
+    monkeypatch.setattr(T, "bench_loop", _never)
+    assert main(["bench", "loop", "--save"]) == 2
+    assert "cannot write .whirl-bench/loop.json: a part of .whirl-bench is a file" in capsys.readouterr().err

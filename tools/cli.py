@@ -18,7 +18,7 @@ import numpy as np
 from retarget import METHODS
 from retarget.atomic import atomic_write, check_output_file
 from retarget.errors import WhirlError
-from tools.baseline import read_baseline
+from tools.baseline import baseline_path, read_baseline
 from tools.worker_pool import Terminated, sigterm_raises
 
 CAMERA_CHOICES = ("auto", "sim", "realsense", "emulated")  # = teleop.devices.CAMERA_CHOICES (kept light to import)
@@ -920,8 +920,8 @@ def _check_result_paths(a: argparse.Namespace) -> None:
     """A bench's --json and --save files, checked before it runs (not after minutes of it)."""
     if isinstance(getattr(a, "json", None), str):
         check_output_file(Path(a.json))
-    if getattr(a, "save", None):
-        check_output_file(Path(a.save))
+    if isinstance(getattr(a, "save", None), str) and isinstance(getattr(a, "bench_command", None), str):
+        check_output_file(baseline_path(a.save, a.bench_command))  # (--save alone: .whirl-bench/<bench>.json)
 
 
 class SigtermInterrupt(KeyboardInterrupt):
