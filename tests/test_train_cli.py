@@ -281,3 +281,41 @@ def test_a_truncated_session_trains_on_what_it_holds_and_says_so(sessions, tmp_p
     assert f"warning: {cut} is truncated or damaged" in capsys.readouterr().err
     whole = load_transitions(sessions)
     assert whole.incomplete == () and 0 < out["transitions"] < len(whole)
+
+
+def _tensorboard_steps_on_disk(logdir) -> list[int]:
+    """The steps of the scalar events the files under `logdir` hold now (read as TensorBoard reads them)."""
+    pb = pytest.importorskip("tensorboard.compat.proto.event_pb2")
+    import struct
+
+    steps = []
+    for f in sorted(logdir.glob("events.out.tfevents.*")):
+        data, i = f.read_bytes(), 0
+        while i + 12 <= len(data):
+            (n,) = struct.unpack("<Q", data[i : i + 8])
+            event = pb.Event.FromString(data[i + 12 : i + 12 + n])
+            if event.summary.value:
+                steps.append(event.step)
+            i += 16 + n
+    return steps
+
+
+def test_every_checkpointed_step_is_in_tensorboard_when_the_checkpoint_is_written(
+    sessions, tmp_path, monkeypatch
+) -> None:
+    """A run killed (SIGKILL) after a checkpoint has that checkpoint's logged steps in its TensorBoard files as in
+    metrics.jsonl, so a resume, which goes on from the checkpoint, leaves no hole in either."""
+    from learning.agent import WhirlAgent
+
+    run, seen = tmp_path / "run", []
+    save = WhirlAgent.save
+
+    def save_and_look(self, path):  # type: ignore[no-untyped-def]
+        logged = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+        seen.append((logged, _tensorboard_steps_on_disk(run / "tb")))
+        return save(self, path)
+
+    monkeypatch.setattr(WhirlAgent, "save", save_and_look)
+    train([str(sessions)], None, "residual_rl", 8, str(run), log_every=2, prior_steps=5)
+    assert [logged for logged, _ in seen][:4] == [[2], [2, 4], [2, 4, 6], [2, 4, 6, 8]]
+    assert all(logged == on_disk for logged, on_disk in seen), seen

@@ -328,7 +328,9 @@ def train(
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
-    with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb") as tb:
+    # (the scalars flushed with each metrics line: whatever a checkpoint has behind it is in both when the run is
+    # killed, and its resume goes on from there; a buffer of 20 lost up to 20 logged steps of TensorBoard for good)
+    with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb", flush_every=1) as tb:
         for step in range(start, steps):
             last = agent.update(replay.sample(generator=gen))
             if (step + 1) % log_every == 0 or step + 1 == steps:
