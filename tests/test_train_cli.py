@@ -319,3 +319,13 @@ def test_every_checkpointed_step_is_in_tensorboard_when_the_checkpoint_is_writte
     train([str(sessions)], None, "residual_rl", 8, str(run), log_every=2, prior_steps=5)
     assert [logged for logged, _ in seen][:4] == [[2], [2, 4], [2, 4, 6], [2, 4, 6, 8]]
     assert all(logged == on_disk for logged, on_disk in seen), seen
+
+
+def test_the_progress_bar_in_a_log_is_a_line_per_tenth_of_the_run(sessions, tmp_path, capsys) -> None:
+    """stderr that is no terminal (a log file, a pipe): whole lines, about ten, no carriage returns."""
+    train([str(sessions)], None, "residual_rl", 40, str(tmp_path / "run"), log_every=2, prior_steps=5)
+    err = capsys.readouterr().err
+    bars = [x for x in err.splitlines() if x.startswith("[")]
+    assert "\r" not in err and 10 <= len(bars) <= 11 and err.endswith("\n"), err
+    assert bars[0].startswith("[" + "#" * 3 + " " * 27 + "] 4/40 ") and "upd/s critic " in bars[0]
+    assert bars[-1].startswith("[##############################] 40/40 ")

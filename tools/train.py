@@ -328,6 +328,8 @@ def train(
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
+    # the bar: redrawn in place on a terminal; in a log (not a terminal), a line per tenth of the run and the last
+    tty, shown = sys.stderr.isatty(), start
     # (the scalars flushed with each metrics line: whatever a checkpoint has behind it is in both when the run is
     # killed, and its resume goes on from there; a buffer of 20 lost up to 20 logged steps of TensorBoard for good)
     with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb", flush_every=1) as tb:
@@ -340,11 +342,16 @@ def train(
                 tb.add(step + 1, {"updates_per_s": rate, **last})
                 keys = [k for k in ("critic", "actor", "wm", "wm_intv") if k in last]
                 figures = " ".join(f"{k} {last[k]:.4g}" for k in keys)
-                bar = "#" * int(30 * (step + 1) / steps)
-                print(f"\r[{bar:<30}] {step + 1}/{steps} {rate:.1f} upd/s {figures}", end="", file=sys.stderr)
+                bar = f"[{'#' * int(30 * (step + 1) / steps):<30}] {step + 1}/{steps} {rate:.1f} upd/s {figures}"
+                if tty:
+                    print("\r" + bar, end="", file=sys.stderr, flush=True)
+                elif step + 1 == steps or step + 1 - shown >= steps / 10:
+                    print(bar, file=sys.stderr, flush=True)
+                    shown = step + 1
                 agent.save(ckpt)
                 write_text_atomic(run / "progress.json", json.dumps({"step": step + 1}))
-    print(file=sys.stderr)
+    if tty:
+        print(file=sys.stderr)
     agent.save(ckpt)
     write_text_atomic(run / "progress.json", json.dumps({"step": steps}))
     # (per read: the demonstrations may be files the sessions hold too, so their counts do not add up)
