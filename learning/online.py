@@ -8,7 +8,9 @@ behaviour-prior action. It acts with its own copy of the networks.
 consecutive steps (k, k+1) of an episode into replay rows (o_k, a_k, a_bc_k, o_{k+1}, a_bc_{k+1},
 r_{k+1}, d_{k+1}, i_k, i_{k+1}, m_k) and a learner thread updates its own agent from the replay, never
 blocking the loop. Every `sync_every` updates the acting copy takes the learner's encoder, actor and
-normalisers under a lock (a swap between two 20 Hz calls).
+normalisers under a lock (a swap between two 20 Hz calls). Every `log_every` updates the learner thread appends
+its figures to the run's `metrics.jsonl` (with `"online": true`) and TensorBoard scalars (`tb/`), at the run's
+update count, as `whirl train` logs its own.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from learning.precision import native_bf16
 from learning.prior import BehaviourPrior
 from learning.replay import Replay, finite_rows
 from learning.synergy import SynergyBasis
+from learning.tensorboard import ScalarWriter
 from retarget.errors import ConfigError, InvalidInputError
 from teleop.action import ACTION_DIM, ARM, HAND
 from teleop.camera import CameraFrame
@@ -204,8 +207,10 @@ class OnlineLearner(LoopSink):
         seed: int = 0,
         seed_replay: bool = True,
         cpus: tuple[int, ...] | None = None,
+        log_every: int = 50,
     ) -> None:
         self.policy = policy
+        self.log_every = log_every
         self.cpus = cpus  # CPUs for the learner thread (keep it off the loop's), None: any
         self.agent, meta = load_run(policy.run_dir)  # the learner's own copy
         cfg = self.agent.config
@@ -264,6 +269,9 @@ class OnlineLearner(LoopSink):
     # -- learner thread ---------------------------------------------------------------------------
     def start(self) -> OnlineLearner:
         if self._thread is None:
+            self._log = open(self.policy.run_dir / "metrics.jsonl", "a")
+            self._tb = ScalarWriter(self.policy.run_dir / "tb", flush_every=1)
+            self._t0 = time.perf_counter()
             self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
             self._thread.start()
         return self
@@ -272,6 +280,9 @@ class OnlineLearner(LoopSink):
         self._stop.set()
         if self._thread is not None:
             self._thread.join(30)
+            if not self._thread.is_alive():  # (else it may still write them)
+                self._log.close()
+                self._tb.close()
             self._thread = None
         if self.error is not None:
             raise self.error
@@ -281,6 +292,14 @@ class OnlineLearner(LoopSink):
         self.agent.save(path)
         write_text_atomic(self.policy.run_dir / "progress.json", json.dumps({"step": self.agent.updates}))
         return path
+
+    def _write_metrics(self) -> None:
+        """The last update's figures at the run's update count: a line of metrics.jsonl and TensorBoard scalars."""
+        rate = self.updates / (time.perf_counter() - self._t0)
+        row = {"updates_per_s": rate, **self.last_metrics}
+        self._log.write(json.dumps({"step": self.agent.updates, "online": True, **row}) + "\n")
+        self._log.flush()
+        self._tb.add(self.agent.updates, row)
 
     def _drain(self) -> None:
         with self._lock:
@@ -308,6 +327,8 @@ class OnlineLearner(LoopSink):
                 self.updates += 1
                 if self.updates % self.sync_every == 0:
                     self.policy.take_weights(self.agent)
+                if self.updates % self.log_every == 0:
+                    self._write_metrics()
                 time.sleep(0)  # let the loop thread take the interpreter lock
         except BaseException as exc:  # surfaced by stop()
             self.error = exc

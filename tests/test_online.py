@@ -57,3 +57,34 @@ def test_policy_output_and_errors(run_dir, tmp_path) -> None:
     # a run trained on pick_cube's observations (36 robot + 7 task state) cannot drive the drawer (4)
     with pytest.raises(ConfigError, match=r"trained on 43-entry observations .* --task pull_drawer .* gives 40"):
         run_teleop(TeleopRunConfig(scripted=True, duration_s=1.0, policy=str(run_dir), task="pull_drawer"))
+
+
+def test_online_updates_are_logged_in_the_run_as_offline_ones(run_dir, tmp_path) -> None:
+    """metrics.jsonl lines (marked online) and TensorBoard scalars at the run's update count, every `log_every`."""
+    import json
+    import shutil
+    import time
+
+    from learning.online import OnlineLearner
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    offline = (run / "metrics.jsonl").read_text().splitlines()
+    start = load_run(run)[0].updates
+    learner = OnlineLearner(RunPolicy(run), log_every=2).start()  # (the demonstrations seed its replay)
+    deadline = time.monotonic() + 300
+    while learner.updates < 6 and time.monotonic() < deadline and learner.error is None:
+        time.sleep(0.05)
+    learner.stop()
+    learner.save()
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert lines[: len(offline)] == offline
+    online = [json.loads(x) for x in lines[len(offline) :]]
+    assert len(online) == learner.updates // 2 >= 3
+    assert [r["step"] for r in online] == [start + 2 * (i + 1) for i in range(len(online))]
+    assert all(r["online"] is True and "critic" in r and "updates_per_s" in r for r in online)
+    ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    acc = ea.EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("critic")][-len(online) :] == [r["step"] for r in online]
+    assert json.loads((run / "progress.json").read_text())["step"] == start + learner.updates
