@@ -326,3 +326,51 @@ def test_train_prior_fits_the_demonstrations_successes_as_train_does(sessions, t
     err = capsys.readouterr().err  # (a teleop session's episodes: all fit, and told)
     assert err.count("note: the demonstrations hold 1 episodes (aborted 1)") == 1
     assert "no transitions of episodes that ended in success" in err
+
+
+def _tensorboard_steps_on_disk(logdir) -> list[int]:
+    """The steps of the scalar events the files under `logdir` hold now (read as TensorBoard reads them)."""
+    pb = pytest.importorskip("tensorboard.compat.proto.event_pb2")
+    import struct
+
+    steps = []
+    for f in sorted(logdir.glob("events.out.tfevents.*")):
+        data, i = f.read_bytes(), 0
+        while i + 12 <= len(data):
+            (n,) = struct.unpack("<Q", data[i : i + 8])
+            event = pb.Event.FromString(data[i + 12 : i + 12 + n])
+            if event.summary.value:
+                steps.append(event.step)
+            i += 16 + n
+    return steps
+
+
+def test_every_checkpointed_step_is_in_tensorboard_when_the_checkpoint_is_written(
+    sessions, tmp_path, monkeypatch
+) -> None:
+    """A run killed (SIGKILL) after a checkpoint has that checkpoint's logged steps in its TensorBoard files as in
+    metrics.jsonl, so a resume, which goes on from the checkpoint, leaves no hole in either."""
+    from learning.agent import WhirlAgent
+
+    run, seen = tmp_path / "run", []
+    save = WhirlAgent.save
+
+    def save_and_look(self, path):  # type: ignore[no-untyped-def]
+        logged = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+        seen.append((logged, _tensorboard_steps_on_disk(run / "tb")))
+        return save(self, path)
+
+    monkeypatch.setattr(WhirlAgent, "save", save_and_look)
+    train([str(sessions)], None, "residual_rl", 8, str(run), log_every=2, prior_steps=5)
+    assert [logged for logged, _ in seen][:4] == [[2], [2, 4], [2, 4, 6], [2, 4, 6, 8]]
+    assert all(logged == on_disk for logged, on_disk in seen), seen
+
+
+def test_the_progress_bar_in_a_log_is_a_line_per_tenth_of_the_run(sessions, tmp_path, capsys) -> None:
+    """stderr that is no terminal (a log file, a pipe): whole lines, about ten, no carriage returns."""
+    train([str(sessions)], None, "residual_rl", 40, str(tmp_path / "run"), log_every=2, prior_steps=5)
+    err = capsys.readouterr().err
+    bars = [x for x in err.splitlines() if x.startswith("[")]
+    assert "\r" not in err and 10 <= len(bars) <= 11 and err.endswith("\n"), err
+    assert bars[0].startswith("[" + "#" * 3 + " " * 27 + "] 4/40 ") and "upd/s critic " in bars[0]
+    assert bars[-1].startswith("[##############################] 40/40 ")

@@ -272,10 +272,22 @@ COMPARE_KEYS = (
 )
 
 
+def legacy_loop_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `bench_loop` result from before they were recorded tells of (no cameras before they were)."""
+    cams = result.get("cameras", {"device": "sim", "streams": []})
+    out = {"duration": float(result["duration_s"]), "cameras": list(cams["streams"]), "camera_device": cams["device"]}
+    if result.get("bare_pacing", 0) is None:
+        out["bare"] = 0.0
+    return out
+
+
 def compare_loop(current: dict[str, Any], baseline: dict[str, Any]) -> str:
-    parts = [f"{k} {current['loop'][k]:.3g}/{baseline['loop'][k]:.3g}" for k in COMPARE_KEYS if k in baseline["loop"]]
+    from tools.baseline import ratios, table
+
     note = ""
     mine, theirs = current.get("cameras", {}), baseline.get("cameras", {"device": "sim", "streams": []})
+    theirs = theirs if isinstance(theirs, dict) else {}
     if (mine.get("device"), mine.get("streams")) != (theirs.get("device"), theirs.get("streams")):
         note = f" (not like for like: cameras {mine.get('streams')} against the baseline's {theirs.get('streams')})"
-    return "comparison with baseline (current / baseline): " + ", ".join(parts) + note
+    figures = ratios(current["loop"], table(baseline, "loop"), COMPARE_KEYS)
+    return "comparison with baseline (current / baseline): " + figures + note

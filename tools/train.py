@@ -361,7 +361,11 @@ def train(
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
-    with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb") as tb:
+    # the bar: redrawn in place on a terminal; in a log (not a terminal), a line per tenth of the run and the last
+    tty, shown = sys.stderr.isatty(), start
+    # (the scalars flushed with each metrics line: whatever a checkpoint has behind it is in both when the run is
+    # killed, and its resume goes on from there; a buffer of 20 lost up to 20 logged steps of TensorBoard for good)
+    with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb", flush_every=1) as tb:
         for step in range(start, steps):
             last = agent.update(replay.sample(generator=gen))
             if (step + 1) % log_every == 0 or step + 1 == steps:
@@ -371,11 +375,16 @@ def train(
                 tb.add(step + 1, {"updates_per_s": rate, **last})
                 keys = [k for k in ("critic", "actor", "wm", "wm_intv") if k in last]
                 figures = " ".join(f"{k} {last[k]:.4g}" for k in keys)
-                bar = "#" * int(30 * (step + 1) / steps)
-                print(f"\r[{bar:<30}] {step + 1}/{steps} {rate:.1f} upd/s {figures}", end="", file=sys.stderr)
+                bar = f"[{'#' * int(30 * (step + 1) / steps):<30}] {step + 1}/{steps} {rate:.1f} upd/s {figures}"
+                if tty:
+                    print("\r" + bar, end="", file=sys.stderr, flush=True)
+                elif step + 1 == steps or step + 1 - shown >= steps / 10:
+                    print(bar, file=sys.stderr, flush=True)
+                    shown = step + 1
                 agent.save(ckpt)
                 write_text_atomic(run / "progress.json", json.dumps({"step": step + 1}))
-    print(file=sys.stderr)
+    if tty:
+        print(file=sys.stderr)
     agent.save(ckpt)
     write_text_atomic(run / "progress.json", json.dumps({"step": steps}))
     # (per read: the demonstrations may be files the sessions hold too, so their counts do not add up)
@@ -437,6 +446,11 @@ def bench_learner(steps: int = 100, precision: str = "auto", cameras: int = 0) -
     return run_bench(steps=steps, precisions=precisions, cameras=cameras)
 
 
+def legacy_bench_settings(result: dict[str, Any]) -> dict[str, Any]:
+    """The settings a `bench_learner` result from before they were recorded tells of (no cameras before they were)."""
+    return {"steps": int(result["steps"]), "cameras": int(result.get("cameras", 0))}
+
+
 def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     """Current / baseline per (threads, precision) run and method: updates/s and the p50 / p99 update times."""
     from tools.baseline import ratios
@@ -447,7 +461,7 @@ def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     cams, base_cams = current.get("cameras", 0), baseline.get("cameras", 0)
     if cams != base_cams:
         return f"comparison with baseline: not comparable (cameras {cams} here, {base_cams} in the baseline)"
-    base = {key(r): r for r in baseline["runs"]}
+    base = {key(r): r for r in baseline["runs"] if isinstance(r, dict) and isinstance(r.get("threads"), int)}
     lines = ["comparison with baseline (current / baseline):"]
     for run in current["runs"]:
         threads, precision = key(run)
@@ -456,7 +470,7 @@ def compare_bench(current: dict[str, Any], baseline: dict[str, Any]) -> str:
             if m not in run:
                 continue
             head = f"  threads {threads} {precision} {m}: "
-            if old is None or m not in old:
+            if old is None or not isinstance(old.get(m), dict):
                 lines.append(head + "not in baseline")
             else:
                 lines.append(head + ratios(run[m], old[m], ("updates_per_s", "p50_ms", "p99_ms")))
