@@ -21,6 +21,7 @@ import logging
 import os
 import threading
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
-from learning.checkpoint import write_text_atomic
+from learning.checkpoint import write_atomic, write_text_atomic
 from learning.config import METHODS, ImageConfig, method_config
 from learning.images import FrameBuffer, transition_images
 from learning.precision import native_bf16
@@ -38,7 +39,7 @@ from learning.prior import BehaviourPrior
 from learning.replay import Replay, finite_rows
 from learning.synergy import SynergyBasis
 from learning.tensorboard import ScalarWriter
-from retarget.errors import ConfigError, InvalidInputError
+from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 from teleop.action import ACTION_DIM, ARM, HAND
 from teleop.camera import CameraFrame
 from teleop.episode import Outcome
@@ -240,6 +241,7 @@ class OnlineLearner(LoopSink):
                     carry=arm_carry(cfg.residual, cfg.method.learn_residual),
                     images=transition_images(batch, img) if img.enabled else None,
                 )  # fmt: skip
+        self.kept_rows = 0 if img.enabled else load_online_replay(self.replay, policy.run_dir / ONLINE_REPLAY)
         self.sync_every, self.min_rows = sync_every, min_rows
         self.updates = 0
         self.rows = 0
@@ -299,6 +301,8 @@ class OnlineLearner(LoopSink):
         if self.error is not None:
             raise RuntimeError(f"the online learner failed ({self.failure_text()}): its weights are not saved")
         path = self.policy.run_dir / "agent.pt"
+        if self.replay.image_shape is None:  # (an image replay's rows are 58 kB each: not kept)
+            save_online_replay(self.replay, self.policy.run_dir / ONLINE_REPLAY)
         self.agent.save(path)
         write_text_atomic(self.policy.run_dir / "progress.json", json.dumps({"step": self.agent.updates}))
         self.saved_at = self.updates
@@ -377,6 +381,49 @@ def transition_rows(pairs: list[tuple[Transition, Transition]]) -> dict[str, NDA
         "next_label": np.array([float(y.label) for y in b]),
         "mask": np.array([float(x.label_available and y.label_available) for x, y in zip(a, b, strict=True)]),
     }
+
+
+#: The run folder's file of the online buffers (autonomous, intervention) a `--learn` session collected
+ONLINE_REPLAY = "online_replay.npz"
+_ONLINE_BUFFERS = ((1, "autonomous"), (2, "intervention"))
+
+
+def save_online_replay(replay: Replay, path: Path) -> None:
+    """The autonomous and intervention buffers' rows, oldest first, so that the next `--learn` session on the run
+    goes on with them (the demonstrations are read again from their sessions)."""
+    arrays = {f"{name}__{k}": v for i, name in _ONLINE_BUFFERS for k, v in replay.buffers[i].rows().items()}
+    write_atomic(path, lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]
+
+
+def load_online_replay(replay: Replay, path: Path) -> int:
+    """Refill the online buffers from `path` (none: 0) -> the rows taken. A damaged or foreign file is a
+    CheckpointError naming it."""
+    if not path.is_file():
+        return 0
+    keys = replay.buffers[1].data.keys()
+    try:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
+            parts = {name: {k: np.asarray(f[f"{name}__{k}"]) for k in keys} for _, name in _ONLINE_BUFFERS}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as e:
+        raise CheckpointError(
+            f"not the online replay of this run ({type(e).__name__}: {e}); delete it to start the online buffers "
+            "afresh",
+            str(path),
+        ) from e
+    taken = 0
+    for i, name in _ONLINE_BUFFERS:
+        rows, buf = parts[name], replay.buffers[i]
+        n = len(rows["reward"])
+        shapes = {k: v.shape[1:] for k, v in buf.data.items()}
+        if any(v.shape[:1] != (n,) or v.shape[1:] != shapes[k] or not np.isfinite(v).all() for k, v in rows.items()):
+            raise CheckpointError(
+                f"the {name} rows are not of this run's replay (shapes {[v.shape for v in rows.values()]}) or not "
+                "finite; delete the file to start the online buffers afresh",
+                str(path),
+            )
+        buf.add(rows)
+        taken += n
+    return taken
 
 
 def add_pairs(

@@ -194,6 +194,12 @@ class ReplayBuffer:
         idx = torch.randint(0, self.size, (n,), generator=generator)
         return Batch(**{k: v[idx] for k, v in self.data.items()})
 
+    def rows(self) -> dict[str, NDArray[Any]]:
+        """The rows held, oldest first (`add` them to an empty buffer to get this one back)."""
+        start = self._next if self.size == self.capacity else 0
+        order = (start + torch.arange(self.size)) % self.capacity
+        return {k: v[order].numpy() for k, v in self.data.items()}
+
 
 def mix_counts(batch_size: int, mix: Sequence[float], sizes: Sequence[int]) -> list[int]:
     """Rows per buffer: `mix` renormalised over the non-empty buffers, largest-remainder rounding."""

@@ -119,3 +119,26 @@ def test_online_updates_are_logged_in_the_run_as_offline_ones(run_dir, tmp_path)
     acc.Reload()
     assert [e.step for e in acc.Scalars("critic")][-len(online) :] == [r["step"] for r in online]
     assert json.loads((run / "progress.json").read_text())["step"] == start + learner.updates
+
+
+def test_a_learn_session_goes_on_with_the_online_rows_of_the_last(run_dir, tmp_path) -> None:
+    """The online buffers were lost between `--learn` sessions (the next started from the demonstrations alone)."""
+    import shutil
+
+    from learning.online import ONLINE_REPLAY, OnlineLearner
+    from retarget.errors import CheckpointError
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    (run / ONLINE_REPLAY).unlink(missing_ok=True)
+    first = run_teleop(TeleopRunConfig(scripted=True, duration_s=3.0, policy=str(run), learn=True))
+    assert first.counters["learner_rows_kept_from_before"] == 0 and first.counters["learner_rows"] > 0
+    again = OnlineLearner(RunPolicy(run))
+    assert again.kept_rows == first.counters["learner_rows"]
+    before = {k: v.clone() for k, v in again.replay.buffers[1].data.items()}
+    again.save()  # (and back: the same rows, in the same order)
+    third = OnlineLearner(RunPolicy(run))
+    assert all((third.replay.buffers[1].data[k] == v).all() for k, v in before.items())
+    (run / ONLINE_REPLAY).write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(CheckpointError, match="online_replay.npz.*delete it to start the online buffers afresh"):
+        OnlineLearner(RunPolicy(run))

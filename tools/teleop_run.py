@@ -202,6 +202,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
             | {
                 "learner_updates": learner.updates,
                 "learner_rows": learner.rows,
+                "learner_rows_kept_from_before": learner.kept_rows,
                 "learner_dropped_non_finite": learner.replay.dropped_non_finite,
             },
         )
