@@ -14,6 +14,7 @@ needed are encoded by hand here (field numbers from tensorflow/core/util/event.p
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import socket
@@ -96,15 +97,21 @@ def encode_record(payload: bytes) -> bytes:
 
 
 class ScalarWriter:
-    """Appends scalars to a new event file in `logdir`; `add(step, {"tag": value})`. Non-finite values are
-    written as they are (TensorBoard shows NaN); call `flush()` or close it to make them visible."""
+    """Appends scalars to a new event file in `logdir`; `add(step, {"tag": value})`. A NaN is written as it is
+    (TensorBoard shows it), an infinity and a value that is no number are left out; call `flush()` or close it to
+    make them visible."""
 
     def __init__(self, logdir: str | Path, flush_every: int = 20) -> None:
         self.logdir = Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
-        name = f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.{os.getpid()}.whirl"
-        self.path = self.logdir / name
-        self._f: BinaryIO | None = open(self.path, "wb")
+        stem = f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.{os.getpid()}"
+        for n in itertools.count():  # (a second writer in the same second and process: another name, never over it)
+            self.path = self.logdir / (f"{stem}.whirl" if n == 0 else f"{stem}.{n}.whirl")
+            try:
+                self._f: BinaryIO | None = open(self.path, "xb")
+                break
+            except FileExistsError:
+                continue
         self._pending = 0
         self.flush_every = flush_every
         self._f.write(encode_record(encode_event(time.time(), file_version="brain.Event:2")))

@@ -45,3 +45,12 @@ def test_closed_writer_refuses(tmp_path: Path) -> None:
     w.close()
     with pytest.raises(ValueError, match="closed"):
         w.add(1, {"x": 1.0})
+
+
+def test_two_writers_in_one_second_keep_both_files(tmp_path: Path) -> None:
+    """`whirl train` then an online learner in one process and second: the second writer truncated the first's file."""
+    with ScalarWriter(tmp_path) as a:
+        a.add(1, {"x": 1.0})
+    with ScalarWriter(tmp_path) as b:
+        b.add(2, {"x": 2.0})
+    assert a.path != b.path and a.path.stat().st_size == b.path.stat().st_size > 0  # (one event each)
