@@ -108,14 +108,15 @@ class ScalarWriter:
         for n in itertools.count():  # (a second writer in the same second and process: another name, never over it)
             self.path = self.logdir / (f"{stem}.whirl" if n == 0 else f"{stem}.{n}.whirl")
             try:
-                self._f: BinaryIO | None = open(self.path, "xb")
+                f = open(self.path, "xb")
                 break
             except FileExistsError:
                 continue
         self._pending = 0
         self.flush_every = flush_every
-        self._f.write(encode_record(encode_event(time.time(), file_version="brain.Event:2")))
-        self._f.flush()
+        f.write(encode_record(encode_event(time.time(), file_version="brain.Event:2")))
+        f.flush()
+        self._f: BinaryIO | None = f
 
     def add(self, step: int, scalars: Mapping[str, float], wall_time: float | None = None) -> None:
         if self._f is None:
