@@ -9,6 +9,7 @@ torch load uses ``weights_only=True``: a checkpoint can hold tensors, containers
 
 from __future__ import annotations
 
+import json
 import pickle
 import zipfile
 from collections.abc import Callable
@@ -58,3 +59,19 @@ def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
 
 
 __all__ = ["load_torch", "save_torch", "write_atomic", "write_text_atomic"]
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Keep the metric lines a run resumed at `step` has behind it: complete lines of steps <= `step`. A crash
+    can leave a half-written last line, and lines past the last checkpoint whose updates the resume repeats."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
+            kept.append(line + "\n")
+    write_text_atomic(path, "".join(kept))

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
-from learning.checkpoint import write_atomic, write_text_atomic
+from learning.checkpoint import trim_metrics, write_atomic, write_text_atomic
 from learning.config import METHODS, ImageConfig, method_config
 from learning.images import FrameBuffer, transition_images
 from learning.precision import native_bf16
@@ -279,8 +279,10 @@ class OnlineLearner(LoopSink):
     # -- learner thread ---------------------------------------------------------------------------
     def start(self) -> OnlineLearner:
         if self._thread is None:
+            trim_metrics(self.policy.run_dir / "metrics.jsonl", self.agent.updates)  # (as a resume does)
             self._log = open(self.policy.run_dir / "metrics.jsonl", "a")
-            self._tb = ScalarWriter(self.policy.run_dir / "tb", flush_every=1)
+            # (past the run's checkpoint: a last session's lines after its last save are dropped, as a resume does)
+            self._tb = ScalarWriter(self.policy.run_dir / "tb", flush_every=1, restart_step=self.agent.updates)
             self._t0 = time.perf_counter()
             self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
             self._thread.start()

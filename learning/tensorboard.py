@@ -6,8 +6,14 @@ payload is a serialized `tensorflow.Event` protobuf; the first carries `file_ver
 the others `wall_time`, `step` and a `Summary` with one `simple_value` per tag. The few protobuf fields
 needed are encoded by hand here (field numbers from tensorflow/core/util/event.proto and summary.proto):
 
-    Event:   wall_time = 1 (double), step = 2 (int64), file_version = 3 (string), summary = 5 (Summary)
+    Event:   wall_time = 1 (double), step = 2 (int64), file_version = 3 (string), summary = 5 (Summary),
+             session_log = 7 (SessionLog)
     Summary: value = 1 (repeated Value);  Value: tag = 1 (string), simple_value = 2 (float)
+    SessionLog: status = 1 (enum; START = 1)
+
+A resumed run's writer begins with a SessionLog START at the step it resumes after (`ScalarWriter(restart_step=)`):
+TensorBoard then drops the earlier files' events at and past that step (logged after the checkpoint the run went
+back to, and logged again now), as it does for TensorFlow's own restarted writers.
 
 `tensorboard --logdir RUN` reads it; tests/test_tensorboard.py reads it back with tensorboard's own loader.
 """
@@ -75,13 +81,15 @@ def _bytes_field(field: int, data: bytes) -> bytes:
 
 
 def encode_event(wall_time: float, step: int | None = None, *, file_version: str | None = None,
-                 scalars: Mapping[str, float] | None = None) -> bytes:  # fmt: skip
+                 scalars: Mapping[str, float] | None = None, session_start: bool = False) -> bytes:  # fmt: skip
     """A serialized `Event` protobuf."""
     out = _key(1, 1) + struct.pack("<d", wall_time)
     if step is not None:
         out += _key(2, 0) + _varint(int(step))
     if file_version is not None:
         out += _bytes_field(3, file_version.encode())
+    if session_start:
+        out += _bytes_field(7, _key(1, 0) + _varint(1))
     if scalars:
         values = b"".join(
             _bytes_field(1, _bytes_field(1, tag.encode()) + _key(2, 5) + struct.pack("<f", float(v)))
@@ -101,12 +109,14 @@ class ScalarWriter:
     (TensorBoard shows it), an infinity and a value that is no number are left out; call `flush()` or close it to
     make them visible."""
 
-    def __init__(self, logdir: str | Path, flush_every: int = 20) -> None:
+    def __init__(self, logdir: str | Path, flush_every: int = 20, restart_step: int | None = None) -> None:
+        """`restart_step`: the run resumes from this step (its checkpoint's): events of earlier files past it are
+        dropped by TensorBoard (the module docstring)."""
         self.logdir = Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
         stem = f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.{os.getpid()}"
         for n in itertools.count():  # (a second writer in the same second and process: another name, never over it)
-            self.path = self.logdir / (f"{stem}.whirl" if n == 0 else f"{stem}.{n}.whirl")
+            self.path = self.logdir / (f"{stem}.whirl" if n == 0 else f"{stem}.whirl.{n:03d}")  # (read in name order)
             try:
                 f = open(self.path, "xb")
                 break
@@ -115,6 +125,8 @@ class ScalarWriter:
         self._pending = 0
         self.flush_every = flush_every
         f.write(encode_record(encode_event(time.time(), file_version="brain.Event:2")))
+        if restart_step is not None:  # (TensorBoard keeps the events of steps < this one's)
+            f.write(encode_record(encode_event(time.time(), restart_step + 1, session_start=True)))
         f.flush()
         self._f: BinaryIO | None = f
 

@@ -361,9 +361,39 @@ def test_every_checkpointed_step_is_in_tensorboard_when_the_checkpoint_is_writte
         return save(self, path)
 
     monkeypatch.setattr(WhirlAgent, "save", save_and_look)
-    train([str(sessions)], None, "residual_rl", 8, str(run), log_every=2, prior_steps=5)
+    train([str(sessions)], None, "residual_rl", 8, str(run), log_every=2, checkpoint_every=2, prior_steps=5)
     assert [logged for logged, _ in seen][:4] == [[2], [2, 4], [2, 4, 6], [2, 4, 6, 8]]
     assert all(logged == on_disk for logged, on_disk in seen), seen
+
+
+def test_a_resume_drops_what_was_logged_past_its_checkpoint(sessions, tmp_path, monkeypatch) -> None:
+    """Checkpoints every 4 updates, metrics every 2, killed before the last save: the resume goes on from the
+    checkpoint, and neither metrics.jsonl nor TensorBoard keeps the lost updates' lines beside the new ones."""
+    ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    from learning.agent import WhirlAgent
+
+    run = tmp_path / "run"
+    save, saves = WhirlAgent.save, [0]
+
+    def killed_at_the_end(self, path):  # type: ignore[no-untyped-def]
+        saves[0] += 1
+        if saves[0] == 2:  # (after the checkpoint at 4, the one at the end of 6 updates)
+            raise KeyboardInterrupt
+        return save(self, path)
+
+    monkeypatch.setattr(WhirlAgent, "save", killed_at_the_end)
+    common = dict(log_every=2, checkpoint_every=4, prior_steps=5)
+    with pytest.raises(KeyboardInterrupt):
+        train([str(sessions)], None, "residual_rl", 6, str(run), **common)  # type: ignore[arg-type]
+    assert json.loads((run / "progress.json").read_text())["step"] == 4
+    train([str(sessions)], None, "residual_rl", 8, str(run), resume=True, **common)  # type: ignore[arg-type]
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [2, 4, 6, 8]
+    acc = ea.EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    scalars = acc.Scalars("critic")
+    assert [e.step for e in scalars] == [2, 4, 6, 8]  # (the killed run's 6 purged: the resumed run's 6 only)
+    assert scalars[2].value == pytest.approx(lines[2]["critic"], rel=1e-6)
 
 
 def test_the_progress_bar_in_a_log_is_a_line_per_tenth_of_the_run(sessions, tmp_path, capsys) -> None:

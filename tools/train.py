@@ -22,7 +22,7 @@ import torch
 
 from learning.agent import WhirlAgent
 from learning.arm_carry import arm_carry
-from learning.checkpoint import write_text_atomic
+from learning.checkpoint import trim_metrics, write_text_atomic
 from learning.config import DEMO_OUTCOMES, ImageConfig, LearnerConfig, PriorConfig, method_config
 from learning.images import transition_images
 from learning.online import run_images
@@ -235,6 +235,7 @@ def train(
     seed: int = 0,
     resume: bool = False,
     log_every: int = 50,
+    checkpoint_every: int = 500,
     prior_steps: int | None = None,
     precision: str = "auto",
     cameras: tuple[str, ...] = (),
@@ -255,6 +256,8 @@ def train(
     (None: 10)."""
     if steps < 1:
         raise ConfigError(f"steps must be >= 1 update, got {steps}")
+    if not (log_every >= 1 and checkpoint_every >= 1):
+        raise ConfigError(f"log_every and checkpoint_every must be >= 1 update, got {log_every}, {checkpoint_every}")
     if demo_outcomes not in DEMO_OUTCOMES:
         raise ConfigError(f"demo_outcomes must be one of {DEMO_OUTCOMES}, got {demo_outcomes!r}")
     if prior_steps is not None and prior_steps < 1:
@@ -343,7 +346,7 @@ def train(
             print(f"note: {run} has {start} updates already (--steps {steps}): nothing to train", file=sys.stderr)
             return {"run": str(run), "steps": start, "trained": 0, "transitions": len(data)}
     write_text_atomic(run / "config.json", json.dumps(resolved, indent=2))
-    _trim_metrics(run / "metrics.jsonl", start)
+    trim_metrics(run / "metrics.jsonl", start)
     replay = Replay(
         config.replay, data.obs.shape[1], config.method.use_interventions, img.shape if img.enabled else None
     )
@@ -363,9 +366,10 @@ def train(
     last: dict[str, float] = {}
     # the bar: redrawn in place on a terminal; in a log (not a terminal), a line per tenth of the run and the last
     tty, shown = sys.stderr.isatty(), start
-    # (the scalars flushed with each metrics line: whatever a checkpoint has behind it is in both when the run is
-    # killed, and its resume goes on from there; a buffer of 20 lost up to 20 logged steps of TensorBoard for good)
-    with open(run / "metrics.jsonl", "a") as log, ScalarWriter(run / "tb", flush_every=1) as tb:
+    # (the scalars flushed with each metrics line: a buffer of 20 lost up to 20 logged steps for good when the run
+    # was killed; a resume drops what was logged past its checkpoint: `trim_metrics`, TensorBoard's restart purge)
+    tb_writer = ScalarWriter(run / "tb", flush_every=1, restart_step=start or None)
+    with open(run / "metrics.jsonl", "a") as log, tb_writer as tb:
         for step in range(start, steps):
             last = agent.update(replay.sample(generator=gen))
             if (step + 1) % log_every == 0 or step + 1 == steps:
@@ -381,6 +385,7 @@ def train(
                 elif step + 1 == steps or step + 1 - shown >= steps / 10:
                     print(bar, file=sys.stderr, flush=True)
                     shown = step + 1
+            if (step + 1) % checkpoint_every == 0 and step + 1 < steps:  # (a 65 MB file: every log line cost 6%)
                 agent.save(ckpt)
                 write_text_atomic(run / "progress.json", json.dumps({"step": step + 1}))
     if tty:
@@ -416,22 +421,6 @@ def _run_images(run: Path, given: ImageConfig) -> ImageConfig:
             f"{run} was trained with cameras {list(held.cameras)}: resume it with those, not {list(given.cameras)}"
         )
     return held
-
-
-def _trim_metrics(path: Path, step: int) -> None:
-    """Keep the metric lines a run resumed at `step` has behind it: complete lines of steps <= `step`. A crash
-    can leave a half-written last line, and lines past the last checkpoint whose updates the resume repeats."""
-    if not path.is_file():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
-            kept.append(line + "\n")
-    write_text_atomic(path, "".join(kept))
 
 
 def bench_learner(steps: int = 100, precision: str = "auto", cameras: int = 0) -> dict[str, Any]:
