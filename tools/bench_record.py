@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from retarget.errors import ConfigError
+from teleop.devices import DevicesConfig
 from teleop.record.reader import load_transitions, read_session
 from teleop.record.repair import recover
 from tools.teleop_run import TeleopRunConfig, measured_run
@@ -31,8 +32,9 @@ REPO = Path(__file__).resolve().parents[1]
 BUDGET_MS = 1000.0 / 120.0
 
 
-def _loop_figures(seconds: float, record: str | None) -> dict[str, Any]:
-    report = measured_run(TeleopRunConfig(scripted=True, duration_s=seconds, record=record))
+def _loop_figures(seconds: float, record: str | None, cameras: tuple[str, ...] = ()) -> dict[str, Any]:
+    devices = DevicesConfig(cameras=cameras)  # (rendering both times: the difference is their recording's)
+    report = measured_run(TeleopRunConfig(scripted=True, duration_s=seconds, record=record, devices=devices))
     t = report.timing
     keys = ("tick_work_ms_p50", "tick_work_ms_p99", "period_error_ms_p50", "period_error_ms_p99", "overruns")
     out: dict[str, Any] = {k: t[k] for k in keys}
@@ -82,8 +84,9 @@ def record_and_signal(
     return t_kill, int(proc.returncode)
 
 
-def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
-    t_kill = record_and_kill(directory, rng.uniform(0.5, 4.0))
+def _one_kill(directory: Path, rng: random.Random, cameras: tuple[str, ...] = ()) -> dict[str, float]:
+    extra = ("--cameras", ",".join(cameras)) if cameras else ()
+    t_kill = record_and_signal(directory, rng.uniform(0.5, 4.0), signal.SIGKILL, extra=extra)[0]
     path = next(directory.glob("*.mcap"))
     fixed = directory / "recovered.mcap"
     rep = recover(path, fixed)
@@ -93,14 +96,16 @@ def _one_kill(directory: Path, rng: random.Random) -> dict[str, float]:
     return {"lost_s": t_kill - last, "messages": float(rep.messages), "transitions": float(n_transitions)}
 
 
-def run(seconds: float = 30.0, kills: int = 20, seed: int = 0) -> dict[str, Any]:
+def run(seconds: float = 30.0, kills: int = 20, seed: int = 0, cameras: tuple[str, ...] = ()) -> dict[str, Any]:
+    """`cameras`: the simulator's camera streams rendered in both loops and recorded in the second (and the killed
+    runs'): the cost of recording images, the heaviest stream (each loop renders them either way)."""
     if kills < 1:
         raise ConfigError(f"kills must be >= 1 (the SIGKILL recoveries to measure), got {kills}")
     if not 1 <= seconds <= 3600:
         raise ConfigError(f"seconds must be 1 to 3600 per loop, got {seconds}")
     with tempfile.TemporaryDirectory(prefix="whirl-bench-record-") as tmp:
-        without = _loop_figures(seconds, None)
-        with_rec = _loop_figures(seconds, tmp)
+        without = _loop_figures(seconds, None, cameras)
+        with_rec = _loop_figures(seconds, tmp, cameras)
         path = Path(with_rec.pop("recording"))
         without.pop("recording")
         size = path.stat().st_size
@@ -113,11 +118,12 @@ def run(seconds: float = 30.0, kills: int = 20, seed: int = 0) -> dict[str, Any]
         for k in range(kills):
             d = Path(tmp) / f"kill{k}"
             d.mkdir()
-            kill_results.append(_one_kill(d, rng))
+            kill_results.append(_one_kill(d, rng, cameras))
     lost = np.array([r["lost_s"] for r in kill_results]) if kill_results else np.zeros(0)
     cost = {k: (with_rec[k] - without[k]) / BUDGET_MS for k in ("tick_work_ms_p50", "tick_work_ms_p99")}
     return {
         "seconds": seconds,
+        "cameras": list(cameras),
         "loop_without_recording": without,
         "loop_with_recording": with_rec,
         "recording_cost_fraction_of_budget": cost,
@@ -136,7 +142,9 @@ def run(seconds: float = 30.0, kills: int = 20, seed: int = 0) -> dict[str, Any]
 
 def legacy_settings(result: dict[str, Any]) -> dict[str, Any]:
     """The settings a `run` result from before they were recorded tells of."""
-    return {"seconds": float(result["seconds"]), "kills": int(result["kills"]["n"])}
+    return {
+        "seconds": float(result["seconds"]), "kills": int(result["kills"]["n"]), "cameras": result.get("cameras", []),
+    }  # fmt: skip
 
 
 def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
@@ -164,7 +172,8 @@ def format_result(r: dict[str, Any]) -> str:
     c = r["recording_cost_fraction_of_budget"]
     k = r["kills"]
     lines = [
-        f"loop without / with recording ({r['seconds']:.0f} s each):",
+        f"loop without / with recording ({r['seconds']:.0f} s each"
+        + (f"; cameras {', '.join(r['cameras'])} rendered in both):" if r.get("cameras") else "):"),
         f"  tick work p50 {a['tick_work_ms_p50']:.3f} / {b['tick_work_ms_p50']:.3f} ms, "
         f"p99 {a['tick_work_ms_p99']:.3f} / {b['tick_work_ms_p99']:.3f} ms",
         f"  period error p99 {a['period_error_ms_p99']:.3f} / {b['period_error_ms_p99']:.3f} ms, "

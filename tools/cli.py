@@ -298,10 +298,11 @@ def _cmd_sessions_recover(a: argparse.Namespace) -> int:
 def _cmd_bench_record(a: argparse.Namespace) -> int:
     from tools import bench_record as B
 
-    settings = {"seconds": a.seconds, "kills": a.kills}
+    cameras = _cameras_arg(a.cameras)
+    settings = {"seconds": a.seconds, "kills": a.kills, "cameras": list(cameras)}
     keys = dict.fromkeys(("loop_without_recording", "loop_with_recording", "kills"), dict)
     base = read_baseline(a.compare, "record", keys, settings, B.legacy_settings)
-    result = B.run(a.seconds, a.kills)
+    result = B.run(a.seconds, a.kills, cameras=cameras)
     print(B.format_result(result))
     return _bench_outputs(a, "record", result, base, B.compare, settings, B.legacy_settings)
 
@@ -584,6 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
     bre = bsub.add_parser("record", help="recording cost, SIGKILL loss, read speed")
     bre.add_argument("--seconds", type=float, default=30.0, help="each loop run, without and with recording")
     bre.add_argument("--kills", type=int, default=20)
+    bre.add_argument("--cameras", metavar="NAMES", help="the simulator's cameras too, e.g. wrist,front (recorded)")
     bre.add_argument("--json", help="write the result JSON here")
     _baseline_args(bre, "record")
     bre.set_defaults(func=_cmd_bench_record)
