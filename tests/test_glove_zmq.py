@@ -410,7 +410,7 @@ def test_publisher_process_that_fails_says_why_and_leaves_nothing(monkeypatch: p
     pub._cmd = [sys.executable, "-c", "import sys; print('hello'); sys.stderr.write('no socket for you'); sys.exit(3)"]
     with pytest.raises(DeviceConnectionError, match="failed to start: hello"):
         pub.start(timeout_s=20.0)
-    assert not pub.running and started[0].returncode is not None and started[0].stderr.closed
+    assert not pub.running and started[0].returncode is not None and pub._stderr.closed
 
 
 def test_publisher_process_streams_to_the_driver_and_stops() -> None:
@@ -422,3 +422,21 @@ def test_publisher_process_streams_to_the_driver_and_stops() -> None:
         with ManusZmqGlove(ManusZmqConfig(address=pub.endpoint, bind=False, hand="right")) as glove:
             poll_until(glove, deadline_s=20.0)
     assert not pub.running and proc is not None and proc.poll() is not None
+
+
+def test_a_stand_in_process_that_writes_much_to_stderr_keeps_running(tmp_path) -> None:
+    """Its stderr was a pipe nobody read while it ran: 64 kB of warnings and the child stopped in its write."""
+    import sys
+
+    from teleop.glove.standin_process import GlovePublisherProcess
+
+    script = tmp_path / "chatty.py"
+    script.write_text(
+        "import sys\nsys.stderr.write('w' * 200_000)\nsys.stderr.flush()\n"
+        "print('endpoint tcp://127.0.0.1:1', flush=True)\nsys.stdin.read()\n"
+    )
+    pub = GlovePublisherProcess()
+    pub._cmd = [sys.executable, str(script)]
+    with pub.start(timeout_s=30.0):
+        assert pub.endpoint == "tcp://127.0.0.1:1" and pub.running
+    assert not pub.running

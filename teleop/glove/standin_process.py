@@ -13,9 +13,10 @@ import os
 import select
 import subprocess
 import sys
+import tempfile
 import time
 from types import TracebackType
-from typing import Self
+from typing import IO, Self
 
 from retarget.errors import ConfigError
 from teleop.errors import DeviceConnectionError, DeviceTimeoutError
@@ -40,7 +41,9 @@ class GlovePublisherProcess:
             raise ConfigError(f"timeout_s must be a finite time > 0 [s], got {timeout_s!r}")
         if self._proc is not None:
             return self
-        proc = subprocess.Popen(self._cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        # (its stderr to a file: a pipe nobody reads while it runs would stop a child that writes 64 kB to it)
+        self._stderr = tempfile.TemporaryFile()
+        proc = subprocess.Popen(self._cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr)
         assert proc.stdout is not None
         try:
             line = _read_line(proc.stdout.fileno(), time.monotonic() + timeout_s)
@@ -50,10 +53,10 @@ class GlovePublisherProcess:
                     "pass a longer timeout_s)"
                 )
         except BaseException:
-            _end(proc, kill=True)
+            _end(proc, self._stderr, kill=True)
             raise
         if not line.startswith("endpoint "):
-            _, err = _end(proc, kill=True)
+            err = _end(proc, self._stderr, kill=True)
             raise DeviceConnectionError(f"glove stand-in process failed to start: {line or err.strip()[-500:]}")
         self._proc, self.endpoint = proc, line.split(" ", 1)[1]
         return self
@@ -61,7 +64,7 @@ class GlovePublisherProcess:
     def stop(self) -> None:
         proc, self._proc = self._proc, None
         if proc is not None:
-            _end(proc, kill=False)
+            _end(proc, self._stderr, kill=False)
 
     @property
     def running(self) -> bool:
@@ -89,17 +92,20 @@ def _read_line(fd: int, deadline: float) -> str | None:
     return data.split(b"\n", 1)[0].decode(errors="replace").strip()
 
 
-def _end(proc: subprocess.Popen[bytes], *, kill: bool) -> tuple[str, str]:
-    """End the child (its stdin's EOF asks it to; `kill`: at once), reap it, close its pipes; -> what was left
-    on its stdout and stderr."""
+def _end(proc: subprocess.Popen[bytes], stderr: IO[bytes], *, kill: bool) -> str:
+    """End the child (its stdin's EOF asks it to; `kill`: at once), reap it, close its pipes and its stderr file;
+    -> what it wrote to stderr."""
     if kill:
         proc.kill()
     try:
-        out, err = proc.communicate(timeout=5.0)  # (closes stdin first: the child's signal to stop)
+        proc.communicate(timeout=5.0)  # (closes stdin first: the child's signal to stop)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out, err = proc.communicate(timeout=5.0)
-    return out.decode(errors="replace"), err.decode(errors="replace")
+        proc.communicate(timeout=5.0)
+    stderr.seek(0)
+    err = stderr.read().decode(errors="replace")
+    stderr.close()
+    return err
 
 
 def main(argv: list[str] | None = None) -> int:
