@@ -325,7 +325,7 @@ def test_open_devices_leaves_out_a_missing_optional_camera() -> None:
         assert d.cameras == []
 
 
-def test_bench_loop_with_emulated_cameras_says_it_is_not_like_for_like(
+def test_bench_loop_with_emulated_cameras_is_not_compared_with_a_run_without(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from tools.cli import main
@@ -334,8 +334,12 @@ def test_bench_loop_with_emulated_cameras_says_it_is_not_like_for_like(
     assert main(["bench", "loop", "--duration", "0.5", "--bare", "0", "--save", str(base)]) == 0
     out = tmp_path / "cam.json"
     args = ["bench", "loop", "--duration", "1.5", "--bare", "0", "--cameras", "wrist", "--camera-device", "emulated"]
-    assert main([*args, "--json", str(out), "--compare", str(base)]) == 0
-    assert "not like for like: cameras ['wrist'] against the baseline's []" in capsys.readouterr().out
+    assert main([*args, "--json", str(out), "--compare", str(base)]) == 2  # (refused before it runs)
+    assert (
+        "measured with --duration 0.5 no --cameras --camera-device sim, this run with --duration 1.5 --cameras "
+        "wrist --camera-device emulated: figures of unlike runs do not compare" in capsys.readouterr().err
+    )
+    assert not out.exists() and main([*args, "--json", str(out)]) == 0
     res = json.loads(out.read_text())["cameras"]
     assert res["device"] == "emulated" and res["streams"] == ["wrist"] and res["counters"]["wrist"]["read"] >= 20
 
