@@ -626,6 +626,23 @@ def test_the_ladder_takes_the_update_to_data_ratio(
     assert "updates_per_step must be >= 1, got 0" in capsys.readouterr().err
 
 
+def test_the_ladder_refuses_fp32_with_another_precision(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--fp32 is --precision fp32: given with --precision bf16 it contradicts it (it silently won)."""
+    from tools.cli import main
+
+    seen = _captured_ladder_configs(monkeypatch)
+    argv = ["experiment", "ladder", "--output", str(tmp_path)]
+    for flags in (["--fp32"], ["--fp32", "--precision", "fp32"], ["--precision", "fp32"]):
+        assert main([*argv, *flags]) == 1
+        assert seen[-1].bf16 is False
+    n = len(seen)
+    assert main([*argv, "--fp32", "--precision", "bf16"]) == 2  # a typed error, before anything runs
+    assert "--fp32 is --precision fp32: give one, not --precision bf16 with it" in capsys.readouterr().err
+    assert len(seen) == n
+
+
 def test_a_seed_without_its_prior_is_prepared_again_and_checked(tmp_path: Path) -> None:
     """A committed results folder keeps seed<k>/prepared.json but not the prior or the demonstrations: adding a
     method to it prepares the seed again, and refuses if that does not record the same demonstrations."""

@@ -410,6 +410,8 @@ def _cmd_experiment_ladder(a: argparse.Namespace) -> int:
     from learning.precision import resolve_bf16
     from tools.experiment import LadderConfig, quick, run_ladder
 
+    if a.fp32 and a.precision not in ("auto", "fp32"):  # (it silently overrode the other)
+        raise WhirlError(f"--fp32 is --precision fp32: give one, not --precision {a.precision} with it")
     budget = {  # the flags given (None: not given; --quick fills those, the config's defaults the rest)
         k: v for k, v in (("seeds", a.seeds), ("steps", a.steps), ("demos", a.demos), ("prior_steps", a.prior_steps),
                           ("eval_episodes", a.eval_episodes), ("horizon", a.horizon)) if v is not None
@@ -768,7 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision", choices=["auto", "bf16", "fp32"], default="auto",
         help="the learner's matmuls: bf16 compute copies or fp32 (auto: bf16 only with hardware bf16, AMX / AVX-512)",
     )  # fmt: skip
-    la.add_argument("--fp32", action="store_true", help="the same as --precision fp32")
+    la.add_argument("--fp32", action="store_true", help="the same as --precision fp32 (with another: refused)")
     la.add_argument("--alpha-arm", type=float, help="residual L2 penalty weight on the arm (default: config)")
     la.add_argument("--alpha-hand", type=float, help="residual L2 penalty weight on the synergies (default: config)")
     la.add_argument("--penalty-anneal", type=int, help="the residual penalties fall to 0 over this many updates")
