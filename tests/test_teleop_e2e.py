@@ -97,6 +97,15 @@ def test_cli_teleop_and_bench_loop(tmp_path, capsys) -> None:
     assert "comparison" in capsys.readouterr().out
 
 
+def test_record_on_start_needs_ui_and_record(tmp_path, capsys) -> None:
+    """--record-on-start is a UI recording's switch: alone, or with --record but no --ui, it is refused before the
+    loop starts (it was ignored)."""
+    for extra in ([], ["--record", str(tmp_path)], ["--ui"]):
+        assert main(["teleop", "--record-on-start", "--duration", "0.5", *extra]) == 2
+        assert "--record-on-start is for --ui --record DIR" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_scripted_needs_stand_ins() -> None:
     with pytest.raises(ConfigError, match="stand-in"):
         TeleopRunConfig(scripted=True, devices=DevicesConfig(pedal="real"))
