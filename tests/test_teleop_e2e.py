@@ -76,6 +76,8 @@ def test_cli_teleop_and_bench_loop(tmp_path, capsys) -> None:
                 "loop",
                 "--duration",
                 "1.0",
+                "--bare",
+                "0",
                 "--json",
                 str(tmp_path / "b.json"),
                 "--save",
@@ -93,8 +95,11 @@ def test_cli_teleop_and_bench_loop(tmp_path, capsys) -> None:
         "glove_to_command_ms_p99",
     ):
         assert key in res["loop"]
-    assert main(["bench", "loop", "--duration", "0.5", "--bare", "0", "--compare", str(tmp_path / "base.json")]) == 0
+    # (a baseline compares with a run of the same settings only: another --duration is refused)
+    assert main(["bench", "loop", "--duration", "1.0", "--bare", "0", "--compare", str(tmp_path / "base.json")]) == 0
     assert "comparison" in capsys.readouterr().out
+    assert main(["bench", "loop", "--duration", "0.5", "--bare", "0", "--compare", str(tmp_path / "base.json")]) == 2
+    assert "was measured with --duration 1, this run with --duration 0.5" in capsys.readouterr().err
 
 
 def test_record_on_start_needs_ui_and_record(tmp_path, capsys) -> None:
