@@ -125,7 +125,7 @@ def _find_device(rs: Any, ctx: Any, serial: str | None) -> Any:
     devices = list(ctx.query_devices())  # (once: a device plugged in meanwhile must not shift the two lists)
     listed = [device_info(rs, dev) for dev in devices]
     if not devices:
-        raise SetupError("not_found", "no RealSense connected (check the USB 3 cable and `rs-enumerate-devices`)")
+        raise SetupError("not_found", "no RealSense connected")  # (the driver adds what to check)
     if serial is None:
         if len(devices) > 1:
             raise SetupError("not_found", f"{len(devices)} RealSense connected, name one by serial: {listed}")

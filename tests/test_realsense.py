@@ -194,8 +194,9 @@ def test_disconnect_ends_the_capture_process() -> None:
 )  # fmt: skip
 def test_connect_says_what_is_wrong(devices: tuple[EmulatedDevice, ...], cfg: dict[str, object], match: str) -> None:
     cam = RealSenseCamera(RealSenseConfig(name="wrist", **cfg), sdk=EmulatedRealSense(devices))  # type: ignore[arg-type]
-    with pytest.raises(DeviceConnectionError, match=match):
+    with pytest.raises(DeviceConnectionError, match=match) as info:
         cam.connect()
+    assert str(info.value).count("USB 3 cable") <= 1  # (the hint once: the worker's message had it too)
     assert not cam.connected and (cam._proc is None or cam._proc.poll() is not None)
     with pytest.raises(DeviceConnectionError, match="pick a listed size|rs-enumerate-devices"):
         cam.connect()
