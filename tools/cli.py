@@ -522,7 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--input", required=True, help="glove trajectory .npz (t, ergonomics, tips)")
     r.add_argument("--calibration", help="calibration JSON (default: the nominal one shipped with whirl)")
     r.add_argument("--method", choices=METHODS, default="hybrid")
-    r.add_argument("--output", required=True, help="output .npz with q (T, 16) [rad] and ok (T,)")
+    r.add_argument("--output", required=True, help="output .npz with q (T, 16) [rad], ok (T,) and t (T,) [s]")
     r.set_defaults(func=_cmd_retarget)
 
     c = sub.add_parser("calibrate", help="glove-to-LEAP calibration (no subcommand: the browser wizard)")
@@ -536,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     for posture in ("open", "half", "closed"):
         f.add_argument(f"--{posture}", required=True, help=f"glove trajectory .npz holding the {posture} posture")
     f.add_argument("--output", required=True, help="calibration JSON to write")
-    f.add_argument("--operator", default="operator")
+    f.add_argument("--operator", default="operator", help="the calibration's name (default operator)")
     f.set_defaults(func=_cmd_calibrate_fit)
 
     b = sub.add_parser("bench", help="benchmarks (JSON output)")
@@ -553,7 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bl = bsub.add_parser("loop", help="120 Hz loop timing with the simulator and stand-in devices")
     bl.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
-    bl.add_argument("--bare", type=float, default=15.0, help="seconds of work-free pacing to compare (0: none)")
+    bl.add_argument(
+        "--bare", type=float, default=15.0, help="seconds of work-free pacing to compare (default 15; 0: none)"
+    )
     bl.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority for the loop thread (root/CAP_SYS_NICE)")
     bl.add_argument("--cameras", metavar="NAMES", help="camera streams too, e.g. wrist,front (default none)")
     bl.add_argument(
@@ -565,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.set_defaults(func=_cmd_bench_loop)
 
     bln = bsub.add_parser("learner", help="WHIRL and residual_rl update rates (paper sizes, batch 128)")
-    bln.add_argument("--steps", type=int, default=100)
+    bln.add_argument("--steps", type=int, default=100, help="timed updates per run (default 100)")
     bln.add_argument(
         "--precision", choices=["auto", "both", "bf16", "fp32"], default="auto",
         help="auto: fp32, and bf16 where the CPU has it in hardware (emulated bf16 is ~60x slower)",
@@ -578,16 +580,18 @@ def build_parser() -> argparse.ArgumentParser:
     bln.set_defaults(func=_cmd_bench_learner)
 
     bui = bsub.add_parser("ui", help="loop timing with the live mirror open in headless Chromium tabs")
-    bui.add_argument("--seconds", type=float, default=10.0)
-    bui.add_argument("--tabs", type=int, default=2)
+    bui.add_argument("--seconds", type=float, default=10.0, help="each loop run (default 10)")
+    bui.add_argument("--tabs", type=int, default=2, help="browser tabs with the mirror open (default 2)")
     bui.add_argument("--no-pin", action="store_true", help="leave loop and browser on any CPU")
     bui.add_argument("--json", help="write the result JSON here")
     _baseline_args(bui, "ui")
     bui.set_defaults(func=_cmd_bench_ui)
 
     bre = bsub.add_parser("record", help="recording cost, SIGKILL loss, read speed")
-    bre.add_argument("--seconds", type=float, default=30.0, help="each loop run, without and with recording")
-    bre.add_argument("--kills", type=int, default=20)
+    bre.add_argument(
+        "--seconds", type=float, default=30.0, help="each loop run, without and with recording (default 30)"
+    )
+    bre.add_argument("--kills", type=int, default=20, help="recording subprocesses killed with SIGKILL (default 20)")
     bre.add_argument("--json", help="write the result JSON here")
     _baseline_args(bre, "record")
     bre.set_defaults(func=_cmd_bench_record)
@@ -686,14 +690,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train from recorded sessions (subcommand prior: the behaviour prior)")
     tr.add_argument("--sessions", nargs="+", help="session files or folders")
-    tr.add_argument("--demos", nargs="+", help="demonstration sessions (default: --sessions)")
+    tr.add_argument(
+        "--demos", nargs="+",
+        help="demonstration sessions (default: the `whirl demos` recordings among --sessions, else --sessions)",
+    )  # fmt: skip
     tr.add_argument(
         "--demo-outcomes", choices=list(DEMO_OUTCOMES), default="auto",
-        help="the demonstration episodes fit (auto: the successes of `whirl demos` recordings, all of others)",
+        help="the demonstration episodes fit (auto: the successes where the demonstrations are all `whirl demos` "
+        "recordings, else every episode)",
     )  # fmt: skip
-    tr.add_argument("--method", choices=list(LEARN_METHODS), default="whirl")
-    tr.add_argument("--steps", type=int, default=1000)
-    tr.add_argument("--prior-steps", type=int, help="behaviour-prior fitting steps (default: the config's)")
+    tr.add_argument("--method", choices=list(LEARN_METHODS), default="whirl", help="default whirl")
+    tr.add_argument("--steps", type=int, default=1000, help="learner updates (default 1000; --resume: the total)")
+    tr.add_argument("--prior-steps", type=int, help="behaviour-prior fitting steps (default 2000, PriorConfig.steps)")
     tr.add_argument("--prior-chunk", type=int, help="actions per prior prediction, H (default 10: 0.5 s at 20 Hz)")
     tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--resume", action="store_true", help="continue the run in --output")
@@ -721,7 +729,7 @@ def build_parser() -> argparse.ArgumentParser:
     trp = trsub.add_parser("prior", help="fit the frozen behaviour prior")
     trp.add_argument("--sessions", nargs="+", required=True)
     trp.add_argument("--output", required=True)
-    trp.add_argument("--steps", type=int)
+    trp.add_argument("--steps", type=int, help="fitting steps (default 2000, PriorConfig.steps)")
     trp.add_argument("--seed", type=_seed, default=0)
     trp.add_argument("--cameras", metavar="NAMES", help="the prior also sees these recorded camera streams")
     trp.add_argument("--hide", metavar="GROUPS", help="observation groups the prior does not see, e.g. arm_dq")
@@ -736,7 +744,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demos", help="record demonstrations: a scripted expert teleoperates the simulator")
     dm.add_argument("--task", choices=list(SIMULATED_TASKS), default="pick_cube")
-    dm.add_argument("--n", type=int, default=20, help="successful demonstrations to record")
+    dm.add_argument("--n", type=int, default=20, help="successful demonstrations to record (default 20)")
     dm.add_argument("--max-episodes", type=int, help="give up after this many episodes (default 2n)")
     dm.add_argument("--seed", type=_seed, default=0)
     dm.add_argument("--output", required=True, help="folder for the session file (MCAP)")
@@ -757,17 +765,22 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--first-seed", type=_seed, default=0)
     la.add_argument("--steps", type=int, help="online transitions per (seed, method); default 8000 (--quick: 60)")
     la.add_argument(
-        "--demos", type=int, help="per seed (default: 20; drawer 15: with 20 its prior is perfect; --quick: 2)"
+        "--demos",
+        type=int,
+        help="per seed (default: 20; pull_drawer and long_horizon 15: with 20 the drawer's prior is perfect; "
+        "--quick: 2)",
     )
     la.add_argument("--prior-steps", type=int, help="default 2000 (--quick: 64)")
-    la.add_argument("--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (drawer); --quick: 2")
+    la.add_argument(
+        "--eval-episodes", type=int, help="default: 30 (pick tasks), 20 (pull_drawer, long_horizon); --quick: 2"
+    )
     la.add_argument("--ablations", action="store_true", help="also whirl_ai0 (alpha_i = 0)")
     la.add_argument(
         "--updates-per-step", type=int, default=1, metavar="U",
         help="learner updates per online transition (the update-to-data ratio; default 1, the paper's)",
     )  # fmt: skip
     la.add_argument("--methods", nargs="+", choices=list(LEARN_METHODS), help="run only these methods")
-    la.add_argument("--jobs", type=int, default=2, help="worker processes")
+    la.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     la.add_argument(
         "--precision", choices=["auto", "bf16", "fp32"], default="auto",
         help="the learner's matmuls: bf16 compute copies or fp32 (auto: bf16 only with hardware bf16, AMX / AVX-512)",
@@ -821,7 +834,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     la.add_argument(
         "--horizon", type=int, metavar="STEPS",
-        help="training and evaluation episodes' length in 20 Hz steps (default: the task's, e.g. pick_cube 300)",
+        help="training and evaluation episodes' length in 20 Hz steps (default: the task's, e.g. pick_cube 300; "
+        "--quick: 100)",
     )  # fmt: skip
     la.add_argument("--quick", action="store_true", help="a tiny budget (CI smoke test) for the budget flags not given")
     la.add_argument("--output", required=True)
@@ -834,7 +848,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ps.add_argument("--output", required=True, help="the ladder's output folder")
     ps.add_argument("--fits", type=int, default=6, help="fit seeds 0 .. fits-1 per prepared seed")
-    ps.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ps.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ps.set_defaults(func=_cmd_experiment_prior_spread)
     rp = exsub.add_parser(
         "residual-parts",
@@ -843,7 +857,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--output", required=True, help="the ladder's output folder")
     trained = [m for m in LEARN_METHODS if m != "bc"]
     rp.add_argument("--methods", nargs="+", choices=trained, help="default: every trained method there")
-    rp.add_argument("--jobs", type=int, default=2, help="worker processes")
+    rp.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     rp.set_defaults(func=_cmd_experiment_residual_parts)
     ih = exsub.add_parser(
         "intervention-head",
@@ -853,7 +867,7 @@ def build_parser() -> argparse.ArgumentParser:
     ih.add_argument("--output", required=True, help="the ladder's output folder")
     ih.add_argument("--episodes", type=int, default=20, help="HIL rollouts per cell")
     ih.add_argument("--horizon", type=int, default=10, help="steps ahead for auc_within (10: 0.5 s)")
-    ih.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ih.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ih.add_argument(
         "--steer", type=int, default=0,
         help="N: also N HIL rollouts each of the prior, the trained actor and a residual that minimises p_intv",
@@ -869,7 +883,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("--output", required=True, help="the ladder's output folder")
     pl.add_argument("--draws", type=int, default=3, help="random residuals (init seeds) per prepared seed")
-    pl.add_argument("--jobs", type=int, default=2, help="worker processes")
+    pl.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     pl.add_argument("--arm", type=float, help="arm residual use to match, fraction of full scale (default: measured)")
     pl.add_argument("--synergy", type=float, help="synergy residual use to match (default: measured)")
     pl.set_defaults(func=_cmd_experiment_placebo)
@@ -878,7 +892,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sq.add_argument("--output", required=True, help="the ladder's output folder")
     sq.add_argument("--levels", type=float, nargs="+", default=[0.5, 1.0], help="fractions of the synergy scale")
-    sq.add_argument("--jobs", type=int, default=2, help="worker processes")
+    sq.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     sq.add_argument("--hidden", action="store_true", help="show the prior the hand as it would be without the squeeze")
     sq.set_defaults(func=_cmd_experiment_squeeze)
     ev = exsub.add_parser("evaluate", help="a trained run alone in the simulator: N autonomous rollouts, pedal off")

@@ -41,7 +41,7 @@ class TeleopRunConfig:
     cpu_affinity: tuple[int, ...] | None = None  # pin the loop thread, e.g. (0,)
     record: str | None = None  # directory: one MCAP session file per run
     policy: str | None = None  # a `whirl train` run folder: its policy drives AUTONOMOUS (default: scripted)
-    learn: bool = False  # with `policy`: keep training online from the new transitions, save at the end
+    learn: bool = False  # with `policy`: keep training online from the new transitions, save every 500 updates + at end
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     mux: MuxConfig = field(default_factory=MuxConfig)
 

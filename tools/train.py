@@ -137,7 +137,7 @@ def train_prior(
 ) -> tuple[BehaviourPrior, list[float]]:
     """`cameras`: the prior also sees these recorded camera streams (`learning.images`); `hide`: observation groups
     it does not see (`PriorConfig.hide`); `chunk`: its chunk length H (None: 10); `demo_outcomes`: the episodes fit,
-    as `train`'s (auto: the successes of sessions all recorded as demonstrations, as `train` fits its prior)."""
+    as `train`'s (auto: the successes where every session is recorded as a demonstration, else every episode)."""
     if demo_outcomes not in DEMO_OUTCOMES:
         raise ConfigError(f"demo_outcomes must be one of {DEMO_OUTCOMES}, got {demo_outcomes!r}")
     _not_an_input(output, sessions)
@@ -246,8 +246,9 @@ def train(
     """Offline training on recorded sessions; demonstrations fit the prior and the synergy basis and seed the
     demo buffer. Demonstrations: `demos`; else the sessions recorded as such (`whirl demos`, metadata
     kind "demonstration"); else the sessions themselves. `demo_outcomes` (`DEMO_OUTCOMES`): "auto" keeps the
-    successful episodes of sessions recorded as demonstrations, whichever way they are given, and every episode of
-    others (a note counts those that did not end in success); "success" or "all" say so for every demonstration.
+    successful episodes where the demonstrations are all sessions recorded as such (given as `demos` or found among
+    `sessions`), and every episode otherwise, of a `demos` that mixes them too (a note counts those that did not end
+    in success); "success" or "all" say so for every demonstration.
     `precision`: the learner's matmuls ("auto": bf16 compute copies only with hardware bf16, `learning.precision`).
     `cameras`: the prior and the critic encoder also see these recorded camera streams (`learning.images`; every
     session, demonstrations included, must hold them); a resumed run keeps the cameras it was started with.
