@@ -147,6 +147,10 @@ def test_a_legacy_baseline_s_settings_are_read_from_its_figures(
     # a result that records its settings compares with a run of the same, and notes nothing
     assert main(["bench", "loop", "--duration", "60", "--bare", "0", "--compare", str(out)]) == 0
     assert "does not record" not in capsys.readouterr().out
+    # with no camera the camera device is no setting of the run (it was, and a like run was refused)
+    args = ["bench", "loop", "--duration", "60", "--bare", "0", "--camera-device", "emulated"]
+    assert main([*args, "--compare", str(out), "--json", str(tmp_path / "emu.json")]) == 0
+    assert json.loads((tmp_path / "emu.json").read_text())["settings"]["camera_device"] == "sim"
 
 
 def test_record_comparison_gives_current_over_baseline() -> None:

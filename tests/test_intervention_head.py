@@ -61,11 +61,15 @@ def test_takeover_within_looks_ahead_inside_each_episode_only() -> None:
     ]  # fmt: skip
 
 
-def test_bad_arguments_and_folders_are_refused(tmp_path: Path) -> None:
+def test_bad_arguments_and_folders_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(
         ConfigError, match="episodes, horizon, jobs and steer_steps must be >= 1 and steer >= 0, got 0, 10, 2, 15 and 0"
     ):
         intervention_head(tmp_path, episodes=0)
+    from tools.cli import main
+
+    assert main(["experiment", "intervention-head", "--output", str(tmp_path), "--steer-steps", "5"]) == 2
+    assert "--steer-steps sets the steered rollouts' Adam steps: give it with --steer N" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="not a ladder's output folder"):
         intervention_head(tmp_path)
     (tmp_path / "config.json").write_text("{}")

@@ -244,7 +244,7 @@ def _cmd_bench_loop(a: argparse.Namespace) -> int:
     cameras = _cameras_arg(a.cameras)
     settings = {
         "duration": a.duration, "bare": a.bare, "rt_priority": a.rt_priority, "cameras": list(cameras),
-        "camera_device": a.camera_device,
+        "camera_device": a.camera_device if cameras else "sim",  # (no camera: the device is no setting of the run)
     }  # fmt: skip
     base = read_baseline(a.compare, "loop", {"loop": dict}, settings, T.legacy_loop_settings)
     result = T.bench_loop(a.duration, a.bare, a.rt_priority, cameras, a.camera_device)
@@ -453,6 +453,8 @@ def _cmd_experiment_residual_parts(a: argparse.Namespace) -> int:
 def _cmd_experiment_intervention_head(a: argparse.Namespace) -> int:
     from tools.intervention_head import GREEDY_STEPS, intervention_head
 
+    if a.steer_steps is not None and not a.steer:
+        raise WhirlError("--steer-steps sets the steered rollouts' Adam steps: give it with --steer N (N > 0)")
     steps = GREEDY_STEPS if a.steer_steps is None else a.steer_steps
     intervention_head(a.output, a.episodes, a.horizon, a.jobs, a.steer, steps)
     return 0

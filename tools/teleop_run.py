@@ -276,7 +276,8 @@ COMPARE_KEYS = (
 def legacy_loop_settings(result: dict[str, Any]) -> dict[str, Any]:
     """The settings a `bench_loop` result from before they were recorded tells of (no cameras before they were)."""
     cams = result.get("cameras", {"device": "sim", "streams": []})
-    out = {"duration": float(result["duration_s"]), "cameras": list(cams["streams"]), "camera_device": cams["device"]}
+    device = cams["device"] if cams["streams"] else "sim"  # (no camera: the device is no setting of the run)
+    out = {"duration": float(result["duration_s"]), "cameras": list(cams["streams"]), "camera_device": device}
     if result.get("bare_pacing", 0) is None:
         out["bare"] = 0.0
     return out
