@@ -320,6 +320,12 @@ class OnlineLearner(LoopSink):
             f"the run folder keeps {kept}"
         )
 
+    def figures(self) -> dict[str, float]:
+        """The last update's losses and the learner's update rate over its run ({} before its first update)."""
+        if not self.last_metrics:
+            return {}
+        return {**self.last_metrics, "updates_per_s": self.updates / (time.perf_counter() - self._t0)}
+
     def _write_metrics(self) -> None:
         """The last update's figures at the run's update count: a line of metrics.jsonl and TensorBoard scalars."""
         rate = self.updates / (time.perf_counter() - self._t0)

@@ -104,6 +104,7 @@ class LoopReport:
     recording: str | None = None  # the session file, when recorded
     unrecorded: str = ""  # why a recording asked for left no session file
     cameras: dict[str, dict[str, int]] = field(default_factory=dict)  # per stream: frames read, dropped, recoveries
+    learner: dict[str, float] = field(default_factory=dict)  # an online learner's figures at its last update
 
     def format(self) -> str:
         t = self.timing
@@ -125,6 +126,9 @@ class LoopReport:
             lines.append("counters: " + ", ".join(f"{k} {v}" for k, v in sorted(self.counters.items())))
         if self.outcomes:
             lines.append("episodes: " + ", ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items())))
+        if self.learner:
+            shown = [k for k in ("critic", "actor", "wm", "wm_intv", "alpha", "updates_per_s") if k in self.learner]
+            lines.append("learner at its last update: " + ", ".join(f"{k} {self.learner[k]:.4g}" for k in shown))
         for name, counts in sorted(self.cameras.items()):
             lines.append(f"camera {name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         if self.recording:

@@ -28,6 +28,8 @@ def test_policy_drives_and_learner_trains(run_dir, tmp_path) -> None:
     report = run_teleop(cfg)
     assert report.counters["learner_rows"] > 50 and report.counters["learner_updates"] > 0
     assert (run_dir / "agent.pt").stat().st_mtime_ns > before  # saved at the end
+    assert {"critic", "actor", "wm", "updates_per_s"} <= set(report.learner)  # (the report printed no loss)
+    assert "learner at its last update: critic " in report.format()
     s = read_session(report.recording)
     trs = s.messages[S.TRANSITION.topic]
     auto = [t for t in trs if t["mode"] == "autonomous"]

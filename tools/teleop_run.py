@@ -205,6 +205,7 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
                 "learner_rows_kept_from_before": learner.kept_rows,
                 "learner_dropped_non_finite": learner.replay.dropped_non_finite,
             },
+            learner=learner.figures(),
         )
         if learner.error is not None:  # (the loop ran on with the last weights handed over; the run is not whole)
             report = replace(report, stopped_by=f"error: {learner.failure_text()} (the loop: {report.stopped_by})")
