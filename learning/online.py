@@ -303,9 +303,9 @@ class OnlineLearner(LoopSink):
         if self.error is not None:
             raise RuntimeError(f"the online learner failed ({self.failure_text()}): its weights are not saved")
         path = self.policy.run_dir / "agent.pt"
+        self.agent.save(path)  # (first: where it fails, the rows of its updates are not kept without them either)
         if self.replay.image_shape is None:  # (an image replay's rows are 58 kB each: not kept)
             save_online_replay(self.replay, self.policy.run_dir / ONLINE_REPLAY)
-        self.agent.save(path)
         write_text_atomic(self.policy.run_dir / "progress.json", json.dumps({"step": self.agent.updates}))
         self.saved_at = self.updates
         return path

@@ -216,7 +216,13 @@ def test_damaged_figures_in_a_baseline_are_left_out_of_the_comparison() -> None:
         {"loop": loop, "cameras": {"device": "sim", "streams": []}},
         {"loop": {"period_error_ms_p50": "x", "overruns": 1}, "cameras": 7},
     )
-    assert got.startswith("comparison with baseline (current / baseline): overruns 2/1 (not like for like")
+    assert (
+        got == "comparison with baseline (current / baseline): overruns 2/1"
+    )  # (a damaged cameras entry tells nothing)
+    no_streams = {"loop": loop, "cameras": {"device": "emulated", "streams": []}}  # (no stream: the device is no part)
+    assert "not like for like" not in T.compare_loop(
+        no_streams, {"loop": loop, "cameras": {"device": "sim", "streams": []}}
+    )
     runs = [{"threads": 1, "precision": "fp32", "whirl": {"updates_per_s": 10.0}}]
     assert compare_bench({"runs": runs}, {"runs": [{"threads": "1"}, 5, {"threads": 1, "whirl": None}]}).endswith(
         "threads 1 fp32 whirl: not in baseline"

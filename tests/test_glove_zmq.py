@@ -410,6 +410,11 @@ def test_publisher_process_that_fails_says_why_and_leaves_nothing(monkeypatch: p
     pub._cmd = [sys.executable, "-c", "import sys; print('hello'); sys.stderr.write('no socket for you'); sys.exit(3)"]
     with pytest.raises(DeviceConnectionError, match="failed to start: hello"):
         pub.start(timeout_s=20.0)
+    pub._cmd = [sys.executable, "-c", "import sys; raise SystemExit('the socket is taken')"]
+    with pytest.raises(DeviceConnectionError, match="failed to start: the socket is taken$"):  # (its last lines)
+        pub.start(timeout_s=20.0)
+    with pytest.raises(ConfigError, match="timeout_s must be a finite time"):
+        pub.start(timeout_s=True)
     assert not pub.running and started[0].returncode is not None and pub._stderr.closed
 
 

@@ -397,7 +397,7 @@ def test_train_with_cameras_then_drive_and_learn(camera_sessions, tmp_path) -> N
     # whose prior sees the cameras, gives no action there, which the mux holds and counts too.
     n_missing = report.counters["steps_without_image"]
     assert n_missing >= 1 and report.counters.get("policy_no_action", 0) == n_missing
-    assert report.counters["learner_rows"] > 0
+    assert report.counters["learner_rows"] > 0, report.format()
     s = read_session(report.recording)
     assert {S.CAMERA_PREFIX + c for c in CAMS.cameras} <= set(s.messages)
     # evaluated in the simulator: the cameras render in lockstep, so only the first step has no frame (its own is

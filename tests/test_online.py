@@ -144,3 +144,21 @@ def test_a_learn_session_goes_on_with_the_online_rows_of_the_last(run_dir, tmp_p
     (run / ONLINE_REPLAY).write_bytes(b"PK\x03\x04 cut short")
     with pytest.raises(CheckpointError, match="online_replay.npz.*delete it to start the online buffers afresh"):
         OnlineLearner(RunPolicy(run))
+
+
+def test_a_run_that_cannot_be_saved_at_the_end_is_reported(run_dir, tmp_path, monkeypatch) -> None:
+    """A full disk at the end of a --learn session was a raw traceback with the loop's report lost."""
+    import shutil
+
+    import learning.online as online
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+
+    def full(self):  # type: ignore[no-untyped-def]
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos")
+
+    monkeypatch.setattr(online.OnlineLearner, "save", full)
+    report = run_teleop(TeleopRunConfig(scripted=True, duration_s=2.0, policy=str(run), learn=True))
+    assert report.stopped_by.startswith("error: the run could not be saved at the end (RuntimeError: [enforce fail")
+    assert "the run folder keeps none of this session's updates (the loop: duration)" in report.stopped_by

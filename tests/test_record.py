@@ -481,3 +481,24 @@ def test_replay_serves_every_recorded_message_in_order_and_catches_up_when_far_b
     s = _Stream([{"t": 0.001 * k} for k in range(200)], clock)
     now[0] = 0.1495  # a stalled replay: the oldest due is 150 ms behind
     assert s.next_due() == {"t": 0.149} and s.next_due() is None
+
+
+def test_a_file_that_cannot_close_is_the_recorders_error_not_a_thread_traceback(tmp_path, capsys) -> None:
+    from teleop.record.recorder import RecordingError
+
+    class NoSpace:  # (a full disk: the last buffered bytes cannot go out at close)
+        def __init__(self, f) -> None:  # type: ignore[no-untyped-def]
+            self.f = f
+
+        def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+            return getattr(self.f, name)
+
+        def close(self) -> None:
+            self.f.close()
+            raise OSError(28, "No space left on device")
+
+    rec = SessionRecorder(tmp_path / "s.mcap", SessionMetadata(task="pick_cube", robot="sim")).start()
+    rec._file = NoSpace(rec._file)  # type: ignore[assignment]
+    with pytest.raises(RecordingError, match=r"stopped writing .*s\.mcap: OSError: \[Errno 28\] No space left"):
+        rec.stop()
+    assert "Exception in thread" not in capsys.readouterr().err

@@ -179,7 +179,10 @@ def _cmd_teleop(a: argparse.Namespace) -> int:
     from tools.teleop_run import TeleopRunConfig, run_teleop
 
     if a.record_on_start and not (a.ui and a.record):  # (it was ignored: a run recorded from its start, or nothing)
-        raise WhirlError("--record-on-start is for --ui --record DIR (without --ui a recording starts at once)")
+        raise WhirlError(
+            "--record-on-start is for --ui --record DIR: it records from the first episode, not from Start episode "
+            "(without --ui a recording starts at once)"
+        )
     duration = a.duration
     task = a.task or "pick_cube"
     if a.policy and a.task is None:  # the task the run was trained on (its config.json names it, since 2026-12-22)

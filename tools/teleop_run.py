@@ -188,13 +188,14 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         )
         if learner is not None:
             learner.start()
+        unsaved = ""
         try:
             report = loop.run()
         finally:
             if learner is not None:
                 learner.stop()
                 if learner.error is None:
-                    learner.save()
+                    unsaved = _save_learner(learner)
     if learner is not None:
         report = replace(
             report,
@@ -209,11 +210,23 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
         )
         if learner.error is not None:  # (the loop ran on with the last weights handed over; the run is not whole)
             report = replace(report, stopped_by=f"error: {learner.failure_text()} (the loop: {report.stopped_by})")
+        elif unsaved:
+            report = replace(report, stopped_by=f"error: {unsaved} (the loop: {report.stopped_by})")
     if getattr(policy, "frames", None) is not None:  # a policy that sees cameras: the steps it had no frame
         report = replace(report, counters=report.counters | {"steps_without_image": policy.steps_without_image})  # type: ignore[attr-defined]
     if config.record is not None:
         report = replace(report, recording=str(recorder_path))
     return report
+
+
+def _save_learner(learner: OnlineLearner) -> str:
+    """Save the online learner's run at the end of the session; -> why it could not be ("" when saved)."""
+    try:
+        learner.save()
+    except (OSError, RuntimeError) as exc:  # (a full disk: torch says so as a RuntimeError too)
+        kept = f"update {learner.saved_at} of this session" if learner.saved_at else "none of this session's updates"
+        return f"the run could not be saved at the end ({type(exc).__name__}: {exc}); the run folder keeps {kept}"
+    return ""
 
 
 def measured_run(config: TeleopRunConfig) -> LoopReport:
@@ -290,7 +303,11 @@ def compare_loop(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     note = ""
     mine, theirs = current.get("cameras", {}), baseline.get("cameras", {"device": "sim", "streams": []})
     theirs = theirs if isinstance(theirs, dict) else {}
-    if (mine.get("device"), mine.get("streams")) != (theirs.get("device"), theirs.get("streams")):
+
+    def seen(cams: dict[str, Any]) -> tuple[Any, Any]:  # (no stream: the device is no part of the run)
+        return (cams.get("device") if cams.get("streams") else None), list(cams.get("streams") or [])
+
+    if seen(mine) != seen(theirs):
         note = f" (not like for like: cameras {mine.get('streams')} against the baseline's {theirs.get('streams')})"
     figures = ratios(current["loop"], table(baseline, "loop"), COMPARE_KEYS)
     return "comparison with baseline (current / baseline): " + figures + note

@@ -107,8 +107,7 @@ def run(a: argparse.Namespace, stop: threading.Event | None = None) -> int:
         snap = app.state.snapshot()
         if snap.fitted is not None and snap.saved_path is None:  # (quitting is no reason to lose it unnoticed)
             print(
-                "whirl calibrate: warning: the last fitted calibration was not saved (Save in the wizard writes it; "
-                "or fit the same captures with `whirl calibrate fit`)",
+                "whirl calibrate: warning: the last fitted calibration was not saved (Save in the wizard writes it)",
                 file=sys.stderr,
             )
     return 0

@@ -37,7 +37,9 @@ class GlovePublisherProcess:
         """Start the child and wait up to `timeout_s` for its endpoint line (it builds the trajectory first).
         Raises `DeviceTimeoutError` when it did not come up in time, `DeviceConnectionError` when it failed; no
         process is left running then."""
-        if not (isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0):
+        if isinstance(timeout_s, bool) or not (
+            isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0
+        ):
             raise ConfigError(f"timeout_s must be a finite time > 0 [s], got {timeout_s!r}")
         if self._proc is not None:
             return self
@@ -57,7 +59,8 @@ class GlovePublisherProcess:
             raise
         if not line.startswith("endpoint "):
             err = _end(proc, self._stderr, kill=True)
-            raise DeviceConnectionError(f"glove stand-in process failed to start: {line or err.strip()[-500:]}")
+            last = err.strip().splitlines()[-3:]  # (a traceback's last lines: where and what)
+            raise DeviceConnectionError(f"glove stand-in process failed to start: {line or ' | '.join(last)}")
         self._proc, self.endpoint = proc, line.split(" ", 1)[1]
         return self
 

@@ -401,4 +401,7 @@ class SessionRecorder(LoopSink):
         except BaseException as exc:  # surfaced by stop(); the file stays recoverable
             self._error = exc
         finally:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError as exc:  # (a full disk: the buffered bytes cannot go out either)
+                self._error = self._error or exc
