@@ -36,7 +36,7 @@ from learning.config import METHODS, ImageConfig, method_config
 from learning.images import FrameBuffer, transition_images
 from learning.precision import native_bf16
 from learning.prior import BehaviourPrior
-from learning.replay import Replay, finite_rows
+from learning.replay import Replay, batch_rows, finite_rows, operated_throughout
 from learning.synergy import SynergyBasis
 from learning.tensorboard import ScalarWriter
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
@@ -236,6 +236,8 @@ class OnlineLearner(LoopSink):
             files = session_files(demos) if demos else []
             if files:  # (the episodes `whirl train` kept: of sessions recorded as demonstrations, the successes)
                 batch = load_transitions(files, meta.get("demo_outcomes"))
+                if not meta.get("demos"):  # the sessions were the demonstrations: those the operator drove throughout
+                    batch = batch_rows(batch, operated_throughout(batch))
                 self.replay.add_transitions(
                     batch, demo=True, prior=self.agent.prior,
                     carry=arm_carry(cfg.residual, cfg.method.learn_residual),

@@ -26,7 +26,7 @@ otherwise by the executed action (a zero residual).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -300,6 +300,21 @@ class Replay:
         b = self.config.batch_size if batch_size is None else batch_size
         counts = mix_counts(b, self.mix, self.sizes)
         return Batch.cat([buf.sample(c, generator) for buf, c in zip(self.buffers, counts, strict=True) if c > 0])
+
+
+def operated_throughout(batch: TransitionBatch) -> NDArray[np.bool_]:
+    """Per row: its episode was driven by the operator at every step (label 1 throughout: a demonstration, as a
+    person gives one with the pedal held); an episode a policy drove at any step is HIL data."""
+    policy_steps = np.bincount(batch.episode, weights=(batch.label < 0.5), minlength=len(batch.episodes))
+    return (policy_steps == 0)[batch.episode]
+
+
+def batch_rows(batch: TransitionBatch, keep: NDArray[np.bool_]) -> TransitionBatch:
+    """The rows of `batch` where `keep` (its episode table kept whole: the rows' episode ids still index it)."""
+    rows = {
+        f.name: getattr(batch, f.name)[keep] for f in fields(batch) if isinstance(getattr(batch, f.name), np.ndarray)
+    }
+    return replace(batch, **rows)
 
 
 def demo_mask(batch: TransitionBatch, demo_sessions: Sequence[str]) -> NDArray[np.bool_]:

@@ -104,7 +104,12 @@ def test_online_updates_are_logged_in_the_run_as_offline_ones(run_dir, tmp_path)
     shutil.copytree(run_dir, run)
     offline = (run / "metrics.jsonl").read_text().splitlines()
     start = load_run(run)[0].updates
-    learner = OnlineLearner(RunPolicy(run), log_every=2).start()  # (the demonstrations seed its replay)
+    learner = OnlineLearner(RunPolicy(run), log_every=2)
+    from teleop.record.reader import load_transitions
+
+    # (rows to learn from without a loop: the run's sessions, HIL data, none of it seeds the demonstration buffer)
+    learner.replay.add_transitions(load_transitions(json.loads((run / "config.json").read_text())["sessions"]))
+    learner.start()
     deadline = time.monotonic() + 300
     while learner.updates < 6 and time.monotonic() < deadline and learner.error is None:
         time.sleep(0.05)

@@ -299,7 +299,22 @@ def test_demonstrations_beside_hil_sessions_each_reach_their_buffers(sessions, t
     rows = train([str(mixed)], None, output=str(tmp_path / "run"), **common)["replay_rows"]  # type: ignore[arg-type]
     assert rows["demonstrations"] > 0 and rows["intervention"] > 0 and rows["autonomous"] > 0
     alone = train([str(sessions)], None, output=str(tmp_path / "alone"), **common)["replay_rows"]  # type: ignore[arg-type]
-    assert alone["intervention"] == alone["autonomous"] == 0  # (sessions that are the demonstrations: all of them)
+    # sessions none of which is told apart as demonstrations: the episodes a policy drove in part are HIL data (all
+    # of them went into the demonstration buffer, their takeovers lost), those the operator drove throughout
+    # demonstrations
+    assert alone["demonstrations"] == 0 and alone["intervention"] > 0 and alone["autonomous"] > 0
+    from learning.online import OnlineLearner, RunPolicy
+
+    seeded = OnlineLearner(RunPolicy(tmp_path / "alone")).replay.sizes  # (online: the run's demonstrations alone)
+    assert seeded == (0, 0, 0)
+    from learning.replay import operated_throughout
+    from learning.synthetic import synthetic_batch
+
+    b = synthetic_batch(episodes=3, steps=10, seed=0)
+    b.label[:] = np.where(b.episode == 1, 1.0, 0.0)
+    b.label[b.episode == 2] = 1.0
+    b.label[np.flatnonzero(b.episode == 2)[4]] = 0.0  # (a policy's step in episode 2)
+    assert (operated_throughout(b) == (b.episode == 1)).all()
     err = capsys.readouterr().err  # (a person's sessions as demonstrations: their episodes' ends are told)
     assert err.count("note: the demonstrations hold 1 episodes (aborted 1); every one is fit") == 1
     with pytest.raises(InvalidInputError, match="no transitions of episodes that ended in success"):

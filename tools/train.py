@@ -28,7 +28,7 @@ from learning.images import transition_images
 from learning.online import run_images
 from learning.precision import resolve_bf16
 from learning.prior import BehaviourPrior, fit_prior
-from learning.replay import Replay
+from learning.replay import Replay, batch_rows, operated_throughout
 from learning.synergy import SynergyBasis, fit_synergies, fit_synergies_from_postures
 from learning.tensorboard import ScalarWriter
 from retarget.atomic import check_output_file
@@ -54,11 +54,12 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None, warned: set
 def _note_unsuccessful(demos: TransitionBatch) -> None:
     """A note where demonstrations not recorded as such (`whirl demos`) hold episodes that did not end in success:
     they are all fit (a person's sessions may have no outcome marked), which a user should know."""
-    counts = Counter("no end recorded" if o is None else o for o in demos.outcomes)
+    held = [demos.outcomes[e] for e in np.unique(demos.episode)] if demos.outcomes else []
+    counts = Counter("no end recorded" if o is None else o for o in held)
     if set(counts) - {"success"}:
         told = ", ".join(f"{o} {n}" for o, n in sorted(counts.items()))
         print(
-            f"note: the demonstrations hold {len(demos.outcomes)} episodes ({told}); every one is fit "
+            f"note: the demonstrations hold {len(held)} episodes ({told}); every one is fit "
             "(--demo-outcomes success keeps the successful ones)",
             file=sys.stderr,
         )
@@ -301,6 +302,9 @@ def train(
     warned: set[str] = set()
     data = _load(session_list, warned=warned)
     demo_batch = _load(demo_list, only_successes, warned) if demo_list else data
+    if demo_list is None:  # none told apart: the episodes the operator drove throughout, where there are some
+        thru = operated_throughout(data)
+        demo_batch = data if thru.all() or not thru.any() else batch_rows(data, thru)
     if demo_outcomes == "auto" and only_successes is None:
         _note_unsuccessful(demo_batch)
     if demo_batch.obs.shape[1] != data.obs.shape[1]:
@@ -352,11 +356,15 @@ def train(
         config.replay, data.obs.shape[1], config.method.use_interventions, img.shape if img.enabled else None
     )
     carry = arm_carry(config.residual, config.method.learn_residual)  # (bases of an increment arm residual)
-    # demonstrations apart from the sessions (given, or recorded as such beside others): each to its buffers; else
-    # the sessions are the demonstrations (those kept of them)
-    replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=demo_images)
-    if demo_list is not None and set(demo_list) != set(session_list):
-        replay.add_transitions(data, demo=False, prior=prior, carry=carry, images=data_images)
+    # demonstrations apart from the sessions (given, or recorded as such beside others): each to its buffers; sessions
+    # recorded as demonstrations alone: those kept of them; else (none told apart) the episodes the operator drove
+    # throughout are the demonstrations, and those a policy drove in part are HIL data (their takeovers by label)
+    if demo_list is None:
+        replay.add_transitions(data, demo=operated_throughout(data), prior=prior, carry=carry, images=data_images)
+    else:
+        replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=demo_images)
+        if demo_list is not None and set(demo_list) != set(session_list):
+            replay.add_transitions(data, demo=False, prior=prior, carry=carry, images=data_images)
     if sum(replay.sizes) == 0:
         raise InvalidInputError(
             f"no transition of {len(data)} has a frame of every camera {list(img.cameras)} within "
