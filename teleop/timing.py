@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -9,23 +10,84 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from retarget.errors import ConfigError
+
 
 class _Series:
-    """A growable float buffer (amortised, no per-append allocation)."""
+    """A loop timing series in fixed memory, allocated at construction (nothing per append).
 
-    def __init__(self, capacity: int = 8192) -> None:
-        self._a = np.empty(capacity)
+    - The latest `recent` samples, exactly, in a ring (`last`, `since`: the UI's and the benches' windows).
+    - Every sample's count in a log-spaced histogram: `percentile` over the whole run is exact (the ring's
+      samples, `np.percentile`) while the run has no more than `recent` samples, and after that the value at that
+      rank to within `REL_PRECISION` (0.5 %: the centre of a bin 1 % wide, from `LO` 0.1 us to `HI` 100 s; below
+      `LO`, e.g. a simulated clock's 0, the smallest sample; above `HI` the largest). `max` is always exact.
+
+    Sessions of hours kept every sample before (27 MB per series in 8 h at 120 Hz, growing by doubling copies).
+    """
+
+    LO, HI = 1e-7, 100.0  # [s] the histogram's range
+    RATIO = 1.01  # one bin's upper / lower edge
+    REL_PRECISION = RATIO**0.5 - 1  # of a percentile once the run outgrew the ring
+
+    def __init__(self, recent: int = 65536) -> None:
+        if recent < 1:
+            raise ConfigError(f"a timing series keeps at least 1 recent sample, got {recent}")
+        self._ring = np.empty(recent)
+        self._inv_log_ratio = 1.0 / math.log(self.RATIO)
+        self._bins = math.ceil(math.log(self.HI / self.LO) * self._inv_log_ratio)
+        self._hist = np.zeros(self._bins + 2, dtype=np.int64)  # [0]: below LO, [-1]: at or above HI
         self.n = 0
+        self.max = -math.inf
+        self.min = math.inf
 
     def append(self, x: float) -> None:
-        if self.n == len(self._a):
-            self._a = np.concatenate([self._a, np.empty(len(self._a))])
-        self._a[self.n] = x
+        self._ring[self.n % len(self._ring)] = x
         self.n += 1
+        if x > self.max:
+            self.max = x
+        if x < self.min:
+            self.min = x
+        if x >= self.HI or x != x:  # (a NaN: with the largest)
+            i = self._bins + 1
+        elif x < self.LO:
+            i = 0
+        else:
+            i = min(int(math.log(x / self.LO) * self._inv_log_ratio), self._bins - 1) + 1
+        self._hist[i] += 1
 
     @property
-    def values(self) -> NDArray[np.float64]:
-        return self._a[: self.n]
+    def capacity(self) -> int:
+        """How many of the latest samples are kept exactly."""
+        return len(self._ring)
+
+    def last(self, k: int) -> NDArray[np.float64]:
+        """The latest min(k, kept) samples, oldest first (a copy)."""
+        return self.since(max(0, self.n - k))
+
+    def since(self, start: int) -> NDArray[np.float64]:
+        """The samples from the `start`-th (0-based) on, oldest first (a copy); those no longer kept -> ConfigError."""
+        cap = len(self._ring)
+        if start < self.n - cap:
+            raise ConfigError(
+                f"sample {start} is no longer kept: a timing series keeps its latest {cap} (from {self.n - cap} on)"
+            )
+        idx = np.arange(max(start, 0), self.n) % cap
+        return self._ring[idx]
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile of every sample of the run (see the class docstring for its precision); NaN if none."""
+        if self.n == 0:
+            return float("nan")
+        if self.n <= len(self._ring):
+            return float(np.percentile(self._ring[: self.n], q))
+        rank = min(int(q / 100.0 * (self.n - 1)), self.n - 1)  # (0-based, of the sorted samples)
+        i = int(np.searchsorted(np.cumsum(self._hist), rank, side="right"))
+        if i == 0:
+            return self.min
+        if i == self._bins + 1:
+            return self.max
+        centre = self.LO * self.RATIO ** (i - 0.5)
+        return min(max(centre, self.min), self.max)
 
 
 def _pct(x: NDArray[np.float64], q: float) -> float:
@@ -43,21 +105,21 @@ class TimingStats:
         self.skipped_control = 0  # 20 Hz deadlines lost: skipped and not served late (see teleop/loop.py)
 
     def summary(self) -> dict[str, Any]:
-        e, w, g = (s.values * 1e3 for s in (self.period_err, self.work, self.glove_to_cmd))
+        e, w, g = self.period_err, self.work, self.glove_to_cmd
         return {
-            "ticks": self.period_err.n,
+            "ticks": e.n,
             "rate_hz": 1.0 / self.period_s,
-            "period_error_ms_p50": _pct(e, 50),
-            "period_error_ms_p99": _pct(e, 99),
-            "period_error_ms_max": float(e.max()) if len(e) else float("nan"),
+            "period_error_ms_p50": e.percentile(50) * 1e3,
+            "period_error_ms_p99": e.percentile(99) * 1e3,
+            "period_error_ms_max": e.max * 1e3 if e.n else float("nan"),
             "overruns": self.overruns,
             "skipped_deadlines": self.skipped,
             "skipped_control_deadlines": self.skipped_control,
-            "tick_work_ms_p50": _pct(w, 50),
-            "tick_work_ms_p99": _pct(w, 99),
-            "glove_to_command_ms_p50": _pct(g, 50),
-            "glove_to_command_ms_p99": _pct(g, 99),
-            "glove_samples_commanded": self.glove_to_cmd.n,
+            "tick_work_ms_p50": w.percentile(50) * 1e3,
+            "tick_work_ms_p99": w.percentile(99) * 1e3,
+            "glove_to_command_ms_p50": g.percentile(50) * 1e3,
+            "glove_to_command_ms_p99": g.percentile(99) * 1e3,
+            "glove_samples_commanded": g.n,
         }
 
 

@@ -496,3 +496,35 @@ def test_an_unexpected_error_in_a_tick_holds_the_robot_before_it_is_raised() -> 
         loop.run()
     assert len(holds) == 1 and loop.mux.mode is Mode.ESTOP
     assert loop.mux.events[-1].kind == "estop" and "ValueError" in loop.mux.events[-1].detail
+
+
+def test_timing_series_hold_fixed_memory_and_keep_their_percentiles_over_a_long_run() -> None:
+    """Per-tick samples of an 8 h session (3.5 M at 120 Hz) were all kept; now a ring of the latest and a histogram."""
+    from retarget.errors import ConfigError
+    from teleop.timing import TimingStats, _Series
+
+    s = _Series(recent=1000)
+    ring, hist = s._ring, s._hist
+    rng = np.random.default_rng(0)
+    x = rng.lognormal(np.log(1e-3), 0.5, 200_000)  # tick work around 1 ms
+    x[::5000] = 0.0  # (a simulated clock's)
+    for v in x[:1000]:
+        s.append(float(v))
+    assert s.percentile(99) == np.percentile(x[:1000], 99)  # exact while the ring holds the whole run
+    for v in x[1000:]:
+        s.append(float(v))
+    assert s._ring is ring and s._hist is hist and ring.nbytes == 8000 and hist.nbytes < 20_000  # no growth
+    assert s.n == len(x) and s.max == x.max() and s.min == 0.0
+    for q in (50, 99, 99.9):
+        assert abs(s.percentile(q) / np.percentile(x, q) - 1) <= s.REL_PRECISION + 1e-3
+    assert s.percentile(0) == 0.0 and s.percentile(100) == x.max()
+    np.testing.assert_array_equal(s.last(240), x[-240:])
+    np.testing.assert_array_equal(s.since(len(x) - 1000), x[-1000:])
+    with pytest.raises(ConfigError, match="no longer kept"):
+        s.since(len(x) - 1001)
+    stats = TimingStats(1 / 120)
+    sizes = [a.nbytes for a in (stats.work._ring, stats.work._hist)]
+    for _ in range(70_000):
+        stats.work.append(0.002)
+    assert [a.nbytes for a in (stats.work._ring, stats.work._hist)] == sizes
+    assert abs(stats.summary()["tick_work_ms_p99"] / 2.0 - 1) <= stats.work.REL_PRECISION

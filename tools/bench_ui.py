@@ -28,7 +28,7 @@ CHROMIUM_ARGS = [
 
 def timing_window(stats: TimingStats, start: int, overruns0: int) -> dict[str, Any]:
     """Period error p50/p99/max [ms] and overruns of the loop ticks since tick `start`."""
-    e = stats.period_err.values[start:] * 1e3
+    e = stats.period_err.since(start) * 1e3
     return {
         "ticks": len(e),
         "period_error_ms_p50": float(np.percentile(e, 50)),

@@ -411,9 +411,8 @@ class UIState:
         if s is None:
             return None
         n = s.period_err.n
-        err = s.period_err.values[max(0, n - window) : n] * 1e3
-        nw = s.work.n
-        work = s.work.values[max(0, nw - window) : nw] * 1e3
+        err = s.period_err.last(window) * 1e3
+        work = s.work.last(window) * 1e3
         return TimingFigures(
             ticks=n,
             window=len(err),
