@@ -303,9 +303,12 @@ class TeleopLoop:
             sink.arm_command(now, mux.arm_target)
             sink.arm_state(arm)
             self._record_step(now, tr, arm, hand)
-        while self._n_events < len(mux.events):
-            sink.event(mux.events[self._n_events])
-            self._n_events += 1
+        new = mux.n_events - self._n_events
+        if new:  # (the last `new` the mux keeps; it keeps 1024, a tick adds a few)
+            events = mux.events
+            for i in range(max(len(events) - new, 0), len(events)):
+                sink.event(events[i])
+            self._n_events = mux.n_events
 
     def _record_step(self, now: float, tr: Transition, arm: ArmState, hand: HandState) -> None:
         ep = self.episodes

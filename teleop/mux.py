@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -109,6 +110,10 @@ class MuxEvent:
     detail: str = ""
 
 
+#: Events a mux keeps for a look afterwards (`TakeoverMux.events`); the loop hands each to its sink as it comes.
+EVENTS_KEPT = 1024
+
+
 class MuxNotInitialisedError(WhirlError):
     """A tick before `TakeoverMux.initialise`: the mux has no measured state to start its targets from."""
 
@@ -124,7 +129,11 @@ class TakeoverMux:
         self._limiter = HandRateLimiter(c.safety.hand_max_speed_rad_s, 1.0 / c.hand_rate_hz)
         self.mode = Mode.AUTONOMOUS
         self.takeovers = 0
-        self.events: list[MuxEvent] = []
+        #: The latest `EVENTS_KEPT` events (a look afterwards; a sink gets every one of them, from the loop);
+        #: `n_events` counts all. (A list kept every event: a policy that returned a bad action at each 20 Hz step,
+        #: a diverged online learner's, added 20 a second for the rest of the session.)
+        self.events: deque[MuxEvent] = deque(maxlen=EVENTS_KEPT)
+        self.n_events = 0
         self.counters: dict[str, int] = {}
         self._hand_target = np.zeros(16)  # what the hand tracks (through the rate limiter)
         self._T_target = task.T_reset.copy()
@@ -152,6 +161,10 @@ class TakeoverMux:
     def label(self) -> int:
         return 1 if self.mode is Mode.HUMAN else 0
 
+    def _event(self, ev: MuxEvent) -> None:
+        self.events.append(ev)
+        self.n_events += 1
+
     def _count(self, key: str) -> None:
         self.counters[key] = self.counters.get(key, 0) + 1
 
@@ -166,12 +179,12 @@ class TakeoverMux:
             self._hand_target = hand.q.copy()
             self._limiter.reset(hand.q)
             self._rebase_pending = True
-            self.events.append(MuxEvent(now, "takeover", hand.q.copy()))
+            self._event(MuxEvent(now, "takeover", hand.q.copy()))
         elif not engaged and self.mode is Mode.HUMAN:
             self.mode = Mode.AUTONOMOUS
             self.rebase.release()
             self._rebase_pending = False
-            self.events.append(MuxEvent(now, "release"))
+            self._event(MuxEvent(now, "release"))
 
     def hand_tick(self, now: float, sample: GloveSample | None, hand: HandState) -> NDArray[np.float64]:
         """The hand command for this 120 Hz tick (16,) [rad]. `sample` is this tick's new glove sample,
@@ -186,20 +199,20 @@ class TakeoverMux:
             if not fresh:
                 if not self._glove_stale:
                     self._glove_stale = True
-                    self.events.append(MuxEvent(now, "glove_stale"))
+                    self._event(MuxEvent(now, "glove_stale"))
                 self._count("glove_stale_ticks")
             else:
                 assert s is not None
                 if self._glove_stale:
                     self._glove_stale = False
-                    self.events.append(MuxEvent(now, "glove_fresh"))
+                    self._event(MuxEvent(now, "glove_fresh"))
                 if self._rebase_pending:
                     if s is self._rebase_refused:  # (tried: wait for the next sample)
                         pass
                     elif (res := self.rebase.takeover(hand.q, s)).ok:
                         self._rebase_pending = False
                         self._limiter.reset(hand.q)
-                        self.events.append(MuxEvent(now, "rebase", hand.q.copy()))
+                        self._event(MuxEvent(now, "rebase", hand.q.copy()))
                         self._hand_target = res.q
                     else:  # a sample the anchor cannot come from: the hand holds, the next sample tries again
                         self._rebase_refused = s
@@ -239,7 +252,7 @@ class TakeoverMux:
                 self._count("policy_error")
                 self.last_policy_error = f"{type(exc).__name__}: {exc}"
                 if not self._policy_failing:  # (one event per run of errors, not one per 20 Hz tick)
-                    self.events.append(MuxEvent(now, "policy_error", detail=self.last_policy_error[:500]))
+                    self._event(MuxEvent(now, "policy_error", detail=self.last_policy_error[:500]))
                 self._policy_failing = True
             else:
                 self._policy_failing = False
@@ -249,7 +262,7 @@ class TakeoverMux:
                     self._count("policy_no_action")
                 elif isinstance(checked, str):
                     self._count("bad_policy_action")
-                    self.events.append(MuxEvent(now, "bad_policy_action", detail=checked))
+                    self._event(MuxEvent(now, "bad_policy_action", detail=checked))
                 else:
                     policy_action = checked
                     if isinstance(out, PolicyOutput) and out.prior_action is not None:
@@ -307,9 +320,9 @@ class TakeoverMux:
             self._hand_target = hand.q.copy()
         if arm is not None:
             self._T_target = arm.T_base_ee.copy()
-        self.events.append(MuxEvent(now, "estop", None if hand is None else hand.q.copy(), reason))
+        self._event(MuxEvent(now, "estop", None if hand is None else hand.q.copy(), reason))
 
     def clear_estop(self, now: float) -> None:
         if self.mode is Mode.ESTOP:
             self.mode = Mode.AUTONOMOUS
-            self.events.append(MuxEvent(now, "estop_cleared"))
+            self._event(MuxEvent(now, "estop_cleared"))

@@ -528,3 +528,19 @@ def test_timing_series_hold_fixed_memory_and_keep_their_percentiles_over_a_long_
         stats.work.append(0.002)
     assert [a.nbytes for a in (stats.work._ring, stats.work._hist)] == sizes
     assert abs(stats.summary()["tick_work_ms_p99"] / 2.0 - 1) <= stats.work.REL_PRECISION
+
+
+def test_the_mux_keeps_its_latest_events_and_the_sink_gets_every_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A policy that returns a bad action at every 20 Hz step (a diverged learner's) makes an event per step: the
+    mux kept each for the rest of the session (20 a second); now its latest EVENTS_KEPT, the sink has them all."""
+    import teleop.mux
+    from teleop.clock import SimulatedClock
+
+    monkeypatch.setattr(teleop.mux, "EVENTS_KEPT", 10)
+    loop, robot, pedal, sink = make_loop(duration=2.0, clock=SimulatedClock())
+    loop.policy = lambda obs: np.full(22, np.nan)
+    report = loop.run()
+    bad = [e for e in sink.events if e.kind == "bad_policy_action"]
+    assert report.counters["bad_policy_action"] == len(bad) == report.transitions == 40
+    assert loop.mux.n_events == len(sink.events) > 10 and len(loop.mux.events) == 10
+    assert list(loop.mux.events) == sink.events[-10:]
