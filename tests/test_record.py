@@ -481,3 +481,44 @@ def test_replay_serves_every_recorded_message_in_order_and_catches_up_when_far_b
     s = _Stream([{"t": 0.001 * k} for k in range(200)], clock)
     now[0] = 0.1495  # a stalled replay: the oldest due is 150 ms behind
     assert s.next_due() == {"t": 0.149} and s.next_due() is None
+
+
+def test_sessions_info_and_verify_keep_no_message_of_a_long_file(tmp_path) -> None:
+    """`whirl sessions info` and `verify` decoded every message of the file into memory: 600 MB peak for a 10 min
+    session (90 MB file), past a 24 GB machine's memory for an 8 h one. Now one pass that keeps none: their peak
+    is the same for a file 8 times as long (past the size of one chunk, what it holds at a time)."""
+    import tracemalloc
+
+    from teleop.interfaces import HandState
+
+    def write(p: Path, seconds: int) -> None:
+        cfg = RecorderConfig(queue_capacity=1_000_000)
+        with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), cfg) as rec:
+            for k in range(seconds * 120):
+                t = k / 120
+                rec.hand_state(HandState(t, np.full(16, 0.1), np.zeros(16), np.zeros(16)))
+                if k % 6 == 0:
+                    ep, step = divmod(k // 6, 100)
+                    label = step % 2
+                    rec.transition(
+                        Transition(
+                            t, np.zeros(36), np.zeros(22), None, None, label, Mode.HUMAN, False, episode=ep, step=step
+                        )
+                    )
+                if k % 600 == 0:
+                    rec.episode_begin(t, k // 600, "pick_cube")
+                if k % 600 == 599:
+                    rec.episode_end(t, k // 600, Outcome.TIMEOUT, 100)
+
+    peaks = []
+    for seconds in (20, 160):
+        p = tmp_path / f"s{seconds}.mcap"
+        write(p, seconds)
+        tracemalloc.start()
+        d, problems = info(p), verify(p)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert problems == [] and d["streams"][S.HAND_STATE.topic]["messages"] == seconds * 120
+        assert len(d["episodes"]) == seconds // 5 and d["episodes"][-1]["steps"] == 100
+        assert d["episodes"][0]["human_steps"] == 50 and d["duration_s"] == pytest.approx(seconds - 1 / 120)
+    assert peaks[1] < 1.5 * peaks[0] + 200_000, peaks  # (decoding all of them: 8 times as much)

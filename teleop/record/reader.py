@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,21 +125,23 @@ def _nonconforming(topic: str, msg: Any) -> str | None:
     return None
 
 
-def read_session(path: str | Path, topics: Iterable[str] | None = None) -> Session:
+def decoded_messages(
+    path: str | Path, report: ScanReport, records: Records, topics: Iterable[str] | None = None
+) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """(topic, log time [ns], message) of each message in file order, decoded and checked against its schema (one
+    that is not is left out, and so is one of a topic not in `topics`; None: every topic); problems go into `report`.
+    Nothing is kept: a pass over a long session in fixed memory (`whirl sessions info`, `verify`)."""
     path = Path(path)
     want = None if topics is None else set(topics)
-    report, rec = ScanReport(path), Records()
-    messages: dict[str, list[dict[str, Any]]] = {}
-    log_times: dict[str, list[int]] = {}
     checked = 0
-    for m in scan(path, report, rec):
-        ch = rec.channels.get(m.channel_id)
+    for m in scan(path, report, records):
+        ch = records.channels.get(m.channel_id)
         if ch is None:
             report.problems.append(f"message on unknown channel {m.channel_id}")
             continue
-        if len(rec.channels) != checked:
-            _check_versions(rec, path)
-            checked = len(rec.channels)
+        if len(records.channels) != checked:
+            _check_versions(records, path)
+            checked = len(records.channels)
         if want is not None and ch.topic not in want:
             continue
         try:
@@ -150,32 +152,64 @@ def read_session(path: str | Path, topics: Iterable[str] | None = None) -> Sessi
         if (why := _nonconforming(ch.topic, msg)) is not None:
             report.problems.append(f"message on {ch.topic} left out: {why} (schema {S.STREAMS[ch.topic].schema_name})")
             continue
-        messages.setdefault(ch.topic, []).append(msg)
-        log_times.setdefault(ch.topic, []).append(m.log_time)
-    meta = next((dict(md.metadata) for md in rec.metadata if md.name == "whirl.session"), {})
-    s = Session(path, meta, report, messages, log_times)
+        yield ch.topic, m.log_time, msg
+
+
+def session_record(records: Records) -> dict[str, str]:
+    """The file's `whirl.session` metadata ({} where it has none)."""
+    return next((dict(md.metadata) for md in records.metadata if md.name == "whirl.session"), {})
+
+
+def read_session(path: str | Path, topics: Iterable[str] | None = None) -> Session:
+    path = Path(path)
+    report, rec = ScanReport(path), Records()
+    messages: dict[str, list[dict[str, Any]]] = {}
+    log_times: dict[str, list[int]] = {}
+    for topic, log_time, msg in decoded_messages(path, report, rec, topics):
+        messages.setdefault(topic, []).append(msg)
+        log_times.setdefault(topic, []).append(log_time)
+    s = Session(path, session_record(rec), report, messages, log_times)
     s.episodes = _episodes(s)
     return s
 
 
+class EpisodeTally:
+    """The episodes of a session from its episode, transition and event messages as they come (file order)."""
+
+    TOPICS = (S.EPISODE.topic, S.TRANSITION.topic, S.EVENT.topic)
+
+    def __init__(self) -> None:
+        self._eps: dict[int, Episode] = {}
+        self._takeover_times: list[float] = []
+
+    def add(self, topic: str, m: dict[str, Any]) -> None:
+        if topic == S.EPISODE.topic:
+            e = self._eps.setdefault(m["episode"], Episode(m["episode"]))
+            if m["kind"] == "begin":
+                e.task, e.t_begin = m.get("task", ""), m["t"]
+            else:
+                e.t_end, e.outcome, e.steps = m["t"], m.get("outcome"), m.get("steps", 0)
+        elif topic == S.TRANSITION.topic:
+            e = self._eps.setdefault(m["episode"], Episode(m["episode"]))
+            e.human_steps += m["label"]
+            if e.outcome is None:  # (an episode whose end is recorded has its steps from there)
+                e.steps = max(e.steps, m["step"] + 1)
+        elif topic == S.EVENT.topic and m["kind"] == "takeover":
+            self._takeover_times.append(m["t"])
+
+    def episodes(self) -> list[Episode]:
+        for e in self._eps.values():
+            end = e.t_end if e.outcome is not None else float("inf")
+            e.takeovers = sum(1 for t in self._takeover_times if e.t_begin <= t <= end)
+        return [self._eps[k] for k in sorted(self._eps)]
+
+
 def _episodes(s: Session) -> list[Episode]:
-    eps: dict[int, Episode] = {}
-    for m in s.messages.get(S.EPISODE.topic, []):
-        e = eps.setdefault(m["episode"], Episode(m["episode"]))
-        if m["kind"] == "begin":
-            e.task, e.t_begin = m.get("task", ""), m["t"]
-        else:
-            e.t_end, e.outcome, e.steps = m["t"], m.get("outcome"), m.get("steps", 0)
-    for tr in s.messages.get(S.TRANSITION.topic, []):
-        e = eps.setdefault(tr["episode"], Episode(tr["episode"]))
-        e.human_steps += tr["label"]
-        if e.outcome is None:
-            e.steps = max(e.steps, tr["step"] + 1)
-    takeover_times = [ev["t"] for ev in s.messages.get(S.EVENT.topic, []) if ev["kind"] == "takeover"]
-    for e in eps.values():
-        end = e.t_end if e.outcome is not None else float("inf")
-        e.takeovers = sum(1 for t in takeover_times if e.t_begin <= t <= end)
-    return [eps[k] for k in sorted(eps)]
+    tally = EpisodeTally()
+    for topic in (S.EPISODE.topic, S.TRANSITION.topic, S.EVENT.topic):  # (ends first: their steps stand)
+        for m in s.messages.get(topic, []):
+            tally.add(topic, m)
+    return tally.episodes()
 
 
 @dataclass(frozen=True)

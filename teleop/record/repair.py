@@ -12,7 +12,7 @@ from mcap.writer import CompressionType, Writer
 from retarget.atomic import check_output_file
 from retarget.errors import WhirlError
 from teleop.record import schema as S
-from teleop.record.reader import finite_values, read_session
+from teleop.record.reader import EpisodeTally, decoded_messages, finite_values, session_record
 from teleop.record.scan import Records, ScanReport, scan
 
 
@@ -84,27 +84,44 @@ def _copy_records(path: Path, output: Path, rep: RecoverReport, scan_rep: ScanRe
 
 
 def info(path: str | Path) -> dict[str, Any]:
-    s = read_session(path)
+    """What a session file holds, in one pass that keeps no message (a long session's file is gigabytes)."""
+    path = Path(path)
+    report, rec = ScanReport(path), Records()
+    spans: dict[str, list[int]] = {}  # per topic: messages, first and last log time [ns]
+    tally = EpisodeTally()
+    dropped: dict[str, int] = {}
+    takeovers = non_finite = 0
+    bad_readings = {"arm": 0, "hand": 0}  # (the loop's robot readings with a NaN or inf, each held on the last good)
+    for topic, log_time, m in decoded_messages(path, report, rec):
+        span = spans.get(topic)
+        if span is None:
+            spans[topic] = [1, log_time, log_time]
+        else:
+            span[0] += 1
+            span[1], span[2] = min(span[1], log_time), max(span[2], log_time)
+        if topic in EpisodeTally.TOPICS:
+            tally.add(topic, m)
+        if topic == S.RECORDER.topic:
+            dropped = m["dropped"]
+        elif topic == S.EVENT.topic:
+            takeovers += m["kind"] == "takeover"
+            if m["kind"] == "bad_reading":
+                for part in bad_readings:
+                    bad_readings[part] += f"{part}:" in (m.get("detail") or "")
+        elif topic == S.TRANSITION.topic:  # (JSON null is NaN)
+            non_finite += not finite_values(m["obs"], m["action"], m["reward"])
     streams = {}
-    for topic, times in sorted(s.log_times.items()):
-        span = (times[-1] - times[0]) / 1e9 if len(times) > 1 else 0.0
-        streams[topic] = {"messages": len(times), "rate_hz": (len(times) - 1) / span if span > 0 else 0.0}
-    stats = s.messages.get(S.RECORDER.topic, [])
-    dropped = stats[-1]["dropped"] if stats else {}
-    events = s.messages.get(S.EVENT.topic, [])
-    takeovers = sum(1 for ev in events if ev["kind"] == "takeover")
-    bad_readings = {
-        part: sum(1 for ev in events if ev["kind"] == "bad_reading" and f"{part}:" in (ev.get("detail") or ""))
-        for part in ("arm", "hand")
-    }  # (the loop's robot readings with a NaN or inf, each held through on the last good one)
-    steps = s.messages.get(S.TRANSITION.topic, [])
-    non_finite = sum(not finite_values(tr["obs"], tr["action"], tr["reward"]) for tr in steps)  # (JSON null is NaN)
+    for topic, (n, first, last) in sorted(spans.items()):
+        span_s = (last - first) / 1e9
+        streams[topic] = {"messages": n, "rate_hz": (n - 1) / span_s if span_s > 0 else 0.0}
+    meta = session_record(rec)
+    times = [t for _, first, last in spans.values() for t in (first, last)]
     return {
-        "path": str(s.path),
-        "complete": s.report.complete,
-        "problems": s.report.problems,
-        "duration_s": s.duration_s,
-        "metadata": {k: s.metadata[k] for k in ("task", "robot", "software_version", "started_at") if k in s.metadata},
+        "path": str(path),
+        "complete": report.complete,
+        "problems": report.problems,
+        "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
+        "metadata": {k: meta[k] for k in ("task", "robot", "software_version", "started_at") if k in meta},
         "streams": streams,
         "episodes": [
             {
@@ -115,7 +132,7 @@ def info(path: str | Path) -> dict[str, Any]:
                 "takeovers": e.takeovers,
                 "intervention_fraction": e.human_steps / e.steps if e.steps else 0.0,
             }
-            for e in s.episodes
+            for e in tally.episodes()
         ],
         "takeovers": takeovers,
         "dropped": dropped,
@@ -151,14 +168,19 @@ def format_info(d: dict[str, Any]) -> str:
 
 
 def verify(path: str | Path) -> list[str]:
-    """What is wrong with the file (empty list: nothing)."""
-    s = read_session(path)
-    problems = list(s.report.problems)
-    if not s.metadata:
+    """What is wrong with the file (empty list: nothing), in one pass that keeps no message."""
+    path = Path(path)
+    report, rec = ScanReport(path), Records()
+    seen: set[str] = set()
+    for topic, _, _ in decoded_messages(path, report, rec):
+        seen.add(topic)
+    problems = list(report.problems)
+    meta = session_record(rec)
+    if not meta:
         problems.append("no whirl.session metadata record")
-    elif s.metadata.get("format") != S.FORMAT:
-        problems.append(f"metadata format is {s.metadata.get('format')!r}, expected {S.FORMAT!r}")
+    elif meta.get("format") != S.FORMAT:
+        problems.append(f"metadata format is {meta.get('format')!r}, expected {S.FORMAT!r}")
     for topic in (S.TRANSITION.topic, S.EPISODE.topic):
-        if topic not in s.messages:
+        if topic not in seen:
             problems.append(f"no {topic} messages")
     return problems
