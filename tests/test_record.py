@@ -522,3 +522,24 @@ def test_sessions_info_and_verify_keep_no_message_of_a_long_file(tmp_path) -> No
         assert len(d["episodes"]) == seconds // 5 and d["episodes"][-1]["steps"] == 100
         assert d["episodes"][0]["human_steps"] == 50 and d["duration_s"] == pytest.approx(seconds - 1 / 120)
     assert peaks[1] < 1.5 * peaks[0] + 200_000, peaks  # (decoding all of them: 8 times as much)
+
+
+def test_session_metadata_reads_the_file_up_to_its_first_message(tmp_path, monkeypatch) -> None:
+    """The metadata record precedes every message: a long file was decompressed whole to read it (`whirl train`
+    asks it of every session file)."""
+    import teleop.record.scan as scan_module
+    from teleop.interfaces import HandState
+    from teleop.record.reader import session_metadata
+
+    p = tmp_path / "long.mcap"
+    cfg = RecorderConfig(queue_capacity=100_000, chunk_size=4096)
+    with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), cfg) as rec:
+        for k in range(3000):
+            rec.hand_state(HandState(k / 120, np.full(16, 0.1), np.zeros(16), np.zeros(16)))
+    chunks = []
+    parse = scan_module._chunk_records
+    monkeypatch.setattr(scan_module, "_chunk_records", lambda body: chunks.append(1) or parse(body))
+    assert session_metadata(p)["task"] == "pick_cube"
+    assert len(chunks) == 1
+    chunks.clear()
+    assert read_session(p, topics=()).metadata["task"] == "pick_cube" and len(chunks) > 20  # (the whole file)

@@ -237,8 +237,19 @@ class TransitionBatch:
 
 
 def session_metadata(path: str | Path) -> dict[str, str]:
-    """The `whirl.session` metadata record of a session file ({} when it has none)."""
-    return read_session(path, topics=()).metadata
+    """The `whirl.session` metadata record of a session file ({} when it has none). The recorder writes it before
+    any message: the file is read up to the first one (the whole file was read: 3 s for a 10 min session, minutes
+    for a day's, per file that `whirl train` or `whirl teleop --replay` asks)."""
+    path = Path(path)
+    report, rec = ScanReport(path), Records()
+    messages = scan(path, report, rec)
+    try:
+        for _ in messages:
+            if session_record(rec):
+                break
+    finally:
+        messages.close()  # (the file and its map)
+    return session_record(rec)
 
 
 def session_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import mmap
 import struct
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -82,7 +82,9 @@ def _chunk_records(body: bytes) -> list[object]:
     return list(breakup_chunk(chunk, validate_crc=True))
 
 
-def scan(path: str | Path, report: ScanReport | None = None, records: Records | None = None) -> Iterator[Message]:
+def scan(
+    path: str | Path, report: ScanReport | None = None, records: Records | None = None
+) -> Generator[Message, None, None]:
     """Messages in file order. Schemas, channels and metadata go into `records` as they are met;
     problems into `report`."""
     path = Path(path)
