@@ -3,6 +3,7 @@ and the reader's transitions against a hand-built session."""
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -543,3 +544,27 @@ def test_session_metadata_reads_the_file_up_to_its_first_message(tmp_path, monke
     assert len(chunks) == 1
     chunks.clear()
     assert read_session(p, topics=()).metadata["task"] == "pick_cube" and len(chunks) > 20  # (the whole file)
+
+
+def test_a_scan_hands_back_the_pages_it_has_read(tmp_path, monkeypatch) -> None:
+    """The file's map kept every page the scan had read resident: a long session's whole file counted in the
+    reader's RSS (`whirl sessions verify` of an 8 h session: gigabytes). Now each `RELEASE_BYTES` read is let go."""
+    import mmap
+
+    import teleop.record.scan as scan_module
+    from teleop.interfaces import HandState
+
+    p = tmp_path / "long.mcap"
+    cfg = RecorderConfig(queue_capacity=100_000, chunk_size=4096)
+    with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), cfg) as rec:
+        for k in range(3000):
+            rec.hand_state(HandState(k / 120, np.full(16, 0.1), np.zeros(16), np.zeros(16)))
+    released: list[tuple[int, int]] = []
+    release = scan_module._release
+    monkeypatch.setattr(scan_module, "RELEASE_BYTES", 4 * mmap.PAGESIZE)
+    monkeypatch.setattr(scan_module, "_release", lambda mm, a, b: released.append((a, b)) or release(mm, a, b))
+    assert info(p)["streams"][S.HAND_STATE.topic]["messages"] == 3000
+    size = p.stat().st_size
+    assert released[0][0] == 0 and all(b == c for (_, b), (c, _) in itertools.pairwise(released))
+    assert all(a % mmap.PAGESIZE == 0 == b % mmap.PAGESIZE for a, b in released)
+    assert released[-1][1] > size - 4 * mmap.PAGESIZE - 4096  # (all but the last window: held at most that much)

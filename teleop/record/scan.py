@@ -26,6 +26,15 @@ from retarget.errors import WhirlError
 MAGIC = b"\x89MCAP0\r\n"
 _KNOWN = {int(o) for o in Opcode}
 _U64 = struct.Struct("<Q")
+#: The scan hands the pages of what it has read back every this many bytes: a file's map would otherwise keep the
+#: whole file resident in the reader (4 GB of an 8 h session's, counted in its RSS, for `whirl sessions verify`).
+RELEASE_BYTES = 32 << 20
+
+
+def _release(mm: mmap.mmap, start: int, end: int) -> None:
+    """Drop the map's pages of bytes [start, end) (page-aligned; the page cache keeps them for a next read)."""
+    if hasattr(mm, "madvise") and hasattr(mmap, "MADV_DONTNEED") and end > start:
+        mm.madvise(mmap.MADV_DONTNEED, start, end - start)
 
 
 class SessionFileError(WhirlError):
@@ -109,7 +118,12 @@ def scan(
 
 def _walk(mm: mmap.mmap, size: int, rep: ScanReport, rec: Records) -> Iterator[Message]:
     pos = len(MAGIC)
+    released = 0  # the map's pages before this offset are handed back (`RELEASE_BYTES`)
     while pos < size:
+        if pos - released >= RELEASE_BYTES:
+            upto = pos - pos % mmap.PAGESIZE
+            _release(mm, released, upto)
+            released = upto
         if pos + 9 > size:
             rep.truncated_at = pos
             rep.problems.append(f"file ends inside a record header at byte {pos}")
