@@ -3,6 +3,7 @@ and the reader's transitions against a hand-built session."""
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -502,3 +503,89 @@ def test_a_file_that_cannot_close_is_the_recorders_error_not_a_thread_traceback(
     with pytest.raises(RecordingError, match=r"stopped writing .*s\.mcap: OSError: \[Errno 28\] No space left"):
         rec.stop()
     assert "Exception in thread" not in capsys.readouterr().err
+
+
+def test_sessions_info_and_verify_keep_no_message_of_a_long_file(tmp_path) -> None:
+    """`whirl sessions info` and `verify` decoded every message of the file into memory: 600 MB peak for a 10 min
+    session (90 MB file), past a 24 GB machine's memory for an 8 h one. Now one pass that keeps none: their peak
+    is the same for a file 8 times as long (past the size of one chunk, what it holds at a time)."""
+    import tracemalloc
+
+    from teleop.interfaces import HandState
+
+    def write(p: Path, seconds: int) -> None:
+        cfg = RecorderConfig(queue_capacity=1_000_000)
+        with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), cfg) as rec:
+            for k in range(seconds * 120):
+                t = k / 120
+                rec.hand_state(HandState(t, np.full(16, 0.1), np.zeros(16), np.zeros(16)))
+                if k % 6 == 0:
+                    ep, step = divmod(k // 6, 100)
+                    label = step % 2
+                    rec.transition(
+                        Transition(
+                            t, np.zeros(36), np.zeros(22), None, None, label, Mode.HUMAN, False, episode=ep, step=step
+                        )
+                    )
+                if k % 600 == 0:
+                    rec.episode_begin(t, k // 600, "pick_cube")
+                if k % 600 == 599:
+                    rec.episode_end(t, k // 600, Outcome.TIMEOUT, 100)
+
+    peaks = []
+    for seconds in (20, 160):
+        p = tmp_path / f"s{seconds}.mcap"
+        write(p, seconds)
+        tracemalloc.start()
+        d, problems = info(p), verify(p)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert problems == [] and d["streams"][S.HAND_STATE.topic]["messages"] == seconds * 120
+        assert len(d["episodes"]) == seconds // 5 and d["episodes"][-1]["steps"] == 100
+        assert d["episodes"][0]["human_steps"] == 50 and d["duration_s"] == pytest.approx(seconds - 1 / 120)
+    assert peaks[1] < 1.5 * peaks[0] + 200_000, peaks  # (decoding all of them: 8 times as much)
+
+
+def test_session_metadata_reads_the_file_up_to_its_first_message(tmp_path, monkeypatch) -> None:
+    """The metadata record precedes every message: a long file was decompressed whole to read it (`whirl train`
+    asks it of every session file)."""
+    import teleop.record.scan as scan_module
+    from teleop.interfaces import HandState
+    from teleop.record.reader import session_metadata
+
+    p = tmp_path / "long.mcap"
+    cfg = RecorderConfig(queue_capacity=100_000, chunk_size=4096)
+    with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), cfg) as rec:
+        for k in range(3000):
+            rec.hand_state(HandState(k / 120, np.full(16, 0.1), np.zeros(16), np.zeros(16)))
+    chunks = []
+    parse = scan_module._chunk_records
+    monkeypatch.setattr(scan_module, "_chunk_records", lambda body: chunks.append(1) or parse(body))
+    assert session_metadata(p)["task"] == "pick_cube"
+    assert len(chunks) == 1
+    chunks.clear()
+    assert read_session(p, topics=()).metadata["task"] == "pick_cube" and len(chunks) > 20  # (the whole file)
+
+
+def test_a_scan_hands_back_the_pages_it_has_read(tmp_path, monkeypatch) -> None:
+    """The file's map kept every page the scan had read resident: a long session's whole file counted in the
+    reader's RSS (`whirl sessions verify` of an 8 h session: gigabytes). Now each `RELEASE_BYTES` read is let go."""
+    import mmap
+
+    import teleop.record.scan as scan_module
+    from teleop.interfaces import HandState
+
+    p = tmp_path / "long.mcap"
+    cfg = RecorderConfig(queue_capacity=100_000, chunk_size=4096)
+    with SessionRecorder(p, SessionMetadata(task="pick_cube", robot="sim"), cfg) as rec:
+        for k in range(3000):
+            rec.hand_state(HandState(k / 120, np.full(16, 0.1), np.zeros(16), np.zeros(16)))
+    released: list[tuple[int, int]] = []
+    release = scan_module._release
+    monkeypatch.setattr(scan_module, "RELEASE_BYTES", 4 * mmap.PAGESIZE)
+    monkeypatch.setattr(scan_module, "_release", lambda mm, a, b: released.append((a, b)) or release(mm, a, b))
+    assert info(p)["streams"][S.HAND_STATE.topic]["messages"] == 3000
+    size = p.stat().st_size
+    assert released[0][0] == 0 and all(b == c for (_, b), (c, _) in itertools.pairwise(released))
+    assert all(a % mmap.PAGESIZE == 0 == b % mmap.PAGESIZE for a, b in released)
+    assert released[-1][1] > size - 4 * mmap.PAGESIZE - 4096  # (all but the last window: held at most that much)
