@@ -16,7 +16,8 @@ frame replaced before `read()` took it as ``dropped["unread"]``, a malformed mes
 ``dropped["bad_message"]``. A policy that needs the images holds its last safe command meanwhile.
 
 Watchdog (`RealSenseConfig.watchdog_s`: `watchdog_frames` frame periods, 30 by default = 1 s at 30 Hz, never
-under 0.25 s): no frame for that long makes the stream stale (`stats.stale` counts the episodes,
+under 0.25 s; a capture process's first frame may take `connect_timeout_s`): no frame for that long makes the
+stream stale (`stats.stale` counts the episodes,
 `stats.stale_since` is the time of the last frame until the next one arrives). The child says it is alive
 while it has no frame to send (a heartbeat every quarter of the watchdog time, also while it waits for a
 re-plugged device); a capture process that sent nothing at all for the watchdog time (stopped, or stuck in an
@@ -295,12 +296,14 @@ class RealSenseCamera(Camera):
         """Handle the capture process's messages until its stdout ends (-> 0.0) or the watchdog finds it hung
         (-> the seconds it was silent). Marks the stream stale when no frame came for `watchdog_s`."""
         window = self.config.watchdog_s
+        first = max(window, self.config.connect_timeout_s)  # (a start's first frame: the SDK may take seconds)
         heard = frame_at = time.monotonic()  # (its ready message)
+        framed = False  # a frame came from this process
         recovering = False  # between its "stall" and "restart": an SDK restart may take up to connect_timeout_s
         while True:
             hang_at = heard + (self.config.connect_timeout_s if recovering else window)
             with self._lock:
-                stale_at = frame_at + window if self._stats.stale_since is None else math.inf
+                stale_at = frame_at + (window if framed else first) if self._stats.stale_since is None else math.inf
             try:
                 msg = messages.next(min(hang_at, stale_at))
             except (EOFError, OSError):
@@ -318,7 +321,7 @@ class RealSenseCamera(Camera):
             heard = now
             event = self._handle(msg)
             if event == "frame":
-                frame_at = now
+                frame_at, framed = now, True
             elif event in ("stall", "restart"):
                 recovering = event == "stall"
 

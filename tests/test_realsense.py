@@ -424,3 +424,13 @@ def test_a_stale_stream_is_reported_while_the_capture_process_recovers_it() -> N
         stats = cam.stats
     assert stats.stale == 1 and stats.stale_since is None  # fresh again with the restarted pipeline
     assert stats.hangs == 0 and stats.worker_exits == 0 and stats.restarts == 1
+
+
+def test_a_first_frame_slower_than_the_watchdog_is_not_a_stale_stream() -> None:
+    """A start's first frame may take the SDK seconds: it was counted stale after the watchdog's 0.4 s."""
+    cfg = RealSenseConfig(name="wrist", watchdog_frames=12, stall_timeout_s=3.0, connect_timeout_s=5.0)
+    with RealSenseCamera(cfg, sdk=_emu(latency_s=1.0)) as cam:  # (every frame 1 s after its exposure)
+        assert cam.wait_frame(10.0) is not None
+        time.sleep(0.3)
+        stats = cam.stats
+    assert stats.stale == 0 and stats.hangs == 0 and stats.restarts == 0
