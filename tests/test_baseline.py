@@ -186,6 +186,7 @@ def test_record_comparison_gives_current_over_baseline() -> None:
          "'loop_with_tabs' is NoneType, not dict"),
         ("record", "tools.bench_record", "run",
          '{"loop_without_recording": {}, "loop_with_recording": "x", "kills": {}}', "'loop_with_recording' is str"),
+        ("loop", "tools.teleop_run", "bench_loop", '{"loop": {}, "settings": "x"}', "'settings' is str, not dict"),
     ],
 )  # fmt: skip
 def test_a_damaged_baseline_is_refused_before_the_bench_runs(

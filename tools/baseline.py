@@ -58,7 +58,9 @@ def read_baseline(
     missing = [k for k in keys if not isinstance(raw, dict) or k not in raw]
     if missing:
         raise WhirlError(f"{path} is not a `whirl bench {bench}` result (no {', '.join(map(repr, missing))}); {again}")
-    kinds = keys if isinstance(keys, Mapping) else {}
+    kinds = dict(keys) if isinstance(keys, Mapping) else {}
+    if "settings" in raw:  # (absent: a result from before they were recorded)
+        kinds["settings"] = dict
     damaged = [f"{k!r} is {type(raw[k]).__name__}, not {t.__name__}" for k, t in kinds.items() if type(raw[k]) is not t]
     if damaged:
         raise WhirlError(f"{path} is a damaged `whirl bench {bench}` result ({'; '.join(damaged)}); {again}")
