@@ -58,9 +58,6 @@ def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
         ) from e
 
 
-__all__ = ["load_torch", "save_torch", "write_atomic", "write_text_atomic"]
-
-
 def trim_metrics(path: Path, step: int) -> None:
     """Keep the metric lines a run resumed at `step` has behind it: complete lines of steps <= `step`. A crash
     can leave a half-written last line, and lines past the last checkpoint whose updates the resume repeats."""
@@ -75,3 +72,6 @@ def trim_metrics(path: Path, step: int) -> None:
         if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
             kept.append(line + "\n")
     write_text_atomic(path, "".join(kept))
+
+
+__all__ = ["load_torch", "save_torch", "trim_metrics", "write_atomic", "write_text_atomic"]

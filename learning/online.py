@@ -330,8 +330,7 @@ class OnlineLearner(LoopSink):
 
     def _write_metrics(self) -> None:
         """The last update's figures at the run's update count: a line of metrics.jsonl and TensorBoard scalars."""
-        rate = self.updates / (time.perf_counter() - self._t0)
-        row = {"updates_per_s": rate, **self.last_metrics}
+        row = self.figures()
         self._log.write(json.dumps({"step": self.agent.updates, "online": True, **row}) + "\n")
         self._log.flush()
         self._tb.add(self.agent.updates, row)

@@ -208,10 +208,9 @@ def run_teleop(config: TeleopRunConfig, sink: LoopSink | None = None) -> LoopRep
             },
             learner=learner.figures(),
         )
-        if learner.error is not None:  # (the loop ran on with the last weights handed over; the run is not whole)
-            report = replace(report, stopped_by=f"error: {learner.failure_text()} (the loop: {report.stopped_by})")
-        elif unsaved:
-            report = replace(report, stopped_by=f"error: {unsaved} (the loop: {report.stopped_by})")
+        failed = learner.failure_text() or unsaved  # (the loop ran on with the last weights handed over)
+        if failed:
+            report = replace(report, stopped_by=f"error: {failed} (the loop: {report.stopped_by})")
     if getattr(policy, "frames", None) is not None:  # a policy that sees cameras: the steps it had no frame
         report = replace(report, counters=report.counters | {"steps_without_image": policy.steps_without_image})  # type: ignore[attr-defined]
     if config.record is not None:

@@ -51,6 +51,20 @@ def _load(paths: list[str], outcomes: tuple[str, ...] | None = None, warned: set
     return batch
 
 
+def _recorded_as_demonstrations(metadata: Iterable[dict[str, Any]]) -> bool:
+    """Every one of these sessions' metadata is a `whirl demos` recording's (none given: False)."""
+    kinds = [m.get("kind") for m in metadata]
+    return bool(kinds) and all(k == "demonstration" for k in kinds)
+
+
+def _kept_outcomes(demo_outcomes: str, recorded_as_demonstrations: bool) -> tuple[str, ...] | None:
+    """The outcomes of the demonstration episodes fit (None: every episode), by `DEMO_OUTCOMES` ("auto": the
+    successes of `whirl demos` recordings)."""
+    if demo_outcomes == "auto":
+        return ("success",) if recorded_as_demonstrations else None
+    return ("success",) if demo_outcomes == "success" else None
+
+
 def _note_unsuccessful(demos: TransitionBatch) -> None:
     """A note where demonstrations not recorded as such (`whirl demos`) hold episodes that did not end in success:
     they are all fit (a person's sessions may have no outcome marked), which a user should know."""
@@ -148,8 +162,7 @@ def train_prior(
         cfg, images=ImageConfig(cameras=tuple(cameras)), hide=tuple(hide),
         steps=cfg.steps if steps is None else steps, chunk=cfg.chunk if chunk is None else chunk,
     )  # fmt: skip
-    marked = bool(meta) and all(m.get("kind") == "demonstration" for m in meta.values())
-    kept = {"success": ("success",), "all": None}.get(demo_outcomes, ("success",) if marked else None)
+    kept = _kept_outcomes(demo_outcomes, _recorded_as_demonstrations(meta.values()))
     batch = _load(sessions, kept)
     if demo_outcomes == "auto" and kept is None:
         _note_unsuccessful(batch)
@@ -273,23 +286,19 @@ def train(
     )  # fmt: skip
     if held is not None:
         config = dataclasses.replace(config, images=_run_images(run, config.images))
-    only_successes: tuple[str, ...] | None = None
     meta = {f.resolve(): m for f, m in _metadata(sessions).items()}  # (each file's metadata read once)
     if not meta:
         raise InvalidInputError(f"no session files (*.mcap) in {sessions}")
     session_list = [str(f) for f in meta]  # (absolute: the run is read from other folders, `whirl teleop --learn`)
     demo_meta = {f.resolve(): m for f, m in _metadata(demos).items()} if demos else {}
     demo_list = [str(f) for f in demo_meta] if demos else None
-    if demo_meta and all(m.get("kind") == "demonstration" for m in demo_meta.values()):
-        only_successes = ("success",)  # (`whirl demos` recordings keep their successes, however they are given)
-    if not demos:
-        marked = [f for f in session_list if meta[Path(f)].get("kind") == "demonstration"]
-        if marked:
-            demo_list = marked
-            session_list = [f for f in session_list if f not in marked] or marked
-            only_successes = ("success",)
+    marked = [] if demos else [f for f in session_list if _recorded_as_demonstrations([meta[Path(f)]])]
+    if marked:
+        demo_list = marked
+        session_list = [f for f in session_list if f not in marked] or marked
+    # (`whirl demos` recordings keep their successes, however they are given)
+    only_successes = _kept_outcomes(demo_outcomes, bool(marked) or _recorded_as_demonstrations(demo_meta.values()))
     if demo_outcomes != "auto":
-        only_successes = ("success",) if demo_outcomes == "success" else None
         demo_list = demo_list or session_list
     task = _sessions_task(meta | demo_meta)
     prior_cfg = _task_objects(task, config.prior)
@@ -302,8 +311,8 @@ def train(
     warned: set[str] = set()
     data = _load(session_list, warned=warned)
     demo_batch = _load(demo_list, only_successes, warned) if demo_list else data
-    if demo_list is None:  # none told apart: the episodes the operator drove throughout, where there are some
-        thru = operated_throughout(data)
+    thru = operated_throughout(data) if demo_list is None else None  # (none told apart: by who drove each episode)
+    if thru is not None:  # the episodes the operator drove throughout, where there are some
         demo_batch = data if thru.all() or not thru.any() else batch_rows(data, thru)
     if demo_outcomes == "auto" and only_successes is None:
         _note_unsuccessful(demo_batch)
@@ -359,8 +368,8 @@ def train(
     # demonstrations apart from the sessions (given, or recorded as such beside others): each to its buffers; sessions
     # recorded as demonstrations alone: those kept of them; else (none told apart) the episodes the operator drove
     # throughout are the demonstrations, and those a policy drove in part are HIL data (their takeovers by label)
-    if demo_list is None:
-        replay.add_transitions(data, demo=operated_throughout(data), prior=prior, carry=carry, images=data_images)
+    if thru is not None:
+        replay.add_transitions(data, demo=thru, prior=prior, carry=carry, images=data_images)
     else:
         replay.add_transitions(demo_batch, demo=True, prior=prior, carry=carry, images=demo_images)
         if demo_list is not None and set(demo_list) != set(session_list):
