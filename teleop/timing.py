@@ -90,7 +90,8 @@ class _Series:
         return min(max(centre, self.min), self.max)
 
 
-def _pct(x: NDArray[np.float64], q: float) -> float:
+def percentile(x: NDArray[np.float64], q: float) -> float:
+    """The q-th percentile of `x`; NaN where it is empty."""
     return float(np.percentile(x, q)) if len(x) else float("nan")
 
 
@@ -145,8 +146,8 @@ def bare_pacing(duration_s: float, rate_hz: float = 120.0, spin_s: float = 0.000
     e = err * 1e3
     return {
         "ticks": n,
-        "period_error_ms_p50": _pct(e, 50),
-        "period_error_ms_p99": _pct(e, 99),
+        "period_error_ms_p50": percentile(e, 50),
+        "period_error_ms_p99": percentile(e, 99),
         "period_error_ms_max": float(e.max()),
         "late_over_2ms": int((e > 2.0).sum()),
     }

@@ -32,7 +32,7 @@ from teleop.episode import Outcome
 from teleop.interfaces import ArmState, HandState, PedalState
 from teleop.mux import Mode, MuxEvent, Transition
 from teleop.sink import LoopSink
-from teleop.timing import TimingStats
+from teleop.timing import TimingStats, percentile
 
 
 class EpisodeCommand(enum.Enum):
@@ -294,10 +294,6 @@ class UISink(LoopSink):
         )
 
 
-def _pct(x: NDArray[np.float64], q: float) -> float:
-    return float(np.percentile(x, q)) if len(x) else float("nan")
-
-
 class UIState:
     """Everything the UI and the loop exchange: `sink` (loop -> UI) and the requests (UI -> loop)."""
 
@@ -416,10 +412,10 @@ class UIState:
         return TimingFigures(
             ticks=n,
             window=len(err),
-            period_error_ms_p50=_pct(err, 50),
-            period_error_ms_p99=_pct(err, 99),
+            period_error_ms_p50=percentile(err, 50),
+            period_error_ms_p99=percentile(err, 99),
             period_error_ms_max=float(err.max()) if len(err) else float("nan"),
-            tick_work_ms_p99=_pct(work, 99),
+            tick_work_ms_p99=percentile(work, 99),
             overruns=s.overruns,
             skipped_deadlines=s.skipped,
             skipped_control_deadlines=s.skipped_control,
