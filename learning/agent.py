@@ -50,7 +50,7 @@ from learning.networks import (
 )
 from learning.prior import BehaviourPrior, check_vector
 from learning.replay import Batch
-from learning.synergy import SynergyBasis
+from learning.synergy import SynergyBasis, components_shape_ok
 from retarget.errors import CheckpointError, ConfigError, InvalidInputError
 
 
@@ -113,9 +113,8 @@ def _check_inputs(obs_dim: int, W: Tensor, prior: BehaviourPrior | None) -> None
     """The agent's sizes, once (a wrong synergy shape was a torch error at the first act)."""
     if isinstance(obs_dim, bool) or not isinstance(obs_dim, int | np.integer) or obs_dim < 1:
         raise ConfigError(f"obs_dim must be an int >= 1, got {obs_dim!r}")
-    hand = ACTION_DIM - ARM_DIM
-    if W.ndim != 2 or W.shape[1] != hand or not 1 <= W.shape[0] <= hand or not torch.isfinite(W).all():
-        raise ConfigError(f"the synergy basis must be finite (K, {hand}) rows, K 1-{hand}, got {tuple(W.shape)}")
+    if not components_shape_ok(tuple(W.shape)) or not torch.isfinite(W).all():
+        raise ConfigError(f"the synergy basis must be finite (K, 16) rows, K 1-16, got {tuple(W.shape)}")
     if prior is not None and prior.obs_dim != obs_dim:
         raise ConfigError(f"the prior sees {prior.obs_dim} observation entries, the agent was given obs_dim {obs_dim}")
 

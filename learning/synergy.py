@@ -23,6 +23,11 @@ from teleop.record.reader import TransitionBatch
 HAND_DOF = 16
 
 
+def components_shape_ok(shape: tuple[int, ...]) -> bool:
+    """`shape` is a synergy basis W's: (K, 16), K from 1 to 16."""
+    return len(shape) == 2 and shape[1] == HAND_DOF and 1 <= shape[0] <= HAND_DOF
+
+
 @dataclass(frozen=True)
 class SynergyBasis:
     components: NDArray[np.float64]  # W (K, 16), orthonormal rows
@@ -69,7 +74,7 @@ class SynergyBasis:
             raise CheckpointError(
                 f"not a synergy basis .npz (truncated or foreign): {type(e).__name__}: {e}", str(path)
             ) from e
-        if W.ndim != 2 or W.shape[1] != HAND_DOF or not 1 <= W.shape[0] <= HAND_DOF:
+        if not components_shape_ok(W.shape):
             raise CheckpointError(f"synergy components must be (K, {HAND_DOF}), K 1-16, got {W.shape}", str(path))
         k = W.shape[0]
         mean, var, ratio = arrays
