@@ -214,8 +214,9 @@ class OnlineLearner(LoopSink):
         save_every: int = 500,
         log_every: int = 50,
     ) -> None:
-        if isinstance(save_every, bool) or not isinstance(save_every, int) or save_every < 1:
-            raise ConfigError(f"save_every must be an int >= 1 update, got {save_every!r}")
+        for name, every in (("save_every", save_every), ("log_every", log_every)):
+            if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+                raise ConfigError(f"{name} must be an int >= 1 update, got {every!r}")
         self.save_every = save_every  # the learner thread saves the run every this many updates (a crash keeps them)
         self.saved_at = 0  # the updates of the run's last checkpoint written by this learner (0: none yet)
         self.policy = policy
