@@ -93,32 +93,41 @@ class HumanHand:
         g = np.deg2rad(np.asarray(ergonomics, dtype=np.float64))
         if g.shape[-1] != 20:
             raise InvalidInputError(f"ergonomics must have 20 values in the last axis, got {g.shape}")
-        points = np.zeros((*g.shape[:-1], 5, 4, 3))
-        frames = np.zeros((*g.shape[:-1], 5, 3, 3, 3))
-        x = np.array([1.0, 0.0, 0.0])
-        # Thumb.
-        R0 = (
-            _rot_x(-g[..., 1])
-            @ _rot_z(np.deg2rad(self.thumb_heading_deg) + g[..., 0])
-            @ _rot_x(np.full(g.shape[:-1], np.deg2rad(self.thumb_pronation_deg)))
-        )
-        R1 = R0 @ _rot_y(g[..., 2])
-        R2 = R1 @ _rot_y(g[..., 3])
-        chains = [(self.thumb_cmc, self.thumb_lengths, (R0, R1, R2))]
-        for i, (base, lengths, splay) in enumerate(self.fingers, start=1):
-            a = g[..., 4 * i : 4 * i + 4]
-            F1 = _rot_z(np.deg2rad(splay) + a[..., 0]) @ _rot_y(a[..., 1])
-            F2 = F1 @ _rot_y(a[..., 2])
-            F3 = F2 @ _rot_y(a[..., 3])
-            chains.append((base, lengths, (F1, F2, F3)))
-        for i, (base, lengths, Rs) in enumerate(chains):
-            p = np.broadcast_to(np.asarray(base, dtype=np.float64), (*g.shape[:-1], 3))
-            points[..., i, 0, :] = p
-            for j, (L, R) in enumerate(zip(lengths, Rs, strict=True)):
-                p = p + (R @ x) * L
-                points[..., i, j + 1, :] = p
-                frames[..., i, j, :, :] = R
+        lead = g.shape[:-1]
+        a = g.reshape(*lead, 5, 4)  # per chain: (spread / CMC spread, flex / CMC flex, flex, flex)
+        # Each chain's segments are its base rotation followed by flexions about the same y axis, so segment j's
+        # frame is R_base @ R_y(the sum of the first j flexions): one batched product for all five chains.
+        R_base = np.empty((*lead, 5, 3, 3))
+        R_base[..., 0, :, :] = _rot_x(-a[..., 0, 1]) @ _rot_z(self._thumb_heading + a[..., 0, 0]) @ self._R_pronation
+        R_base[..., 1:, :, :] = _rot_z(self._splay + a[..., 1:, 0])
+        flex = np.zeros((*lead, 5, 3))
+        flex[..., 0, 1:] = np.cumsum(a[..., 0, 2:], axis=-1)  # the thumb's metacarpal is its base frame itself
+        flex[..., 1:, :] = np.cumsum(a[..., 1:, 1:], axis=-1)
+        frames = R_base[..., None, :, :] @ _rot_y(flex)  # (..., 5, 3, 3, 3)
+        points = np.empty((*lead, 5, 4, 3))
+        points[..., 0, :] = self._bases
+        points[..., 1:, :] = self._bases[:, None, :] + np.cumsum(frames[..., :, 0] * self._lengths[..., None], axis=-2)
         return points, frames
+
+    @functools.cached_property
+    def _bases(self) -> NDArray[np.float64]:
+        return np.array([self.thumb_cmc, *(base for base, _, _ in self.fingers)])  # (5, 3) [m]
+
+    @functools.cached_property
+    def _lengths(self) -> NDArray[np.float64]:
+        return np.array([self.thumb_lengths, *(lengths for _, lengths, _ in self.fingers)])  # (5, 3) [m]
+
+    @functools.cached_property
+    def _splay(self) -> NDArray[np.float64]:
+        return np.deg2rad([splay for _, _, splay in self.fingers])  # (4,) [rad]
+
+    @functools.cached_property
+    def _thumb_heading(self) -> float:
+        return float(np.deg2rad(self.thumb_heading_deg))
+
+    @functools.cached_property
+    def _R_pronation(self) -> NDArray[np.float64]:
+        return _rot_x(np.asarray(np.deg2rad(self.thumb_pronation_deg)))
 
     def fingertips(self, ergonomics: NDArray[np.float64]) -> NDArray[np.float64]:
         """Fingertips `(..., 5, 3) [m]` from ergonomics `(..., 20) [deg]` (thumb first)."""

@@ -87,3 +87,44 @@ def test_postures_are_plausible() -> None:
     assert np.linalg.norm(pinch[0] - pinch[1]) < 0.025
     with pytest.raises(InvalidInputError, match="valid"):
         posture("wave hello")
+
+
+def _rot(axis: int, a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R if axis != 1 else R.T  # (about y: x turns toward -z)
+
+
+def test_chains_compose_each_joint_as_the_module_states() -> None:
+    """The batched chains against a joint-by-joint composition written from the module docstring's conventions,
+    for a scaled hand and batched ergonomics; every segment is a rotation, as long as its link, along its x."""
+    hand = HumanHand().scaled(0.85)
+    ergo = np.random.default_rng(3).uniform(-60.0, 90.0, (4, 3, 20))
+    points, frames = hand.chains(ergo)
+    assert points.shape == (4, 3, 5, 4, 3) and frames.shape == (4, 3, 5, 3, 3, 3)
+    for idx in np.ndindex(4, 3):
+        g = np.deg2rad(ergo[idx])
+        thumb = (
+            _rot(0, -g[1]) @ _rot(2, np.deg2rad(hand.thumb_heading_deg) + g[0])
+            @ _rot(0, np.deg2rad(hand.thumb_pronation_deg))
+        )  # fmt: skip
+        bases = [(hand.thumb_cmc, hand.thumb_lengths, thumb, (0.0, g[2], g[3]))]
+        for f, (mcp, lengths, splay) in enumerate(hand.fingers, start=1):
+            a = g[4 * f : 4 * f + 4]
+            bases.append((mcp, lengths, _rot(2, np.deg2rad(splay) + a[0]), tuple(a[1:])))
+        for c, (base, lengths, R, flexions) in enumerate(bases):
+            p = np.asarray(base)
+            np.testing.assert_allclose(points[idx][c, 0], p, atol=1e-15)
+            for s, (L, flex) in enumerate(zip(lengths, flexions, strict=True)):
+                R = R @ _rot(1, flex)
+                p = p + L * R[:, 0]
+                np.testing.assert_allclose(frames[idx][c, s], R, atol=1e-12)
+                np.testing.assert_allclose(points[idx][c, s + 1], p, atol=1e-12)
+    np.testing.assert_allclose(
+        frames @ np.swapaxes(frames, -1, -2), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12
+    )
+    np.testing.assert_allclose(hand.fingertips(ergo), points[..., 3, :])
+    with pytest.raises(InvalidInputError, match="20 values"):
+        hand.chains(np.zeros(16))

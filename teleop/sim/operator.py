@@ -167,6 +167,10 @@ class GraspWatch:
         names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(m.nbody)]
         self.hand_ids = frozenset(b for b, n in enumerate(names) if n.startswith(HAND_PREFIX))
         self._object_idx, self._hand_idx = np.array(sorted(self.object_ids)), np.array(sorted(self.hand_ids))
+        # per geom: its body is the object's / a hand link's (contacts are read as arrays, not one by one)
+        self._geom_body = np.asarray(m.geom_bodyid)
+        self._geom_on_object = np.isin(self._geom_body, self._object_idx)
+        self._geom_on_hand = np.isin(self._geom_body, self._hand_idx)
 
     def nearest_link_m(self) -> float:
         """The distance from the object's bodies to the nearest hand link (body origins) [m]."""
@@ -175,15 +179,18 @@ class GraspWatch:
         return float(np.sqrt((d * d).sum(-1)).min())
 
     def links_touching(self) -> int:
-        d, m = self.rig.data, self.rig.model
-        links: set[int] = set()
-        for c in d.contact[: d.ncon]:
-            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
-            if b1 in self.object_ids and b2 in self.hand_ids:
-                links.add(b2)
-            elif b2 in self.object_ids and b1 in self.hand_ids:
-                links.add(b1)
-        return len(links)
+        """How many hand links touch the object."""
+        contact = self.rig.data.contact
+        g1, g2 = contact.geom1, contact.geom2  # (ncon,)
+        links = np.concatenate((
+            self._geom_body[g2[self._geom_on_object[g1] & self._geom_on_hand[g2]]],
+            self._geom_body[g1[self._geom_on_object[g2] & self._geom_on_hand[g1]]],
+        ))  # fmt: skip
+        return len(np.unique(links))
+
+
+#: The mirror tables built in this process, by their key postures (`SimulatedOperator._mirror_table`).
+_MIRROR_TABLES: dict[tuple[tuple[int, ...], bytes], tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
 
 
 class SimulatedOperator:
@@ -258,7 +265,16 @@ class SimulatedOperator:
     def _mirror_table(keys: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Glove postures (S, 20) and their retargeted LEAP postures (S, 16), to shape the glove like the robot's
         hand before pressing: the path through the key postures (open -> ... -> grasp), plus grids of thumb
-        angles and of finger flexions spanning them (the hand can be anywhere after a policy's drop)."""
+        angles and of finger flexions spanning them (the hand can be anywhere after a policy's drop). A function
+        of the key postures alone (about 1700 retargets, 0.3-0.6 s): each process builds a table once, read-only."""
+        K = np.stack(keys)
+        cache_key = (K.shape, K.tobytes())
+        if (table := _MIRROR_TABLES.get(cache_key)) is None:
+            table = _MIRROR_TABLES[cache_key] = SimulatedOperator._build_mirror_table(keys)
+        return table
+
+    @staticmethod
+    def _build_mirror_table(keys: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         retargeter = make_retargeter("hybrid", Calibration.nominal())
         hand = HumanHand()
         ergos = [(1 - s) * a + s * b for a, b in itertools.pairwise(keys) for s in np.linspace(0.0, 1.0, 11)]
@@ -278,7 +294,10 @@ class SimulatedOperator:
         for k, ergo in enumerate(ergos):
             res = retargeter.retarget(GloveSample(float(k), ergo, hand.fingertips(ergo)))
             qs.append(res.q if res.ok else np.full(16, np.nan))
-        return np.asarray(ergos), np.asarray(qs)
+        ergo_table, q_table = np.asarray(ergos), np.asarray(qs)
+        ergo_table.setflags(write=False)
+        q_table.setflags(write=False)
+        return ergo_table, q_table
 
     def _mirror_posture(self, q_hand: NDArray[np.float64]) -> NDArray[np.float64]:
         """Per finger, the table posture whose retargeted joints are nearest the robot's (the retargeter maps
