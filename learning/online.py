@@ -202,6 +202,12 @@ class RunPolicy(AgentActs):
             self.swaps += 1
 
 
+#: Niceness the learner thread adds to its own: unpinned on 2 cores, `whirl teleop --policy RUN --learn --scripted
+#: --duration 90` overran the 120 Hz period in 249-289 of 10800 ticks with it against 551-722 without (session 37),
+#: at the same update rate (14-18 updates/s).
+LEARNER_NICE = 10
+
+
 class OnlineLearner(LoopSink):
     def __init__(
         self,
@@ -213,10 +219,15 @@ class OnlineLearner(LoopSink):
         cpus: tuple[int, ...] | None = None,
         save_every: int = 500,
         log_every: int = 50,
+        nice: int = LEARNER_NICE,
     ) -> None:
         for name, every in (("save_every", save_every), ("log_every", log_every)):
             if isinstance(every, bool) or not isinstance(every, int) or every < 1:
                 raise ConfigError(f"{name} must be an int >= 1 update, got {every!r}")
+        if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+            raise ConfigError(f"nice must be an int in 0..19 (added to the learner thread's niceness), got {nice!r}")
+        self.nice = nice
+        self.native_id: int | None = None  # the learner thread's OS id, once it runs
         self.save_every = save_every  # the learner thread saves the run every this many updates (a crash keeps them)
         self.saved_at = 0  # the updates of the run's last checkpoint written by this learner (0: none yet)
         self.policy = policy
@@ -347,6 +358,14 @@ class OnlineLearner(LoopSink):
 
     def _run(self) -> None:
         torch.set_num_threads(1)  # leave the other core to the loop
+        self.native_id = threading.get_native_id()
+        if self.nice:  # (Linux: a thread's niceness is its own; raising it needs no privilege)
+            try:
+                os.setpriority(
+                    os.PRIO_PROCESS, self.native_id, os.getpriority(os.PRIO_PROCESS, self.native_id) + self.nice
+                )
+            except (OSError, AttributeError):
+                pass
         if self.cpus:
             try:
                 os.sched_setaffinity(0, set(self.cpus))

@@ -95,10 +95,11 @@ def test_a_learner_that_fails_is_reported_and_keeps_its_last_checkpoint(run_dir,
 def test_online_updates_are_logged_in_the_run_as_offline_ones(run_dir, tmp_path) -> None:
     """metrics.jsonl lines (marked online) and TensorBoard scalars at the run's update count, every `log_every`."""
     import json
+    import os
     import shutil
     import time
 
-    from learning.online import OnlineLearner
+    from learning.online import LEARNER_NICE, OnlineLearner
 
     run = tmp_path / "run"
     shutil.copytree(run_dir, run)
@@ -113,6 +114,10 @@ def test_online_updates_are_logged_in_the_run_as_offline_ones(run_dir, tmp_path)
     deadline = time.monotonic() + 300
     while learner.updates < 6 and time.monotonic() < deadline and learner.error is None:
         time.sleep(0.05)
+    assert learner.native_id is not None  # the learner thread runs LEARNER_NICE below the loop's priority
+    assert os.getpriority(os.PRIO_PROCESS, learner.native_id) == min(
+        19, os.getpriority(os.PRIO_PROCESS, 0) + LEARNER_NICE
+    )
     learner.stop()
     learner.save()
     lines = (run / "metrics.jsonl").read_text().splitlines()
@@ -167,3 +172,19 @@ def test_a_run_that_cannot_be_saved_at_the_end_is_reported(run_dir, tmp_path, mo
     report = run_teleop(TeleopRunConfig(scripted=True, duration_s=2.0, policy=str(run), learn=True))
     assert report.stopped_by.startswith("error: the run could not be saved at the end (RuntimeError: [enforce fail")
     assert "the run folder keeps none of this session's updates (the loop: duration)" in report.stopped_by
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"save_every": 0}, r"save_every must be an int >= 1 update, got 0"),
+        ({"log_every": 2.5}, r"log_every must be an int >= 1 update, got 2.5"),
+        ({"nice": 20}, r"nice must be an int in 0..19 .*, got 20"),
+        ({"nice": True}, r"nice must be an int in 0..19 .*, got True"),
+    ],
+)
+def test_learner_settings_are_checked_before_the_run_is_read(tmp_path, kwargs, match) -> None:
+    from learning.online import OnlineLearner
+
+    with pytest.raises(ConfigError, match=match):
+        OnlineLearner(RunPolicy.__new__(RunPolicy), **kwargs)  # (no run is read: the settings fail first)
