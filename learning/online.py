@@ -47,6 +47,7 @@ from teleop.interfaces import HandState
 from teleop.mux import PolicyOutput, Transition
 from teleop.record.reader import load_transitions, session_files
 from teleop.sink import LoopSink
+from teleop.timing import renice_this_thread
 
 _logger = logging.getLogger(__name__)
 
@@ -359,13 +360,8 @@ class OnlineLearner(LoopSink):
     def _run(self) -> None:
         torch.set_num_threads(1)  # leave the other core to the loop
         self.native_id = threading.get_native_id()
-        if self.nice:  # (Linux: a thread's niceness is its own; raising it needs no privilege)
-            try:
-                os.setpriority(
-                    os.PRIO_PROCESS, self.native_id, os.getpriority(os.PRIO_PROCESS, self.native_id) + self.nice
-                )
-            except (OSError, AttributeError):
-                pass
+        if self.nice:
+            renice_this_thread(self.nice)
         if self.cpus:
             try:
                 os.sched_setaffinity(0, set(self.cpus))

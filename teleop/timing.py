@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -88,6 +90,19 @@ class _Series:
             return self.max
         centre = self.LO * self.RATIO ** (i - 0.5)
         return min(max(centre, self.min), self.max)
+
+
+def renice_this_thread(increment: int) -> None:
+    """Lower the calling thread's CPU priority by `increment` nice levels, up to 19 (Linux threads have their own
+    nice value; threads it creates later, such as Mesa llvmpipe's rasterizers, inherit it). Raising a niceness
+    needs no privilege; where the OS has no per-thread niceness or refuses, nothing changes."""
+    if not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+    except OSError:
+        pass
 
 
 def percentile(x: NDArray[np.float64], q: float) -> float:

@@ -47,6 +47,7 @@ from retarget.errors import ConfigError
 from teleop.camera import Camera, CameraFrame, CameraStats
 from teleop.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError
 from teleop.sim.rig import SimRig
+from teleop.timing import renice_this_thread
 
 GLBackend = Literal["auto", "egl", "osmesa", "glfw"]
 GL_BACKENDS: tuple[str, ...] = get_args(GLBackend)
@@ -158,16 +159,6 @@ def _gl_context_class(backend: str) -> Any:
         return GlfwContext
     except Exception as exc:  # ImportError (no PyOpenGL / libEGL), OSError, AttributeError from ctypes
         raise DeviceConnectionError(f"cannot load the {backend} GL backend ({exc}); {RENDER_HINT}") from exc
-
-
-def _renice_this_thread(increment: int) -> None:
-    """Lower the calling thread's CPU priority (Linux threads have their own nice value; threads it
-    creates later, such as Mesa llvmpipe's rasterizers, inherit it). Failure is harmless and ignored."""
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
-    except OSError:
-        pass
 
 
 class SimCamera(Camera):
@@ -340,8 +331,8 @@ class SimCamera(Camera):
         gl: Any = None
         con: mujoco.MjrContext | None = None
         try:
-            if cfg.nice and hasattr(os, "setpriority"):
-                _renice_this_thread(cfg.nice)
+            if cfg.nice:
+                renice_this_thread(cfg.nice)
             with _GL_INIT_LOCK:
                 gl = gl_cls(w, h)
                 gl.make_current()
