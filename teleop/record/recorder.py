@@ -36,6 +36,7 @@ from teleop.glove.wire import matrix_to_quat
 from teleop.interfaces import ArmState, HandState, PedalState, SpaceMouseState
 from teleop.mux import Mode, MuxEvent, Transition
 from teleop.record import schema as S
+from teleop.record.chunk_index_spill import SpilledChunkIndexes, spill_chunk_indexes
 from teleop.sink import LoopSink
 
 _OPT = orjson.OPT_SERIALIZE_NUMPY
@@ -189,6 +190,7 @@ class SessionRecorder(LoopSink):
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None  # the writer thread's, which ended it
         self._error_told = False  # `failure()` has named it to the loop: `stop()` does not raise it again
+        self._chunk_indexes: SpilledChunkIndexes | None = None
         self._clock_offset = time.time() - time.monotonic()
         self._encoders: dict[str, Any] = {
             S.GLOVE.topic: _glove,
@@ -218,6 +220,11 @@ class SessionRecorder(LoopSink):
             raise RecordingError(f"cannot create the session file {self.path}: {exc}") from exc
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
         w = Writer(self._file, chunk_size=self.config.chunk_size, compression=comp[self.config.compression])
+        try:  # the summary's chunk index, on disk till the end (else it grows in memory by ~0.3 MB a minute)
+            self._chunk_indexes = spill_chunk_indexes(w, self.path.parent)
+        except OSError as exc:
+            self._file.close()
+            raise RecordingError(f"cannot create the chunk index file beside {self.path}: {exc}") from exc
         w.start(profile=S.PROFILE, library=f"{_LIBRARY} {software_version()}")
         self._channels: dict[str, int] = {}
         for st in S.STREAMS.values():
@@ -405,3 +412,5 @@ class SessionRecorder(LoopSink):
                 self._file.close()
             except OSError as exc:  # (a full disk: the buffered bytes cannot go out either)
                 self._error = self._error or exc
+            if self._chunk_indexes is not None:
+                self._chunk_indexes.close()
