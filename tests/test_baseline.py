@@ -164,6 +164,7 @@ def test_record_comparison_gives_current_over_baseline() -> None:
             "recording_cost_fraction_of_budget": {"tick_work_ms_p50": 0.06 * scale, "tick_work_ms_p99": 0.0},
             "kills": {"n": 3, "lost_s_p50": 0.1 * scale, "lost_s_max": 0.2 * scale, "within_0_5_s": 3},
             "file": {"bytes": 10, "bytes_per_s": 1e5, "messages": 4000}, "read_messages_per_s": 2e5 / scale,
+            "writer_memory": {"bytes_per_chunk": 0.5 * scale, "chunks": 2000},
         }  # fmt: skip
 
     lines = compare(result(2.0), result(1.0)).splitlines()
@@ -174,6 +175,10 @@ def test_record_comparison_gives_current_over_baseline() -> None:
     )
     assert lines[4] == "  kills: lost_s_p50 0.2/0.1, lost_s_max 0.4/0.2, within_0_5_s 3/3"
     assert lines[6] == "  read_messages_per_s 1e+05/2e+05"
+    assert lines[7] == "  writer_memory: bytes_per_chunk 1/0.5"
+    old = result(1.0)
+    del old["writer_memory"]  # (a baseline from before it was measured: no line for it)
+    assert len(compare(result(2.0), old).splitlines()) == 7
 
 
 @pytest.mark.parametrize(

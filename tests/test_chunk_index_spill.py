@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import io
-import time
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from teleop.interfaces import HandState
 from teleop.record.chunk_index_spill import SpilledChunkIndexes, spill_chunk_indexes
-from teleop.record.recorder import RecorderConfig, SessionMetadata, SessionRecorder
 
 
 def _write(spill_dir: Path | None, chunks: int) -> tuple[bytes, SpilledChunkIndexes | None]:
@@ -71,36 +67,22 @@ def test_a_writer_that_has_indexed_a_chunk_is_left_as_it_is(tmp_path) -> None:
     assert spill_chunk_indexes(object(), tmp_path) is None  # (an mcap whose writer keeps no such list)
 
 
-def test_the_recorders_memory_does_not_grow_with_its_chunks(tmp_path) -> None:
-    config = RecorderConfig(flush_interval_s=1e-4, fsync_interval_s=10.0)  # a chunk per tick
-    rec = SessionRecorder(tmp_path / "s.mcap", SessionMetadata(task="pick_cube", robot="sim"), config)
-    q = np.zeros(16)
+def test_the_recorders_memory_does_not_grow_with_its_chunks(tmp_path, monkeypatch) -> None:
+    import teleop.record.recorder as R
+    from tools.bench_record import writer_memory
 
-    def ticks(first: int, n: int) -> None:
-        for k in range(first, first + n):
-            t = k / 120
-            rec.hand_command(t, q)
-            rec.hand_state(HandState(t=t, q=q, dq=q, current_ma=q))
-            rec.end_tick()
-            time.sleep(0.0005)
-        time.sleep(0.2)
-
-    with rec:
-        ticks(0, 100)
-        assert rec._chunk_indexes is not None
-        tracemalloc.start()
-        try:
-            before, n0 = tracemalloc.get_traced_memory()[0], len(rec._chunk_indexes)
-            ticks(100, 600)
-            grown, chunks = tracemalloc.get_traced_memory()[0] - before, len(rec._chunk_indexes) - n0
-        finally:
-            tracemalloc.stop()
-    assert chunks > 200
-    assert grown < 40 * chunks  # (in memory the indexes took ~570 B a chunk here)
-    summary = make_reader(open(tmp_path / "s.mcap", "rb")).get_summary()
+    m = writer_memory(tmp_path, chunks=400)  # (what `whirl bench record` reports)
+    assert m["index_on_disk"] and m["chunks"] > 300 and m["index_bytes_on_disk"] > 50 * m["chunks"]
+    assert m["bytes_per_chunk"] < 40
+    summary = make_reader(open(tmp_path / "memory.mcap", "rb")).get_summary()
     assert summary is not None and summary.statistics is not None
-    assert len(summary.chunk_indexes) == summary.statistics.chunk_count > 300
-    assert [p.name for p in tmp_path.iterdir()] == ["s.mcap"]
+    assert len(summary.chunk_indexes) == summary.statistics.chunk_count > m["chunks"]
+    assert [p.name for p in tmp_path.iterdir()] == ["memory.mcap"]  # (the spill file is gone)
+    # the in-memory index it replaces, measured the same way (the bench's figure where mcap offers no place)
+    (tmp_path / "memory.mcap").unlink()
+    monkeypatch.setattr(R, "spill_chunk_indexes", lambda writer, directory: None)
+    kept = writer_memory(tmp_path, chunks=400)
+    assert not kept["index_on_disk"] and kept["chunks"] > 300 and kept["bytes_per_chunk"] > 300
 
 
 def test_a_spill_file_cut_short_is_an_error_not_a_hang(tmp_path) -> None:

@@ -5,6 +5,7 @@
 2. `kills` times: a `whirl teleop --scripted --record` subprocess is killed with SIGKILL at a random
    moment; the file is recovered and the data lost is the kill's wall time minus the last message's.
 3. Reading: messages per second through the tolerant reader (decode included) on the recorded file.
+4. The writer's memory per chunk (`writer_memory`): what a long session's recorder keeps growing, traced.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +26,9 @@ import numpy as np
 
 from retarget.errors import ConfigError
 from teleop.devices import DevicesConfig
+from teleop.interfaces import HandState
 from teleop.record.reader import load_transitions, read_session
+from teleop.record.recorder import RecorderConfig, SessionMetadata, SessionRecorder
 from teleop.record.repair import recover
 from tools.teleop_run import TeleopRunConfig, measured_run
 
@@ -96,6 +100,57 @@ def _one_kill(directory: Path, rng: random.Random, cameras: tuple[str, ...] = ()
     return {"lost_s": t_kill - last, "messages": float(rep.messages), "transitions": float(n_transitions)}
 
 
+def writer_memory(directory: Path, chunks: int = 2000) -> dict[str, Any]:
+    """The recorder's Python memory growth per chunk (tracemalloc): a recorder fed a hand's command and state per
+    tick, closing a chunk after each (`flush_interval_s` 0.1 ms), traced over `chunks` ticks after 100 untraced.
+    A session closes a chunk every 0.2 s (`RecorderConfig.flush_interval_s`): 5 a second, 144 000 in 8 h.
+    The chunks are counted by the on-disk index (`teleop/record/chunk_index_spill.py`); where this mcap gives it
+    no place (`index_on_disk` false), from the file's summary, shared out over the ticks."""
+    if chunks < 100:
+        raise ConfigError(f"chunks must be >= 100 (the ticks to trace), got {chunks}")
+    config = RecorderConfig(flush_interval_s=1e-4, fsync_interval_s=10.0)
+    path = directory / "memory.mcap"
+    rec = SessionRecorder(path, SessionMetadata(task="pick_cube", robot="sim"), config)
+    q = np.zeros(16)
+    k = 0
+
+    def ticks(n: int) -> None:
+        nonlocal k
+        for _ in range(n):
+            t = k / 120
+            rec.hand_command(t, q)
+            rec.hand_state(HandState(t=t, q=q, dq=q, current_ma=q))
+            rec.end_tick()
+            k += 1
+            time.sleep(0.0005)  # (the writer closes the tick's chunk meanwhile)
+        time.sleep(0.05)
+
+    with rec:
+        spill = rec._chunk_indexes
+        ticks(100)
+        n0 = len(spill) if spill is not None else 0
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            ticks(chunks)
+            grown = tracemalloc.get_traced_memory()[0] - before
+        finally:
+            tracemalloc.stop()
+        n = len(spill) - n0 if spill is not None else 0
+        on_disk = spill.bytes if spill is not None else 0
+    if spill is None:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        total = summary.statistics.chunk_count if summary is not None and summary.statistics is not None else 0
+        n = round(total * chunks / k)
+    return {
+        "ticks": chunks, "chunks": n, "bytes_per_chunk": grown / max(n, 1), "index_on_disk": spill is not None,
+        "index_bytes_on_disk": on_disk,
+    }  # fmt: skip
+
+
 def run(seconds: float = 30.0, kills: int = 20, seed: int = 0, cameras: tuple[str, ...] = ()) -> dict[str, Any]:
     """`cameras`: the simulator's camera streams rendered in both loops and recorded in the second (and the killed
     runs'): the cost of recording images, the heaviest stream (each loop renders them either way)."""
@@ -113,6 +168,7 @@ def run(seconds: float = 30.0, kills: int = 20, seed: int = 0, cameras: tuple[st
         s = read_session(path)
         dt = time.perf_counter() - t0
         n = sum(len(v) for v in s.messages.values())
+        memory = writer_memory(Path(tmp))
         rng = random.Random(seed)
         kill_results = []
         for k in range(kills):
@@ -129,6 +185,7 @@ def run(seconds: float = 30.0, kills: int = 20, seed: int = 0, cameras: tuple[st
         "recording_cost_fraction_of_budget": cost,
         "file": {"bytes": size, "bytes_per_s": size / seconds, "messages": n},
         "read_messages_per_s": n / dt,
+        "writer_memory": memory,
         "kills": {
             "n": kills,
             "lost_s_max": float(lost.max()) if len(lost) else None,
@@ -164,6 +221,11 @@ def compare(current: dict[str, Any], baseline: dict[str, Any]) -> str:
     for part, keys in parts.items():
         lines.append(f"  {part}: " + ratios(table(current, part), table(baseline, part), keys))
     lines.append("  " + ratios(current, baseline, ("read_messages_per_s",)))
+    if "writer_memory" in current and "writer_memory" in baseline:  # (not measured before session 38)
+        keys = ("bytes_per_chunk",)
+        lines.append(
+            "  writer_memory: " + ratios(table(current, "writer_memory"), table(baseline, "writer_memory"), keys)
+        )
     return "\n".join(lines)
 
 
@@ -183,6 +245,12 @@ def format_result(r: dict[str, Any]) -> str:
         f"file: {r['file']['bytes'] / 1e6:.2f} MB ({r['file']['bytes_per_s'] / 1e3:.0f} kB/s), "
         f"{r['file']['messages']} messages; read {r['read_messages_per_s']:,.0f} messages/s",
     ]
+    if "writer_memory" in r:
+        m = r["writer_memory"]
+        where = "on disk" if m["index_on_disk"] else "in memory"
+        lines.append(
+            f"writer memory: {m['bytes_per_chunk']:.1f} B per chunk over {m['chunks']} chunks (chunk index {where})"
+        )
     if k["n"]:
         lines.append(
             f"SIGKILL x{k['n']}: lost p50 {k['lost_s_p50']:.3f} s, max {k['lost_s_max']:.3f} s; "
