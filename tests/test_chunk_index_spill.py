@@ -92,3 +92,21 @@ def test_a_spill_file_cut_short_is_an_error_not_a_hang(tmp_path) -> None:
     spilled._file.seek(30)
     with pytest.raises(OSError, match="ended early"):
         list(spilled)
+
+
+def test_a_chunk_index_file_that_cannot_be_created_is_a_typed_error_and_leaves_no_session_file(
+    tmp_path, monkeypatch
+) -> None:
+    import tempfile
+
+    from teleop.record.recorder import RecordingError, SessionMetadata, SessionRecorder
+
+    def refuse(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", refuse)
+    rec = SessionRecorder(tmp_path / "s.mcap", SessionMetadata(task="pick_cube", robot="sim"))
+    with pytest.raises(RecordingError, match=r"cannot create the chunk index file beside .*s\.mcap: .*No space left"):
+        rec.start()
+    assert list(tmp_path.iterdir()) == []
+    rec.stop()  # (nothing started: a no-op)

@@ -224,6 +224,7 @@ class SessionRecorder(LoopSink):
             self._chunk_indexes = spill_chunk_indexes(w, self.path.parent)
         except OSError as exc:
             self._file.close()
+            self.path.unlink(missing_ok=True)  # (the empty file it had just created)
             raise RecordingError(f"cannot create the chunk index file beside {self.path}: {exc}") from exc
         w.start(profile=S.PROFILE, library=f"{_LIBRARY} {software_version()}")
         self._channels: dict[str, int] = {}
