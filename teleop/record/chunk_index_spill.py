@@ -2,9 +2,10 @@
 
 `mcap.writer.Writer` keeps one `ChunkIndex` object per chunk for the summary it writes at `finish()`. The
 recorder closes a chunk every 0.2 s, so in memory that list grows without bound (measured with tracemalloc: 0.54 kB
-a chunk of two channels, 1.1 kB in a scripted teleop session, 0.32 MB a minute: ~150 MB over 8 h). `SpilledChunkIndexes` takes the list's place: each index is
-serialised as the summary's record when it is appended, written to an anonymous temporary file, and read back as
-those bytes when `finish()` iterates over it, so the summary is byte for byte the one the list would give.
+a chunk of two channels, 1.1 kB in a scripted teleop session, 0.32 MB a minute: ~150 MB over 8 h).
+`SpilledChunkIndexes` takes the list's place: each index is serialised as the summary's record when it is appended,
+written to an anonymous temporary file, and read back as those bytes when `finish()` iterates over it, so the summary
+is byte for byte the one the list would give.
 
 `spill_chunk_indexes(writer, directory)` installs it on a writer that has not written a chunk yet, and returns
 it (None when this mcap version keeps its indexes elsewhere: the writer then keeps them in memory, as before).
