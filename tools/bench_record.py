@@ -126,7 +126,7 @@ def writer_memory(directory: Path, chunks: int = 2000) -> dict[str, Any]:
         time.sleep(0.05)
 
     with rec:
-        spill = rec._chunk_indexes
+        spill = rec.chunk_indexes
         ticks(100)
         n0 = len(spill) if spill is not None else 0
         tracemalloc.start()

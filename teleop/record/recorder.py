@@ -253,6 +253,12 @@ class SessionRecorder(LoopSink):
         if self._error is not None and not self._error_told:
             raise RecordingError(self._failure_text()) from self._error
 
+    @property
+    def chunk_indexes(self) -> SpilledChunkIndexes | None:
+        """The file's chunk indexes so far, on disk (`len`: the chunks written); None before `start` or where this
+        mcap keeps them in memory."""
+        return self._chunk_indexes
+
     def failure(self) -> str | None:
         if self._error is None:
             return None
